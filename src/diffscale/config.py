@@ -1,0 +1,384 @@
+"""Configuration dataclasses (units in the names), TOML/JSON loading and validation.
+
+Three independent groups:
+
+* :class:`VehicleConfig` — the physical vehicle and its autopilot (physics/scenario side).
+* :class:`ScenarioConfig` — the distribution that Monte-Carlo episodes are drawn from
+  (``[scenarios]`` and the optional calibrated ``[vo_noise]`` table of a TOML file).
+* :class:`LawConfig` — the estimator law's parameters (the tuning side); the continuous
+  ones (``d_thr``, ``p_gain``, ``alpha`` ...) are what ``sweeps/tune_thresholds.py`` tunes.
+
+Every loader rejects unknown keys, wrong types, empty ranges and out-of-range values with a
+:class:`ConfigError` whose message names the key and the bad value.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import tomllib
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any, Mapping
+
+
+class ConfigError(ValueError):
+    """A configuration value is missing, unknown, of the wrong type or out of range."""
+
+
+# --------------------------------------------------------------------------- helpers
+
+def _is_number(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def _check_number(where: str, key: str, v: Any, *, lo: float | None = None, hi: float | None = None,
+                  lo_open: bool = False, integer: bool = False) -> None:
+    if integer:
+        if not isinstance(v, int) or isinstance(v, bool):
+            raise ConfigError(f"{where}.{key} = {v!r}: expected an integer")
+    elif not _is_number(v):
+        raise ConfigError(f"{where}.{key} = {v!r}: expected a number")
+    if isinstance(v, float) and not math.isfinite(v):
+        raise ConfigError(f"{where}.{key} = {v!r}: expected a finite number")
+    if lo is not None and (v <= lo if lo_open else v < lo):
+        raise ConfigError(f"{where}.{key} = {v!r}: expected {'>' if lo_open else '>='} {lo}")
+    if hi is not None and v > hi:
+        raise ConfigError(f"{where}.{key} = {v!r}: expected <= {hi}")
+
+
+def _check_range(where: str, key: str, v: Any, *, lo: float | None = None, lo_open: bool = False,
+                 integer: bool = False) -> tuple:
+    """A ``[low, high]`` pair (a scalar means a degenerate range). Empty ranges are rejected."""
+    if _is_number(v):
+        v = [v, v]
+    if not isinstance(v, (list, tuple)) or len(v) != 2:
+        raise ConfigError(f"{where}.{key} = {v!r}: expected [low, high]")
+    for x in v:
+        _check_number(where, key, x, lo=lo, lo_open=lo_open, integer=integer)
+    if v[0] > v[1]:
+        raise ConfigError(f"{where}.{key} = {list(v)!r}: empty range (low > high)")
+    return (v[0], v[1]) if integer else (float(v[0]), float(v[1]))
+
+
+def _apply(cls, where: str, data: Mapping[str, Any], base=None):
+    """Build dataclass ``cls`` from ``data`` over ``base`` (or the defaults); unknown keys fail."""
+    if not isinstance(data, Mapping):
+        raise ConfigError(f"{where} = {data!r}: expected a table")
+    names = {f.name: f for f in fields(cls)}
+    unknown = sorted(set(data) - set(names))
+    if unknown:
+        raise ConfigError(f"{where}.{unknown[0]} = {data[unknown[0]]!r}: unknown key "
+                          f"(known: {', '.join(sorted(names))})")
+    obj = base if base is not None else cls()
+    return dataclasses.replace(obj, **dict(data))
+
+
+def _load_file(path: str | Path) -> dict:
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"config file {str(path)!r} does not exist")
+    text = path.read_text()
+    try:
+        if path.suffix.lower() == ".json":
+            return json.loads(text)
+        return tomllib.loads(text)
+    except (json.JSONDecodeError, tomllib.TOMLDecodeError) as e:
+        raise ConfigError(f"{path}: not valid {path.suffix[1:].upper() or 'TOML'}: {e}") from None
+
+
+def to_dict(obj) -> dict:
+    """Plain-JSON dict of a config dataclass (tuples become lists)."""
+    def conv(v):
+        if isinstance(v, tuple):
+            return [conv(x) for x in v]
+        return v
+    return {f.name: conv(getattr(obj, f.name)) for f in fields(obj)}
+
+
+# --------------------------------------------------------------------------- vehicle
+
+@dataclass(frozen=True)
+class VehicleConfig:
+    """A quadrotor and its autopilot. Defaults: an AR.Drone-2.0-class vehicle (0.42 kg, indoor hull).
+
+    ``ctrl_dt_s`` is the companion/VO control period (the paper's ``T_s``); ``sim_dt_s`` the physics
+    step. ``n_substeps = ctrl_dt_s / sim_dt_s`` is derived and must be a whole number.
+    """
+    name: str = "ardrone"
+    mass_kg: float = 0.42
+    arm_length_m: float = 0.13            # rotor distance from the centre (X configuration)
+    inertia_kgm2: tuple = (2.2e-3, 2.9e-3, 4.5e-3)
+    max_thrust_per_rotor_n: float = 2.5
+    motor_tau_s: float = 0.02             # first-order rotor thrust lag; 0 = ideal motors
+    yaw_moment_per_thrust_m: float = 0.016
+    air_density_kgpm3: float = 1.225
+    drag_area_vertical_m2: float = 0.05   # C_D * A for eq. 9 (vertical)
+    drag_area_horizontal_m2: float = 0.04
+    attitude_kp_per_s2: float = 150.0     # attitude PD, angular acceleration per rad of error
+    attitude_kd_per_s: float = 22.0
+    max_tilt_rad: float = 0.35
+    velocity_loop_tau_s: float = 0.1      # velocity mode: autopilot's vertical-velocity loop lag
+    sim_dt_s: float = 0.005
+    ctrl_dt_s: float = 0.01
+    hover_height_m: float = 1.5
+    crash_height_deviation_m: float = 1.2  # |z - z0| beyond this counts as a crash
+
+    def __post_init__(self):
+        w = f"vehicle[{self.name}]"
+        for k in ("mass_kg", "arm_length_m", "max_thrust_per_rotor_n", "air_density_kgpm3",
+                  "attitude_kp_per_s2", "attitude_kd_per_s", "max_tilt_rad", "sim_dt_s", "ctrl_dt_s",
+                  "hover_height_m", "crash_height_deviation_m", "yaw_moment_per_thrust_m"):
+            _check_number(w, k, getattr(self, k), lo=0.0, lo_open=True)
+        for k in ("motor_tau_s", "drag_area_vertical_m2", "drag_area_horizontal_m2", "velocity_loop_tau_s"):
+            _check_number(w, k, getattr(self, k), lo=0.0)
+        if not isinstance(self.inertia_kgm2, (list, tuple)) or len(self.inertia_kgm2) != 3:
+            raise ConfigError(f"{w}.inertia_kgm2 = {self.inertia_kgm2!r}: expected [Ixx, Iyy, Izz]")
+        for v in self.inertia_kgm2:
+            _check_number(w, "inertia_kgm2", v, lo=0.0, lo_open=True)
+        object.__setattr__(self, "inertia_kgm2", tuple(float(v) for v in self.inertia_kgm2))
+        ratio = self.ctrl_dt_s / self.sim_dt_s
+        if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
+            raise ConfigError(f"{w}.sim_dt_s = {self.sim_dt_s!r}: ctrl_dt_s ({self.ctrl_dt_s}) must be a "
+                              "whole multiple of it")
+        if 4 * self.max_thrust_per_rotor_n <= self.mass_kg * 9.81:
+            raise ConfigError(f"{w}.max_thrust_per_rotor_n = {self.max_thrust_per_rotor_n!r}: "
+                              "four rotors cannot lift mass_kg")
+
+    @property
+    def n_substeps(self) -> int:
+        return int(round(self.ctrl_dt_s / self.sim_dt_s))
+
+    @property
+    def rate_hz(self) -> float:
+        return 1.0 / self.ctrl_dt_s
+
+
+VEHICLE_PRESETS: dict[str, VehicleConfig] = {
+    # AR.Drone 2.0 class (the paper's real vehicle): ~0.42 kg with indoor hull, 100 Hz control.
+    "ardrone": VehicleConfig(),
+    # The paper's analysis vehicle (section III): m = 1 kg, T_s = 0.01 s.
+    "paper": VehicleConfig(name="paper", mass_kg=1.0, arm_length_m=0.2, inertia_kgm2=(8e-3, 8e-3, 1.4e-2),
+                           max_thrust_per_rotor_n=6.0, drag_area_vertical_m2=0.08,
+                           drag_area_horizontal_m2=0.06),
+}
+
+
+def vehicle_from_dict(data: Mapping[str, Any], base: VehicleConfig | None = None) -> VehicleConfig:
+    data = dict(data)
+    preset = data.pop("preset", None)
+    if preset is not None:
+        if preset not in VEHICLE_PRESETS:
+            raise ConfigError(f"vehicle.preset = {preset!r}: expected one of {sorted(VEHICLE_PRESETS)}")
+        base = VEHICLE_PRESETS[preset]
+    return _apply(VehicleConfig, "vehicle", data, base)
+
+
+# --------------------------------------------------------------------------- scenarios
+
+@dataclass(frozen=True)
+class VONoiseTable:
+    """VO noise calibrated per scene distance (``[vo_noise]``, written by ``sweeps/calibrate_vo_noise.py``).
+
+    Interpolated linearly in distance and clamped at the ends. The metric velocity the VO reports is
+    ``v + n + sign(v) * e`` with ``n ~ N(0, velocity_sigma_mps²)`` and ``e ~ Exp(mean=overestimation_mps)``.
+    """
+    distance_m: tuple = ()
+    velocity_sigma_mps: tuple = ()
+    overestimation_mps: tuple = ()
+    dropout_rate_per_s: tuple = ()
+    dropout_duration_s: tuple = ()
+    latency_s: float = 0.0
+
+    def __post_init__(self):
+        w = "vo_noise"
+        cols = ("distance_m", "velocity_sigma_mps", "overestimation_mps", "dropout_rate_per_s",
+                "dropout_duration_s")
+        n = None
+        for k in cols:
+            v = getattr(self, k)
+            if not isinstance(v, (list, tuple)) or len(v) == 0:
+                raise ConfigError(f"{w}.{k} = {v!r}: expected a non-empty list of numbers")
+            for x in v:
+                _check_number(w, k, x, lo=0.0)
+            if n is None:
+                n = len(v)
+            elif len(v) != n:
+                raise ConfigError(f"{w}.{k} = {list(v)!r}: expected {n} values (one per distance_m)")
+            object.__setattr__(self, k, tuple(float(x) for x in v))
+        d = self.distance_m
+        if any(b <= a for a, b in zip(d, d[1:])):
+            raise ConfigError(f"{w}.distance_m = {list(d)!r}: expected strictly increasing distances")
+        _check_number(w, "latency_s", self.latency_s, lo=0.0)
+
+
+@dataclass(frozen=True)
+class ScenarioConfig:
+    """The distribution of Monte-Carlo episodes (``[scenarios]`` of a TOML file).
+
+    Ranges are ``[low, high]``; ``scale`` is log-uniform, ``delay_steps`` integer-uniform (inclusive),
+    the rest uniform. One vehicle has a narrow delay band around its nominal link delay.
+    """
+    control: str = "thrust"                    # "thrust" (companion closes the vertical loop) or "velocity"
+    rate_hz: float = 100.0                     # control / VO rate
+    vo_rate_hz: float = 0.0                    # VO sample rate; 0 = rate_hz (must divide rate_hz)
+    duration_s: float = 60.0
+    vehicle: str = "ardrone"                   # vehicle preset
+    scale: tuple = (0.3, 5.0)                  # λ = world / VO units, log-uniform
+    delay_steps: tuple = (3, 5)                # samples of measurement delay, integer-uniform
+    scene_distance_m: tuple = (2.0, 6.0)
+    vo_velocity_noise_mps: float = 0.02        # 1-sigma metric VO velocity noise at 2 m scene distance
+    noise_distance_exponent: float = 1.0       # sigma(d) = sigma_2m * (d / 2 m) ** exponent
+    vo_overestimation_mps: float = 0.0         # mean one-sided |v| over-estimation at 2 m (Fig. 9)
+    overestimation_distance_exponent: float = 2.0
+    vo_position_noise_m: float = 0.002         # 1-sigma VO position noise at 2 m (same distance law)
+    scale_drift_per_min: tuple = (0.0, 0.0)    # relative VO scale drift rate, uniform
+    dropout_rate_per_s: float = 0.0            # tracking-loss events per second
+    dropout_duration_s: float = 0.3            # mean tracking-loss duration (exponential)
+    wind_mps: tuple = (0.0, 0.0)               # horizontal mean wind speed, uniform, random direction
+    vertical_wind_mps: tuple = (0.0, 0.0)      # vertical mean wind, uniform
+    gust_mps: float = 0.0                      # 1-sigma of a first-order (1 s) gust process per axis
+    initial_velocity_mps: float = 0.05         # 1-sigma initial velocity disturbance per axis
+    vo_noise: VONoiseTable | None = None       # calibrated per-distance table; overrides the parametric model
+
+    def __post_init__(self):
+        w = "scenarios"
+        if self.control not in ("thrust", "velocity"):
+            raise ConfigError(f"{w}.control = {self.control!r}: expected 'thrust' or 'velocity'")
+        if not isinstance(self.vehicle, str) or self.vehicle not in VEHICLE_PRESETS:
+            raise ConfigError(f"{w}.vehicle = {self.vehicle!r}: expected one of {sorted(VEHICLE_PRESETS)}")
+        _check_number(w, "rate_hz", self.rate_hz, lo=0.0, lo_open=True)
+        _check_number(w, "vo_rate_hz", self.vo_rate_hz, lo=0.0, hi=self.rate_hz)
+        if self.vo_rate_hz > 0:
+            r = self.rate_hz / self.vo_rate_hz
+            if abs(r - round(r)) > 1e-9:
+                raise ConfigError(f"{w}.vo_rate_hz = {self.vo_rate_hz!r}: must divide rate_hz ({self.rate_hz})")
+        _check_number(w, "duration_s", self.duration_s, lo=0.0, lo_open=True)
+        object.__setattr__(self, "scale", _check_range(w, "scale", self.scale, lo=0.0, lo_open=True))
+        object.__setattr__(self, "delay_steps", _check_range(w, "delay_steps", self.delay_steps, lo=0,
+                                                             integer=True))
+        if self.delay_steps[1] > 64:
+            raise ConfigError(f"{w}.delay_steps = {list(self.delay_steps)!r}: at most 64 samples supported")
+        for k in ("scene_distance_m",):
+            object.__setattr__(self, k, _check_range(w, k, getattr(self, k), lo=0.0, lo_open=True))
+        for k in ("scale_drift_per_min",):
+            object.__setattr__(self, k, _check_range(w, k, getattr(self, k)))
+        for k in ("wind_mps", "vertical_wind_mps"):
+            object.__setattr__(self, k, _check_range(w, k, getattr(self, k),
+                                                     lo=0.0 if k == "wind_mps" else None))
+        for k in ("vo_velocity_noise_mps", "noise_distance_exponent", "vo_overestimation_mps",
+                  "overestimation_distance_exponent", "vo_position_noise_m", "dropout_rate_per_s",
+                  "dropout_duration_s", "gust_mps", "initial_velocity_mps"):
+            _check_number(w, k, getattr(self, k), lo=0.0)
+        if self.vo_noise is not None and not isinstance(self.vo_noise, VONoiseTable):
+            object.__setattr__(self, "vo_noise", _apply(VONoiseTable, "vo_noise", self.vo_noise))
+
+    @property
+    def ctrl_dt_s(self) -> float:
+        return 1.0 / self.rate_hz
+
+    @property
+    def vo_period_steps(self) -> int:
+        return 1 if self.vo_rate_hz <= 0 else int(round(self.rate_hz / self.vo_rate_hz))
+
+    @property
+    def n_steps(self) -> int:
+        return int(round(self.duration_s * self.rate_hz))
+
+    def vehicle_config(self) -> VehicleConfig:
+        """The vehicle preset at this scenario's control rate (physics step kept, or equal to it)."""
+        v = VEHICLE_PRESETS[self.vehicle]
+        ctrl = self.ctrl_dt_s
+        sim = v.sim_dt_s if (ctrl / v.sim_dt_s) >= 1 - 1e-9 else ctrl
+        ratio = ctrl / sim
+        if abs(ratio - round(ratio)) > 1e-9:
+            sim = ctrl / max(1, int(round(ratio)))
+        return dataclasses.replace(v, ctrl_dt_s=ctrl, sim_dt_s=sim)
+
+    def to_dict(self) -> dict:
+        d = to_dict(self)
+        d["vo_noise"] = None if self.vo_noise is None else to_dict(self.vo_noise)
+        return d
+
+
+def scenarios_from_dict(data: Mapping[str, Any]) -> ScenarioConfig:
+    """Build a :class:`ScenarioConfig` from a parsed TOML document (``[scenarios]``, ``[vo_noise]``)."""
+    if not isinstance(data, Mapping):
+        raise ConfigError(f"scenario file: expected a table, got {data!r}")
+    unknown = sorted(set(data) - {"scenarios", "vo_noise"})
+    if unknown:
+        raise ConfigError(f"{unknown[0]} = {data[unknown[0]]!r}: unknown table (expected [scenarios], [vo_noise])")
+    sc = dict(data.get("scenarios", {}))
+    if "vo_noise" in sc:
+        raise ConfigError("scenarios.vo_noise: give the calibrated table as its own [vo_noise] section")
+    if "vo_noise" in data:
+        sc["vo_noise"] = _apply(VONoiseTable, "vo_noise", data["vo_noise"])
+    return _apply(ScenarioConfig, "scenarios", sc)
+
+
+def load_scenarios(path: str | Path | None) -> ScenarioConfig:
+    """Load a scenario TOML (or JSON); ``None`` gives the embedded default distribution."""
+    if path is None:
+        return ScenarioConfig()
+    return scenarios_from_dict(_load_file(path))
+
+
+# --------------------------------------------------------------------------- law
+
+@dataclass(frozen=True)
+class LawConfig:
+    """Parameters of the oscillation detector and the two-step adaptive law (eqs. 25–30).
+
+    Continuous parameters (tuned): ``d_thr`` (eq. 25 threshold: m/s² in thrust mode, m/s in velocity
+    mode), ``p_gain`` (eq. 29 ``P``), ``alpha`` (eq. 22/30, K_cr per unit scale), ``k0`` (initial
+    gain), ``decrease_rate_per_s`` (relative rate of the slow decrease in step 2).
+    Structural parameters (static shapes): ``window_samples`` = ``W``, ``n_windows`` = ``n``.
+    """
+    d_thr: float = 1.5
+    p_gain: float = 0.3
+    alpha: float = 20.0
+    k0: float = 1.0
+    decrease_rate_per_s: float = 0.05
+    window_samples: int = 50
+    n_windows: int = 4
+    n_windows_stable: int = 2               # step 2: a window this many sub-windows long with D < D_thr ends it
+    max_step_ratio: float = 1.0             # eq. 29 step limited to K <- K * (1 + max_step_ratio)
+    k_max: float = 1e4
+    timeout_s: float = 45.0                 # no estimate by then -> failure
+    # horizontal PID on unscaled X, Y (metric gains, scaled by the pseudo-scale, eq. 30)
+    xy_kp_per_s2: float = 1.2
+    xy_kd_per_s: float = 1.6
+    # RTF mode: metric vertical hold (thrust mode: accelerations; velocity mode: velocity per metre)
+    rtf_z_kp_per_s2: float = 4.0
+    rtf_z_kd_per_s: float = 3.0
+    rtf_z_kp_vel_per_s: float = 1.5
+    rtf_settle_s: float = 3.0               # RTF RMSE is measured after this settling time
+
+    def __post_init__(self):
+        w = "law"
+        for k in ("d_thr", "p_gain", "alpha", "k0", "max_step_ratio", "k_max", "timeout_s", "xy_kp_per_s2",
+                  "xy_kd_per_s", "rtf_z_kp_per_s2", "rtf_z_kd_per_s", "rtf_z_kp_vel_per_s"):
+            _check_number(w, k, getattr(self, k), lo=0.0, lo_open=True)
+        for k in ("decrease_rate_per_s", "rtf_settle_s"):
+            _check_number(w, k, getattr(self, k), lo=0.0)
+        for k in ("window_samples", "n_windows", "n_windows_stable"):
+            _check_number(w, k, getattr(self, k), lo=1, integer=True)
+        if self.k0 > self.k_max:
+            raise ConfigError(f"{w}.k0 = {self.k0!r}: must not exceed k_max ({self.k_max})")
+
+
+TUNABLE = ("d_thr", "p_gain", "alpha", "k0", "decrease_rate_per_s")
+
+
+def law_from_dict(data: Mapping[str, Any], base: LawConfig | None = None) -> LawConfig:
+    data = dict(data)
+    for k in ("_meta", "meta", "provenance", "metrics"):
+        data.pop(k, None)
+    if "law" in data and isinstance(data["law"], Mapping):
+        data = dict(data["law"])
+    return _apply(LawConfig, "law", data, base)
+
+
+def load_law(path: str | Path) -> LawConfig:
+    """Load law parameters from JSON (``tuned_params.json``) or TOML."""
+    return law_from_dict(_load_file(path))

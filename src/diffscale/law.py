@@ -1,0 +1,220 @@
+"""The estimator law: oscillation detector, two-step adaptive gain, pseudo-scale and RTF control.
+
+This is the exact (hard) law that flies. It is written once, array-generic: every function takes
+the array module ``xp`` (``numpy`` on the drone, ``jax.numpy`` in the study) and uses only
+element-wise operations and ``xp.where`` for branching, so the same code runs under ``jit``/``vmap``
+and in plain numpy. This module must never import JAX (``deploy.runtime`` imports it).
+
+One control tick (:func:`estimator_step`):
+
+1. Command from the current state: adaptive mode closes the vertical loop on *unscaled* VO with the
+   gain ``K`` (thrust mode, eq. 5: ``u = K (0 - V_z^v)``; velocity mode, eq. 37:
+   ``u = K (Z* - Z^v)``); horizontal PID on unscaled X, Y scaled by the pseudo-scale ``λ' = K/α``
+   (eq. 30). RTF mode flies on ``λ̂``-scaled VO with metric gains.
+2. Detector (eq. 25 / 28): ``|u|`` enters a sub-window of ``W`` samples; once the current main window
+   holds ``W`` samples, ``D = max(D, Σ|u| / (m W))`` (``m`` = 1 in velocity mode).
+3. Adaptive law: step 1 (rising): at the end of a main window of ``n W`` samples without detection,
+   ``K ← K + P K (D_thr − D) / D`` (eq. 29; the step is limited to ``K (1 + max_step_ratio)``);
+   ``D > D_thr`` is a detection: ``k_up = K`` and step 2 starts. Step 2 (falling): ``K`` decays at
+   ``decrease_rate_per_s``; a window of ``n_windows_stable · W`` samples with ``D < D_thr`` means
+   stable again: ``k_down = K``, ``K_cr ≈ (k_up + k_down) / 2``, ``λ̂ = K_cr / α``, RTF mode.
+   No estimate after ``timeout_s`` → failed (RTF on the last pseudo-scale).
+
+Sums inside the detector only use samples of the current window, so a gain change is never judged on
+the response to the previous gain.
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+
+from .config import LawConfig
+
+RISING, FALLING, DONE, FAILED = 0, 1, 2, 3
+THRUST, VELOCITY = 0, 1
+
+
+class LawParams(NamedTuple):
+    """The continuous (tunable) law parameters as arrays/floats (a pytree under JAX)."""
+    d_thr: object
+    p_gain: object
+    alpha: object
+    k0: object
+    decrease_rate_per_s: object
+
+
+class LawStatic(NamedTuple):
+    """Everything fixed for a run: shapes, mode, rates and the non-tuned gains (hashable)."""
+    control: int                  # THRUST or VELOCITY
+    dt_s: float                   # control period T_s
+    mass_kg: float                # m in eq. 25 (thrust mode) and for the RTF thrust command
+    window_samples: int
+    n_windows: int
+    n_windows_stable: int
+    max_step_ratio: float
+    k_max: float
+    timeout_s: float
+    u_max: float                  # clamp of the vertical command (N of thrust offset, or m/s)
+    a_xy_max: float               # clamp of the horizontal acceleration command, m/s²
+    xy_kp: float
+    xy_kd: float
+    rtf_z_kp: float
+    rtf_z_kd: float
+    rtf_z_kp_vel: float
+
+
+class LawState(NamedTuple):
+    k: object            # current gain
+    phase: object        # RISING / FALLING / DONE / FAILED (int)
+    count: object        # samples in the current main window
+    ring: object         # [W] |u| of the current sub-window (ring buffer)
+    d: object            # D of the current main window (eq. 25)
+    k_up: object         # gain at the first detection
+    k_down: object       # gain at which stability returned
+    scale_est: object    # λ' while adapting (eq. 30), λ̂ afterwards
+    t_s: object          # time since start
+    t_est_s: object      # time the estimate was made (inf until then)
+    n_adapt: object      # number of eq.-29 adaptations
+    z_ref: object        # adaptive vertical reference in VO units (velocity mode: Z*)
+    z_hold: object       # RTF metric height hold (λ̂-scaled VO units)
+    xy_ref: object       # [2] horizontal reference, VO units
+
+
+class Measurement(NamedTuple):
+    """What the companion computer sees each tick: VO in VO units (``world / λ``)."""
+    pos: object          # [3] VO position
+    vel: object          # [3] VO velocity
+    valid: object        # VO tracking (bool); when False the last valid values are expected here
+
+
+class Command(NamedTuple):
+    u_z: object          # thrust mode: thrust minus hover thrust, N; velocity mode: vertical velocity, m/s
+    a_xy: object         # [2] horizontal acceleration command, m/s² (world frame)
+    d: object            # detector value this tick (for logs/plots)
+    k: object            # gain used this tick
+    phase: object
+
+
+def params_from_config(cfg: LawConfig) -> LawParams:
+    return LawParams(float(cfg.d_thr), float(cfg.p_gain), float(cfg.alpha), float(cfg.k0),
+                     float(cfg.decrease_rate_per_s))
+
+
+def static_from_config(cfg: LawConfig, *, control: str, dt_s: float, mass_kg: float,
+                       max_thrust_n: float, max_tilt_rad: float) -> LawStatic:
+    if control not in ("thrust", "velocity"):
+        raise ValueError(f"control = {control!r}: expected 'thrust' or 'velocity'")
+    hover = mass_kg * 9.81
+    u_max = min(max_thrust_n - hover, hover) * 0.95 if control == "thrust" else 2.0
+    return LawStatic(
+        control=THRUST if control == "thrust" else VELOCITY, dt_s=float(dt_s), mass_kg=float(mass_kg),
+        window_samples=int(cfg.window_samples), n_windows=int(cfg.n_windows),
+        n_windows_stable=int(cfg.n_windows_stable), max_step_ratio=float(cfg.max_step_ratio),
+        k_max=float(cfg.k_max), timeout_s=float(cfg.timeout_s), u_max=float(u_max),
+        a_xy_max=float(9.81 * np.tan(max_tilt_rad)), xy_kp=float(cfg.xy_kp_per_s2),
+        xy_kd=float(cfg.xy_kd_per_s), rtf_z_kp=float(cfg.rtf_z_kp_per_s2), rtf_z_kd=float(cfg.rtf_z_kd_per_s),
+        rtf_z_kp_vel=float(cfg.rtf_z_kp_vel_per_s))
+
+
+def init(params: LawParams, static: LawStatic, xp=np, *, pos0=None) -> LawState:
+    """Initial law state; ``pos0`` is the VO position at the start (the references)."""
+    zero = xp.zeros(())                     # float64 in numpy, JAX's default float under JAX
+    pos0 = xp.zeros(3) if pos0 is None else pos0
+    return LawState(
+        k=params.k0 + zero, phase=xp.asarray(RISING), count=xp.asarray(0),
+        ring=xp.zeros(static.window_samples), d=zero, k_up=zero, k_down=zero,
+        scale_est=params.k0 / params.alpha + zero, t_s=zero, t_est_s=zero + np.inf, n_adapt=xp.asarray(0),
+        z_ref=pos0[2] + zero, z_hold=zero, xy_ref=pos0[:2] + zero)
+
+
+def command(params: LawParams, static: LawStatic, state: LawState, meas: Measurement, xp=np) -> tuple:
+    """Vertical and horizontal commands for this tick from the state (no state change).
+
+    Returns ``(u_z, a_xy)``, both clamped.
+    """
+    rtf = state.phase >= DONE
+    lam = state.scale_est
+    # adaptive vertical loop on unscaled VO (eq. 5 / eq. 37)
+    if static.control == THRUST:
+        u_adapt = state.k * (0.0 - meas.vel[2])
+        u_rtf = static.mass_kg * (static.rtf_z_kp * (state.z_hold - lam * meas.pos[2])
+                                  - static.rtf_z_kd * lam * meas.vel[2])
+    else:
+        u_adapt = state.k * (state.z_ref - meas.pos[2])
+        u_rtf = static.rtf_z_kp_vel * (state.z_hold - lam * meas.pos[2])
+    u_z = xp.clip(xp.where(rtf, u_rtf, u_adapt), -static.u_max, static.u_max)
+    # horizontal PID on unscaled X, Y; output scaled by λ' (eq. 30) or λ̂ (RTF) -> metric acceleration
+    e = state.xy_ref - meas.pos[:2]
+    a_xy = lam * (static.xy_kp * e - static.xy_kd * meas.vel[:2])
+    a_xy = xp.clip(a_xy, -static.a_xy_max, static.a_xy_max)
+    return u_z, a_xy
+
+
+def detector_update(params: LawParams, static: LawStatic, state: LawState, u_abs, xp=np) -> LawState:
+    """Feed ``|u|`` of this tick into the detector and the two-step adaptive law (eqs. 25–30)."""
+    W = static.window_samples
+    dt = static.dt_s
+    active = state.phase < DONE
+    idx = state.count % W
+    ring = xp.where(xp.arange(W) == idx, u_abs, state.ring)
+    count = state.count + 1
+    norm = static.mass_kg * W if static.control == THRUST else float(W)
+    d_now = xp.sum(ring) / norm
+    d = xp.where(count >= W, xp.maximum(state.d, d_now), state.d)
+    rising = state.phase == RISING
+    falling = state.phase == FALLING
+
+    # step 1: detection or end-of-window adaptation (eq. 29)
+    detect = rising & (d > params.d_thr)
+    end_rise = rising & (~detect) & (count >= static.n_windows * W)
+    d_safe = xp.maximum(d, 1e-6)
+    k_step = params.p_gain * state.k * (params.d_thr - d) / d_safe
+    k_step = xp.minimum(k_step, static.max_step_ratio * state.k)
+    k_adapted = xp.clip(state.k + k_step, 1e-6, static.k_max)
+    # step 2: slow decrease; a stable window ends it
+    end_fall = falling & (count >= static.n_windows_stable * W)
+    stable = end_fall & (d < params.d_thr)
+    k_fall = state.k * xp.exp(-params.decrease_rate_per_s * dt)
+
+    k = xp.where(end_rise, k_adapted, state.k)
+    k = xp.where(falling & ~stable, k_fall, k)
+    k_up = xp.where(detect, state.k, state.k_up)
+    k_down = xp.where(stable, state.k, state.k_down)
+    k_cr = 0.5 * (k_up + k_down)
+    t_s = state.t_s + dt
+    timeout = active & (~stable) & (t_s >= static.timeout_s)
+
+    phase = xp.where(detect, FALLING, state.phase)
+    phase = xp.where(stable, DONE, phase)
+    phase = xp.where(timeout, FAILED, phase)
+    restart = detect | end_rise | end_fall
+    scale_est = xp.where(stable, k_cr / params.alpha, xp.where(active & ~timeout, k / params.alpha,
+                                                                state.scale_est))
+    inactive_next = phase >= DONE
+    return state._replace(
+        k=xp.where(stable, k_cr, k), phase=phase,
+        count=xp.where(restart | inactive_next, 0, count),
+        ring=xp.where(restart | inactive_next, 0.0 * ring, ring),
+        d=xp.where(restart | inactive_next, 0.0 * d, d),
+        k_up=k_up, k_down=k_down, scale_est=xp.where(active, scale_est, state.scale_est),
+        t_s=t_s, t_est_s=xp.where(stable, t_s, state.t_est_s),
+        n_adapt=state.n_adapt + xp.where(end_rise, 1, 0))
+
+
+def estimator_step(params: LawParams, static: LawStatic, state: LawState, meas: Measurement,
+                   xp=np) -> tuple[LawState, Command]:
+    """One control tick: command from the current state, then detector/law update. Pure."""
+    u_z, a_xy = command(params, static, state, meas, xp)
+    was_active = state.phase < DONE
+    new = detector_update(params, static, state, xp.abs(u_z), xp)
+    # VO not tracking: the detector skips the tick (only the clock runs on)
+    skipped = state._replace(t_s=new.t_s, phase=xp.where(new.phase == FAILED, FAILED, state.phase),
+                             scale_est=new.scale_est)
+    new = LawState(*[xp.where(meas.valid, a, b) for a, b in zip(new, skipped)])
+    # entering RTF: hold the current height, now in metric (λ̂-scaled) units, and the current XY
+    entered = was_active & (new.phase >= DONE)
+    z_hold = xp.where(entered, new.scale_est * meas.pos[2], state.z_hold)
+    xy_ref = xp.where(entered, meas.pos[:2], state.xy_ref)
+    new = new._replace(z_hold=z_hold, xy_ref=xy_ref)
+    return new, Command(u_z=u_z, a_xy=a_xy, d=state.d, k=state.k, phase=state.phase)

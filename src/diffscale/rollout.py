@@ -1,0 +1,257 @@
+"""Batched closed-loop rollouts: one vehicle's pure step, ``lax.scan`` over time, ``vmap`` over episodes,
+the episode batch sharded over all local devices and streamed in chunks.
+
+The closed loop of one control tick (:func:`env_step`):
+true state → VO measurement model (:mod:`sensing`) → estimator law (:mod:`law`) → autopilot and
+MJX physics substeps (:mod:`vehicle`) → per-episode metric accumulators.
+
+Only ``qpos``, ``qvel`` and ``act`` of ``mjx.Data`` are carried between ticks; the rest of ``Data`` is
+a constant template that ``mjx.step`` recomputes (contacts are off, so there is no warm start to keep).
+"""
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import law as L
+from . import sensing
+from .config import LawConfig, ScenarioConfig, VehicleConfig
+from .scenarios import EpisodeParams, max_delay_steps
+from .vehicle import VehicleStatic, autopilot, drag_force, mjcf, vehicle_static
+
+GUST_TAU_S = 1.0
+
+
+class Metrics(NamedTuple):
+    z_ema: jax.Array        # 1-s running mean of height (to measure oscillation about it)
+    peak_amp: jax.Array     # max |z - z_ema| while adapting, m
+    max_drift: jax.Array    # max horizontal distance from the start while adapting, m
+    rtf_sq: jax.Array       # Σ |p - setpoint|² in RTF after the settling time
+    rtf_n: jax.Array
+    crashed: jax.Array
+    t_rtf: jax.Array        # time in RTF so far
+
+
+class EnvState(NamedTuple):
+    qpos: jax.Array
+    qvel: jax.Array
+    act: jax.Array
+    gust: jax.Array
+    sens: sensing.SensingState
+    law: L.LawState
+    met: Metrics
+    tick: jax.Array
+
+
+@dataclass(frozen=True)
+class Env:
+    """Everything fixed for a batch of rollouts. Build with :func:`make_env`; hashable."""
+    scenario: ScenarioConfig
+    vehicle: VehicleConfig
+    law_cfg: LawConfig
+    n_steps: int
+
+    @functools.cached_property
+    def vs(self) -> VehicleStatic:
+        return vehicle_static(self.vehicle, self.scenario.control)
+
+    @functools.cached_property
+    def ls(self) -> L.LawStatic:
+        v = self.vehicle
+        return L.static_from_config(self.law_cfg, control=self.scenario.control, dt_s=v.ctrl_dt_s,
+                                    mass_kg=v.mass_kg, max_thrust_n=4 * v.max_thrust_per_rotor_n,
+                                    max_tilt_rad=v.max_tilt_rad)
+
+    @functools.cached_property
+    def mj(self):
+        import mujoco
+        return mujoco.MjModel.from_xml_string(mjcf(self.vehicle))
+
+    @functools.cached_property
+    def mx(self):
+        from mujoco import mjx
+        return mjx.put_model(self.mj)
+
+    @functools.cached_property
+    def template(self):
+        from mujoco import mjx
+        return mjx.make_data(self.mx)
+
+    @property
+    def max_delay(self) -> int:
+        return max_delay_steps(self.scenario)
+
+
+def make_env(scenario: ScenarioConfig, law_cfg: LawConfig | None = None, *, vehicle: VehicleConfig | None = None,
+             duration_s: float | None = None) -> Env:
+    vehicle = vehicle if vehicle is not None else scenario.vehicle_config()
+    if abs(vehicle.ctrl_dt_s - scenario.ctrl_dt_s) > 1e-12:
+        raise ValueError(f"vehicle.ctrl_dt_s = {vehicle.ctrl_dt_s}: must equal 1 / scenarios.rate_hz "
+                         f"({scenario.ctrl_dt_s})")
+    dur = scenario.duration_s if duration_s is None else duration_s
+    return Env(scenario=scenario, vehicle=vehicle, law_cfg=law_cfg or LawConfig(),
+               n_steps=int(round(dur * scenario.rate_hz)))
+
+
+def env_init(env: Env, ep: EpisodeParams, lp: L.LawParams) -> EnvState:
+    """Initial state of one episode: hovering at the start height with a small velocity disturbance."""
+    qpos = jnp.asarray(env.mj.qpos0, jnp.float32)
+    qvel = jnp.zeros(6, jnp.float32).at[0:3].set(ep.v0_mps)
+    hover = env.vehicle.mass_kg * 9.81 / 4
+    act = jnp.full((env.mj.na,), hover, jnp.float32)
+    pos, vel = qpos[0:3], qvel[0:3]
+    sens = sensing.init(ep, pos, vel, env.max_delay)
+    law_state = L.init(lp, env.ls, jnp, pos0=pos / ep.scale)
+    f0 = jnp.float32(0.0)
+    met = Metrics(z_ema=pos[2], peak_amp=f0, max_drift=f0, rtf_sq=f0, rtf_n=f0, crashed=jnp.asarray(False),
+                  t_rtf=f0)
+    return EnvState(qpos=qpos, qvel=qvel, act=act, gust=jnp.zeros(3, jnp.float32), sens=sens, law=law_state,
+                    met=met, tick=jnp.asarray(0, jnp.int32))
+
+
+def _physics(env: Env, qpos, qvel, act, u_z, a_xy, wind):
+    from mujoco import mjx
+    vs, mx, tmpl = env.vs, env.mx, env.template
+    for _ in range(vs.n_substeps):          # static, small: unrolled
+        ctrl = autopilot(vs, qpos, qvel, u_z, a_xy, jnp)
+        f = drag_force(vs, qvel[0:3], wind, jnp)
+        xfrc = jnp.zeros((mx.nbody, 6), jnp.float32).at[1, 0:3].set(f)
+        d = tmpl.replace(qpos=qpos, qvel=qvel, act=act, ctrl=ctrl, xfrc_applied=xfrc)
+        d = mjx.step(mx, d)
+        qpos, qvel, act = d.qpos, d.qvel, d.act
+    return qpos, qvel, act
+
+
+def env_step(env: Env, ep: EpisodeParams, lp: L.LawParams, s: EnvState, record: bool = False):
+    """One control tick of one vehicle. Pure; returns ``(state, trace or None)``."""
+    dt = env.vehicle.ctrl_dt_s
+    pos, vel = s.qpos[0:3], s.qvel[0:3]
+    sens, (p_vo, v_vo, valid), lam_t = sensing.step(ep, s.sens, s.tick, pos, vel, dt_s=dt,
+                                                    vo_period=env.scenario.vo_period_steps)
+    meas = L.Measurement(pos=p_vo, vel=v_vo, valid=valid)
+    law_state, cmd = L.estimator_step(lp, env.ls, s.law, meas, jnp)
+
+    kg = jax.random.fold_in(jax.random.fold_in(ep.key, s.tick), 7)
+    phi = np.exp(-dt / GUST_TAU_S)
+    gust = phi * s.gust + ep.gust_mps * np.sqrt(1 - phi ** 2) * jax.random.normal(kg, (3,))
+    qpos, qvel, act = _physics(env, s.qpos, s.qvel, s.act, cmd.u_z, cmd.a_xy, ep.wind_mps + gust)
+
+    # metrics (true state after the tick)
+    m = s.met
+    adapting = s.law.phase < L.DONE
+    in_rtf = ~adapting
+    a = dt / 1.0
+    z = qpos[2]
+    z_ema = (1 - a) * m.z_ema + a * z
+    z0 = env.vehicle.hover_height_m
+    peak = jnp.where(adapting, jnp.maximum(m.peak_amp, jnp.abs(z - z_ema)), m.peak_amp)
+    drift = jnp.where(adapting, jnp.maximum(m.max_drift, jnp.linalg.norm(qpos[0:2] - env.mj.qpos0[0:2])),
+                      m.max_drift)
+    # RTF setpoint in world units: the VO-unit references times the true scale
+    sp = lam_t * jnp.concatenate([law_state.xy_ref, (law_state.z_hold / law_state.scale_est)[None]])
+    t_rtf = jnp.where(in_rtf, m.t_rtf + dt, m.t_rtf)
+    settled = in_rtf & (t_rtf > env.law_cfg.rtf_settle_s)
+    err2 = jnp.sum((qpos[0:3] - sp) ** 2)
+    roll_pitch_bad = (qpos[4] ** 2 + qpos[5] ** 2) > 0.25    # tilt beyond ~60 degrees
+    crashed = m.crashed | (jnp.abs(z - z0) > env.vehicle.crash_height_deviation_m) | roll_pitch_bad
+    met = Metrics(z_ema=z_ema, peak_amp=peak, max_drift=drift,
+                  rtf_sq=m.rtf_sq + jnp.where(settled, err2, 0.0), rtf_n=m.rtf_n + jnp.where(settled, 1.0, 0.0),
+                  crashed=crashed, t_rtf=t_rtf)
+    new = EnvState(qpos=qpos, qvel=qvel, act=act, gust=gust, sens=sens, law=law_state, met=met, tick=s.tick + 1)
+    trace = None
+    if record:
+        trace = dict(t_s=s.tick * dt, z_m=z, vz_mps=qvel[2], x_m=qpos[0], y_m=qpos[1], k=cmd.k, d=cmd.d,
+                     phase=cmd.phase, u_z=cmd.u_z, scale_est=s.law.scale_est, vz_vo=v_vo[2], valid=valid)
+    return new, trace
+
+
+def episode_metrics(env: Env, ep: EpisodeParams, lp: L.LawParams, s: EnvState) -> dict:
+    """Per-episode outputs from the final state."""
+    ls = s.law
+    done = ls.phase == L.DONE
+    k_cr = 0.5 * (ls.k_up + ls.k_down)
+    finite = jnp.all(jnp.isfinite(s.qpos)) & jnp.isfinite(ls.k)
+    nan = ~finite
+    scale_est = jnp.where(done, k_cr / lp.alpha, jnp.nan)
+    rtf_rmse = jnp.where(s.met.rtf_n > 0, jnp.sqrt(s.met.rtf_sq / jnp.maximum(s.met.rtf_n, 1.0)), jnp.nan)
+    return dict(
+        scale=ep.scale, delay_steps=ep.delay_steps, scene_distance_m=ep.scene_distance_m,
+        vel_sigma_mps=ep.vel_sigma_mps, over_mean_mps=ep.over_mean_mps, drift_per_s=ep.drift_per_s,
+        k_up=jnp.where(ls.k_up > 0, ls.k_up, jnp.nan), k_down=jnp.where(done, ls.k_down, jnp.nan),
+        k_cr_est=jnp.where(done, k_cr, jnp.nan), scale_est=scale_est, scale_error=scale_est / ep.scale - 1.0,
+        t_est_s=jnp.where(done, ls.t_est_s, jnp.nan), n_adapt=ls.n_adapt,
+        peak_amp_m=s.met.peak_amp, drift_xy_m=s.met.max_drift, rtf_rmse_m=rtf_rmse,
+        crashed=s.met.crashed | nan, nan=nan, estimated=done & ~s.met.crashed & finite)
+
+
+def run_episode(env: Env, ep: EpisodeParams, lp: L.LawParams, record: bool = False):
+    """One episode: ``lax.scan`` of :func:`env_step`; returns metrics (and the per-tick trace)."""
+    s0 = env_init(env, ep, lp)
+    body = lambda s, _: env_step(env, ep, lp, s, record)
+    s, trace = jax.lax.scan(body, s0, None, length=env.n_steps)
+    out = episode_metrics(env, ep, lp, s)
+    return (out, trace) if record else out
+
+
+def _law_axes(lp: L.LawParams):
+    return L.LawParams(*[0 if jnp.ndim(v) > 0 else None for v in lp])
+
+
+@functools.lru_cache(maxsize=32)
+def _batched_fn(env: Env, law_axes: tuple, record: bool):
+    f = lambda ep, lp: run_episode(env, ep, lp, record)
+    return jax.jit(jax.vmap(f, in_axes=(0, L.LawParams(*law_axes))))
+
+
+def law_params(cfg: LawConfig | L.LawParams) -> L.LawParams:
+    lp = L.params_from_config(cfg) if isinstance(cfg, LawConfig) else cfg
+    return L.LawParams(*[jnp.asarray(v, jnp.float32) for v in lp])
+
+
+def run_batch(env: Env, ep: EpisodeParams, lp, *, record: bool = False, devices=None,
+              chunk_size: int | None = None, progress=None) -> dict:
+    """Roll out every episode of ``ep`` (leading axis) and return numpy metrics.
+
+    ``lp`` leaves may be scalars (shared) or arrays with the episode axis. The batch is sharded over
+    ``devices`` (default: all local devices) along the episode axis, padded to a multiple of the
+    device count, and processed in chunks of ``chunk_size`` episodes (default: all at once) so a
+    sweep larger than device memory streams through. ``progress`` is called with the number of
+    episodes finished after each chunk. Results are identical for any device count or chunking.
+    """
+    lp = law_params(lp)
+    axes = tuple(_law_axes(lp))
+    fn = _batched_fn(env, axes, record)
+    n = int(ep.scale.shape[0])
+    devices = list(devices) if devices is not None else jax.local_devices()
+    nd = len(devices)
+    chunk = n if chunk_size is None else int(chunk_size)
+    chunk = max(nd, ((chunk + nd - 1) // nd) * nd)
+    mesh = jax.sharding.Mesh(np.array(devices), ("batch",))
+    shard = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("batch"))
+    outs = []
+    for lo in range(0, n, chunk):
+        hi = min(n, lo + chunk)
+        pad = chunk - (hi - lo) if n > chunk else ((hi - lo + nd - 1) // nd) * nd - (hi - lo)
+        take = lambda x: _pad(x[lo:hi], pad)
+        ep_c = jax.tree.map(take, ep)
+        lp_c = L.LawParams(*[take(v) if a == 0 else v for v, a in zip(lp, axes)])
+        if nd > 1:
+            ep_c = jax.device_put(ep_c, shard)
+            lp_c = L.LawParams(*[jax.device_put(v, shard) if a == 0 else v for v, a in zip(lp_c, axes)])
+        res = fn(ep_c, lp_c)
+        res = jax.tree.map(lambda x: np.asarray(x)[: hi - lo], res)
+        outs.append(res)
+        if progress is not None:
+            progress(hi - lo)
+    return jax.tree.map(lambda *xs: np.concatenate(xs, axis=0), *outs)
+
+
+def _pad(x, pad: int):
+    if pad <= 0:
+        return x
+    return jnp.concatenate([x, jnp.repeat(x[-1:], pad, axis=0)], axis=0)

@@ -1,0 +1,94 @@
+"""ScenarioConfig → per-episode draws (pure, seeded).
+
+:func:`sample` turns a distribution and a PRNG key into an :class:`EpisodeParams` pytree of arrays
+with a leading episode axis. One line per distribution; the same key gives the same episodes on any
+device count or batch split (each episode's draws come from ``fold_in(key, episode_index)``).
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+
+from .config import ScenarioConfig
+
+
+class EpisodeParams(NamedTuple):
+    scale: object                 # λ (world units per VO unit)
+    delay_steps: object           # int, measurement delay in control ticks
+    scene_distance_m: object
+    vel_sigma_mps: object         # symmetric metric VO velocity noise (1-sigma)
+    over_mean_mps: object         # mean of the one-sided over-estimation term
+    pos_sigma_m: object           # metric VO position noise (1-sigma)
+    dropout_rate_per_s: object
+    dropout_duration_s: object
+    drift_per_s: object           # relative scale drift rate: λ(t) = λ exp(drift t)
+    wind_mps: object              # [3] mean wind
+    gust_mps: object              # 1-sigma gust per axis
+    v0_mps: object                # [3] initial velocity disturbance
+    key: object                   # [2] uint32, the episode's own noise stream
+
+
+def noise_at_distance(cfg: ScenarioConfig, d, xp=np):
+    """(vel_sigma, over_mean, dropout_rate, dropout_duration) at scene distance ``d`` (array)."""
+    t = cfg.vo_noise
+    if t is not None:
+        interp = lambda col: xp.interp(d, xp.asarray(np.array(t.distance_m)), xp.asarray(np.array(col)))
+        return (interp(t.velocity_sigma_mps), interp(t.overestimation_mps), interp(t.dropout_rate_per_s),
+                interp(t.dropout_duration_s))
+    rel = d / 2.0
+    return (cfg.vo_velocity_noise_mps * rel ** cfg.noise_distance_exponent,
+            cfg.vo_overestimation_mps * rel ** cfg.overestimation_distance_exponent,
+            cfg.dropout_rate_per_s + 0.0 * d, cfg.dropout_duration_s + 0.0 * d)
+
+
+def _one(cfg: ScenarioConfig, key) -> EpisodeParams:
+    import jax
+    import jax.numpy as jnp
+    ks = jax.random.split(key, 10)
+    u = lambda k, lo_hi: jax.random.uniform(k, (), minval=lo_hi[0], maxval=lo_hi[1])
+    lo, hi = cfg.scale
+    scale = jnp.exp(u(ks[0], (np.log(lo), np.log(hi))))                           # log-uniform λ
+    delay = jax.random.randint(ks[1], (), cfg.delay_steps[0], cfg.delay_steps[1] + 1)
+    extra = 0 if cfg.vo_noise is None else int(round(cfg.vo_noise.latency_s * cfg.rate_hz))
+    dist = u(ks[2], cfg.scene_distance_m)                                           # uniform
+    vel_sigma, over, drop_rate, drop_dur = noise_at_distance(cfg, dist, jnp)
+    rel = dist / 2.0
+    pos_sigma = cfg.vo_position_noise_m * rel ** cfg.noise_distance_exponent
+    drift = u(ks[3], cfg.scale_drift_per_min) / 60.0
+    wspeed = u(ks[4], cfg.wind_mps)
+    wdir = jax.random.uniform(ks[5], (), minval=0.0, maxval=2 * np.pi)
+    wz = u(ks[6], cfg.vertical_wind_mps)
+    wind = jnp.stack([wspeed * jnp.cos(wdir), wspeed * jnp.sin(wdir), wz])
+    v0 = cfg.initial_velocity_mps * jax.random.normal(ks[7], (3,))
+    return EpisodeParams(
+        scale=scale, delay_steps=delay + extra, scene_distance_m=dist, vel_sigma_mps=vel_sigma,
+        over_mean_mps=over, pos_sigma_m=pos_sigma, dropout_rate_per_s=drop_rate,
+        dropout_duration_s=drop_dur, drift_per_s=drift, wind_mps=wind,
+        gust_mps=jnp.asarray(cfg.gust_mps, jnp.float32), v0_mps=v0,
+        key=ks[8])
+
+
+def max_delay_steps(cfg: ScenarioConfig) -> int:
+    extra = 0 if cfg.vo_noise is None else int(round(cfg.vo_noise.latency_s * cfg.rate_hz))
+    return int(cfg.delay_steps[1]) + extra
+
+
+def sample(cfg: ScenarioConfig, seed: int, n: int, start: int = 0) -> EpisodeParams:
+    """Episodes ``start .. start+n-1`` of the stream given by ``seed`` (independent of batching)."""
+    import jax
+    import jax.numpy as jnp
+    base = jax.random.PRNGKey(seed)
+    idx = jnp.arange(start, start + n)
+    keys = jax.vmap(lambda i: jax.random.fold_in(base, i))(idx)
+    return jax.jit(jax.vmap(lambda k: _one(cfg, k)))(keys)
+
+
+def with_overrides(ep: EpisodeParams, **values) -> EpisodeParams:
+    """Replace fields by constants broadcast to the batch (e.g. a fixed delay for a study)."""
+    import jax.numpy as jnp
+    rep = {}
+    for k, v in values.items():
+        old = getattr(ep, k)
+        rep[k] = jnp.broadcast_to(jnp.asarray(v, dtype=old.dtype), old.shape)
+    return ep._replace(**rep)
