@@ -1,0 +1,540 @@
+"""Monocular VO with one consistent (unknown) scale: map points + PnP tracking + keyframes + BA.
+
+Pipeline per frame (:meth:`MonocularVO.process`):
+
+1. gray + exposure normalization, KLT pyramid;
+2. frame-to-frame KLT of all tracks, seeded by projecting map points with a constant-velocity
+   pose prediction; each track is then refined against the keyframe it was born in
+   ("anchored" KLT), so long hovers do not accumulate KLT drift (which would become scale drift);
+3. initialization (:mod:`vo.initializer`) until a two-view geometry with enough parallax is found;
+   the initial map is scaled to a median depth of ``init_depth_units`` — this fixes the VO scale
+   ``λ`` (``V_vision = V_world / λ``) for the life of the map; nothing reads ground truth;
+4. tracking: PnP (Levenberg-Marquardt from the prediction, PnP-RANSAC fallback) against the map;
+5. candidate tracks are triangulated into map points once their parallax exceeds
+   ``tri_min_parallax_deg``; keyframes are inserted on track loss or baseline, new corners are
+   detected there and a windowed bundle adjustment (:mod:`vo.refine`) runs;
+6. velocity from a causal constant-velocity Kalman filter (:mod:`vo.velocity`).
+
+Output frame: without attitude, the optical frame of the first initialization image (x right,
+y down, z forward). With attitude (body-to-world, e.g. from the autopilot) given at the
+initialization image, the output is rotated into the world frame (``R_world_body @ R_body_cam``),
+so the output z axis is the world vertical; the origin stays the first camera centre. The
+camera-body lever arm is ignored (the camera centre is reported).
+
+A loss of tracking (``TrackingState.LOST``) and each new initialization are reported as events;
+every initialization starts a new map with a new, unrelated scale and increments ``map_id``.
+"""
+from __future__ import annotations
+
+import enum
+import logging
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from vo.camera import PinholeCamera
+from vo.config import VOConfig
+from vo.frontend import build_pyramid, detect_corners, normalize_exposure, to_gray, track_klt
+from vo.geometry import as_rotation, rot_to_quat
+from vo.initializer import initialize_two_view
+from vo.refine import bundle_adjust
+from vo.velocity import ConstantVelocityFilter
+
+log = logging.getLogger(__name__)
+
+
+class TrackingState(str, enum.Enum):
+    INITIALIZING = "initializing"
+    TRACKING = "tracking"
+    LOST = "lost"
+
+
+@dataclass
+class VOEstimate:
+    """One frame's output.
+
+    Attributes:
+        t_s: frame time, s.
+        state: tracking state; position/velocity are valid only when ``ok``.
+        ok: True while tracking.
+        position: camera centre in the output frame, VO units (NaN when not ok).
+        velocity: causal velocity estimate, VO units/s (NaN when not ok).
+        R_out_cam: camera-to-output-frame rotation (NaN when not ok).
+        quaternion: the same as (w, x, y, z).
+        map_id: increments at every (re-)initialization: a new map has a new scale.
+        n_tracked: PnP inliers this frame; n_features: live tracks; n_map_points; n_keyframes.
+        events: e.g. ["initialized"], ["keyframe"], ["lost"].
+        reprojection_rms_px: RMS of PnP inlier reprojection errors, pixels.
+        init_baseline_units: length of the first two-view baseline of this map, VO units.
+    """
+
+    t_s: float
+    state: TrackingState
+    ok: bool
+    position: np.ndarray
+    velocity: np.ndarray
+    R_out_cam: np.ndarray
+    quaternion: np.ndarray
+    map_id: int
+    n_tracked: int
+    n_features: int
+    n_map_points: int
+    n_keyframes: int
+    events: list = field(default_factory=list)
+    reprojection_rms_px: float = float("nan")
+    init_baseline_units: float = float("nan")
+
+
+@dataclass
+class _Keyframe:
+    kf_id: int
+    t_s: float
+    R_cw: np.ndarray
+    t_cw: np.ndarray
+    obs_pid: np.ndarray
+    obs_px: np.ndarray
+    n_inliers: int
+
+    @property
+    def center(self) -> np.ndarray:
+        return -self.R_cw.T @ self.t_cw
+
+
+NAN3 = np.full(3, np.nan)
+
+
+class MonocularVO:
+    """Monocular visual odometry.
+
+    Args:
+        camera: intrinsics of the (undistorted or distorted, see ``camera.dist``) images.
+        config: tuning; defaults are for 640x480 at 10-60 Hz.
+
+    Example::
+
+        vo = MonocularVO(PinholeCamera.default(), VOConfig())
+        for t, img in frames:
+            est = vo.process(img, t)
+            if est.ok: use(est.position, est.velocity)
+    """
+
+    def __init__(self, camera: PinholeCamera, config: VOConfig | None = None):
+        self.camera = camera
+        self.cfg = config or VOConfig()
+        self.K = camera.K
+        self._dist = camera.dist_array
+        self._map_undistort = None
+        if self._dist is not None:
+            self._map_undistort = cv2.initUndistortRectifyMap(self.K, self._dist, None, self.K,
+                                                              (camera.width_px, camera.height_px), cv2.CV_16SC2)
+        self.R_body_cam = np.asarray(self.cfg.R_body_cam, float)
+        self.map_id = -1
+        self.frame_index = 0
+        self._vel = ConstantVelocityFilter(self.cfg.velocity_process_accel, self.cfg.velocity_meas_sigma)
+        self._start_new_map()
+
+    # ------------------------------------------------------------------ state
+    def _start_new_map(self):
+        self.state = TrackingState.INITIALIZING
+        self.map_X = np.zeros((0, 3))
+        self.kfs: list[_Keyframe] = []
+        self._pyr: dict[int, list] = {}
+        self._trk_px = np.zeros((0, 2), np.float32)
+        self._trk_pid = np.zeros(0, int)
+        self._trk_kf = np.zeros(0, int)
+        self._trk_anchor = np.zeros((0, 2), np.float32)
+        self._ref = None
+        self._R_out_c0 = np.eye(3)
+        self._pose = None
+        self._pose_prev = None
+        self._init_baseline = float("nan")
+        self._vel.reset()
+        self._prev_pyr = None
+        self._median_depth = 1.0
+
+    def rescale_map(self, factor: float):
+        """Multiply all map points, poses and the velocity state by ``factor`` (simulation only).
+
+        Lets a software-in-the-loop simulator choose the world-to-VO scale λ
+        (``V_vision = V_world / λ``): with the true first baseline ``b_m`` (metres, from ground
+        truth) and ``est.init_baseline_units``, ``factor = b_m / (λ · init_baseline_units)``.
+        See :meth:`set_scale_lambda`. Never used by the VO itself.
+        """
+        if not np.isfinite(factor) or factor <= 0:
+            raise ValueError(f"rescale_map factor={factor!r}: expected a positive finite number")
+        self.map_X = self.map_X * factor
+        for kf in self.kfs:
+            kf.t_cw = kf.t_cw * factor
+        if self._pose is not None:
+            self._pose = (self._pose[0], self._pose[1] * factor)
+        if self._pose_prev is not None:
+            self._pose_prev = (self._pose_prev[0], self._pose_prev[1] * factor)
+        self._vel.scale(factor)
+        self._init_baseline *= factor
+        self._median_depth *= factor
+
+    def set_scale_lambda(self, true_baseline_m: float, lambda_: float):
+        """Rescale the current map so that ``V_vision = V_world / lambda_`` (simulation only).
+
+        Args:
+            true_baseline_m: ground-truth distance between the two initialization frames, metres.
+            lambda_: requested scale, metres per VO unit.
+        """
+        if not (true_baseline_m > 0 and lambda_ > 0) or not np.isfinite(self._init_baseline):
+            raise ValueError(f"set_scale_lambda(true_baseline_m={true_baseline_m}, lambda_={lambda_}): needs positive "
+                             "values and an initialized map")
+        self.rescale_map(true_baseline_m / (lambda_ * self._init_baseline))
+
+    # ------------------------------------------------------------------ main entry
+    def process(self, image: np.ndarray, t_s: float, attitude=None) -> VOEstimate:
+        """Process one image.
+
+        Args:
+            image: HxW uint8 gray or HxWx3 BGR, size of ``camera``.
+            t_s: timestamp, seconds (monotonic).
+            attitude: optional body-to-world rotation (3x3 or quaternion w, x, y, z) at this frame.
+        Returns:
+            VOEstimate.
+        """
+        gray = to_gray(image)
+        if gray.shape != (self.camera.height_px, self.camera.width_px):
+            raise ValueError(f"image size {gray.shape[::-1]} != camera size ({self.camera.width_px}, {self.camera.height_px})")
+        if self._map_undistort is not None:
+            gray = cv2.remap(gray, *self._map_undistort, cv2.INTER_LINEAR)
+        gray = normalize_exposure(gray)
+        pyr = build_pyramid(gray, self.cfg.klt_window_px, self.cfg.klt_levels)
+        R_att = as_rotation(attitude) if attitude is not None else None
+        events: list[str] = []
+        rms = float("nan")
+        if self.state == TrackingState.LOST:
+            self._start_new_map()
+        if self.state == TrackingState.INITIALIZING:
+            self._initializing(gray, pyr, t_s, R_att, events)
+        else:
+            rms = self._track(gray, pyr, t_s, events)
+        self._prev_pyr = pyr
+        self.frame_index += 1
+        return self._estimate(t_s, events, rms)
+
+    # ------------------------------------------------------------------ initialization
+    def _set_reference(self, gray, pyr, t_s, R_att):
+        c = self.cfg
+        px = detect_corners(gray, c.max_features, c.corner_quality, c.min_corner_distance_px)
+        self._ref = dict(t_s=t_s, R_att=R_att, max_flow=0.0)
+        self._pyr = {0: pyr}
+        self._trk_px = px.copy()
+        self._trk_anchor = px.copy()
+        self._trk_pid = np.full(len(px), -1)
+        self._trk_kf = np.zeros(len(px), int)
+
+    def _initializing(self, gray, pyr, t_s, R_att, events):
+        c = self.cfg
+        if self._ref is None or self._prev_pyr is None:
+            self._set_reference(gray, pyr, t_s, R_att)
+            return
+        self._klt_step(pyr, gray.shape, guess=None)
+        if len(self._trk_px) < max(40, c.min_tracked_points):
+            self._set_reference(gray, pyr, t_s, R_att)
+            return
+        flow = float(np.median(np.linalg.norm(self._trk_px - self._trk_anchor, axis=1)))
+        elapsed = t_s - self._ref["t_s"]
+        self._ref["max_flow"] = max(self._ref["max_flow"], flow)
+        attempt = flow >= c.init_min_flow_px and (
+            flow >= c.init_good_flow_px or (elapsed >= c.init_patience_s and flow >= 0.95 * self._ref["max_flow"]))
+        if not attempt:
+            if elapsed > 10 * max(c.init_patience_s, 0.5) and flow < c.init_min_flow_px:
+                self._set_reference(gray, pyr, t_s, R_att)
+            return
+        R_prior = None
+        if R_att is not None and self._ref["R_att"] is not None:
+            # X_c2 = R_c2c1 X_c1 with R_c2c1 = R_cb R_b2w R_wb1 R_bc
+            R_prior = self.R_body_cam.T @ R_att.T @ self._ref["R_att"] @ self.R_body_cam
+        res = initialize_two_view(self._trk_anchor, self._trk_px, self.K, homography_ratio=c.homography_ratio,
+                                  reproj_px=c.pnp_reproj_px, min_parallax_deg=c.init_min_parallax_deg,
+                                  min_points=max(40, c.min_tracked_points), R_prior=R_prior)
+        if res is None:
+            if elapsed > 10 * max(c.init_patience_s, 0.5):
+                self._set_reference(gray, pyr, t_s, R_att)
+            return
+        s = c.init_depth_units / float(np.median(res.points[:, 2]))
+        X = res.points * s
+        t = res.t * s
+        self.map_id += 1
+        self.map_X = X
+        keep = res.inlier_index
+        n = len(keep)
+        pid = np.arange(n)
+        self._trk_px = self._trk_px[keep]
+        self._trk_anchor = self._trk_anchor[keep]
+        self._trk_pid = pid
+        self._trk_kf = np.zeros(n, int)
+        self.kfs = [_Keyframe(0, self._ref["t_s"], np.eye(3), np.zeros(3), pid.copy(), self._trk_anchor.copy(), n),
+                    _Keyframe(1, t_s, res.R.copy(), t.copy(), pid.copy(), self._trk_px.copy(), n)]
+        self._pose = (res.R.copy(), t.copy())
+        self._pose_prev = (np.eye(3), np.zeros(3))
+        self._init_baseline = float(np.linalg.norm(t))
+        self._median_depth = c.init_depth_units
+        self._R_out_c0 = (self._ref["R_att"] @ self.R_body_cam) if self._ref["R_att"] is not None else np.eye(3)
+        self.state = TrackingState.TRACKING
+        self._pyr[1] = pyr
+        self._vel.reset()
+        self._vel.update(self._R_out_c0 @ (-res.R.T @ t), t_s)
+        self._add_candidates(gray, 1)
+        events.append("initialized")
+        log.info("map %d initialized at t=%.3f s (%s, ratio %.2f, %d points, parallax %.2f deg)", self.map_id, t_s,
+                 res.model, res.score_ratio, n, res.median_parallax_deg)
+        if c.ba_window_keyframes >= 2:
+            self._run_ba()
+
+    # ------------------------------------------------------------------ tracking
+    def _predict_pose(self):
+        R1, t1 = self._pose
+        if self._pose_prev is None:
+            return R1, t1
+        R0, t0 = self._pose_prev
+        # delta maps camera(k-1) -> camera(k); apply it once more
+        Rd = R1 @ R0.T
+        td = t1 - Rd @ t0
+        return Rd @ R1, Rd @ t1 + td
+
+    def _klt_step(self, pyr, shape, guess):
+        c = self.cfg
+        px, ok = track_klt(self._prev_pyr, pyr, self._trk_px, guess, c.klt_window_px, c.klt_levels, shape, c.klt_fb_max_px)
+        if c.anchor_refine and ok.any():
+            for k in np.unique(self._trk_kf[ok]):
+                a_pyr = self._pyr.get(int(k))
+                if a_pyr is None:
+                    continue
+                sel = np.flatnonzero(ok & (self._trk_kf == k))
+                ref, okr = track_klt(a_pyr, pyr, self._trk_anchor[sel], px[sel], c.klt_window_px, 1, shape)
+                close = okr & (np.linalg.norm(ref - px[sel], axis=1) < 2.0)
+                px[sel[close]] = ref[close]
+        self._keep_tracks(ok, px)
+
+    def _keep_tracks(self, ok, px=None):
+        if px is not None:
+            self._trk_px = px
+        self._trk_px = self._trk_px[ok]
+        self._trk_pid = self._trk_pid[ok]
+        self._trk_kf = self._trk_kf[ok]
+        self._trk_anchor = self._trk_anchor[ok]
+
+    def _reproj_err(self, R, t, X, px):
+        Xc = X @ R.T + t
+        z = np.maximum(Xc[:, 2], 1e-9)
+        uv = np.column_stack([self.K[0, 0] * Xc[:, 0] / z + self.K[0, 2], self.K[1, 1] * Xc[:, 1] / z + self.K[1, 2]])
+        e = np.linalg.norm(uv - px, axis=1)
+        e[Xc[:, 2] <= 0] = np.inf
+        return e
+
+    def _solve_pnp(self, X, px, R_pred, t_pred):
+        c = self.cfg
+        thr = c.pnp_reproj_px
+        rvec = cv2.Rodrigues(R_pred)[0]
+        tvec = t_pred.reshape(3, 1).copy()
+        inl = np.ones(len(X), bool)
+        for mult in (4.0, 1.0):
+            if inl.sum() < 6:
+                break
+            rvec, tvec = cv2.solvePnPRefineLM(X[inl], px[inl].astype(np.float64), self.K, None, rvec, tvec)
+            R = cv2.Rodrigues(rvec)[0]
+            inl = self._reproj_err(R, tvec.ravel(), X, px) < thr * mult
+        if inl.sum() < max(c.min_tracked_points, 0.5 * len(X)):
+            ok, rvec2, tvec2, idx = cv2.solvePnPRansac(X, px.astype(np.float64), self.K, None, reprojectionError=thr,
+                                                       iterationsCount=100, confidence=0.999, flags=cv2.SOLVEPNP_EPNP)
+            if ok and idx is not None and len(idx) >= 6:
+                m = np.zeros(len(X), bool)
+                m[idx.ravel()] = True
+                rvec2, tvec2 = cv2.solvePnPRefineLM(X[m], px[m].astype(np.float64), self.K, None, rvec2, tvec2)
+                inl2 = self._reproj_err(cv2.Rodrigues(rvec2)[0], tvec2.ravel(), X, px) < thr
+                if inl2.sum() > inl.sum():
+                    rvec, tvec, inl = rvec2, tvec2, inl2
+        return cv2.Rodrigues(rvec)[0], tvec.ravel(), inl
+
+    def _track(self, gray, pyr, t_s, events):
+        c = self.cfg
+        R_pred, t_pred = self._predict_pose()
+        is_map = self._trk_pid >= 0
+        guess = self._trk_px.copy()
+        if is_map.any():
+            Xc = self.map_X[self._trk_pid[is_map]] @ R_pred.T + t_pred
+            front = Xc[:, 2] > 1e-6
+            uv = np.column_stack([self.K[0, 0] * Xc[:, 0] / np.maximum(Xc[:, 2], 1e-6) + self.K[0, 2],
+                                  self.K[1, 1] * Xc[:, 1] / np.maximum(Xc[:, 2], 1e-6) + self.K[1, 2]])
+            g = guess[is_map]
+            g[front] = uv[front]
+            guess[is_map] = g
+            shift = np.median(g - self._trk_px[is_map], axis=0)
+            guess[~is_map] += shift
+        guess[:, 0] = np.clip(guess[:, 0], 0, gray.shape[1] - 1)
+        guess[:, 1] = np.clip(guess[:, 1], 0, gray.shape[0] - 1)
+        self._klt_step(pyr, gray.shape, guess)
+        is_map = self._trk_pid >= 0
+        if is_map.sum() < c.min_tracked_points:
+            return self._lose(events, "too few tracked map points (%d)" % is_map.sum())
+        X = self.map_X[self._trk_pid[is_map]]
+        px = self._trk_px[is_map]
+        R, t, inl = self._solve_pnp(X, px, R_pred, t_pred)
+        if inl.sum() < c.min_tracked_points:
+            return self._lose(events, "too few PnP inliers (%d)" % inl.sum())
+        err = self._reproj_err(R, t, X[inl], px[inl])
+        rms = float(np.sqrt(np.mean(err ** 2)))
+        keep = np.ones(len(self._trk_px), bool)
+        keep[np.flatnonzero(is_map)[~inl]] = False
+        self._keep_tracks(keep)
+        self._pose_prev = self._pose
+        self._pose = (R, t)
+        self._n_inliers = int(inl.sum())
+        self._promote_candidates(R, t)
+        if self._need_keyframe(R, t):
+            self._insert_keyframe(gray, pyr, t_s, R, t)
+            events.append("keyframe")
+        self._vel.update(self._R_out_c0 @ (-self._pose[0].T @ self._pose[1]), t_s)
+        return rms
+
+    def _lose(self, events, why):
+        log.info("tracking lost at frame %d: %s", self.frame_index, why)
+        events.append("lost")
+        self.state = TrackingState.LOST
+        self._pose = None
+        return float("nan")
+
+    # ------------------------------------------------------------------ mapping
+    def _promote_candidates(self, R, t):
+        c = self.cfg
+        cand = np.flatnonzero(self._trk_pid < 0)
+        if len(cand) == 0:
+            return
+        Kinv = np.linalg.inv(self.K)
+        kf_by_id = {kf.kf_id: kf for kf in self.kfs}
+        new_X, new_idx = [], []
+        for k in np.unique(self._trk_kf[cand]):
+            kf = kf_by_id.get(int(k))
+            if kf is None:
+                continue
+            sel = cand[self._trk_kf[cand] == k]
+            n1 = np.hstack([self._trk_anchor[sel], np.ones((len(sel), 1))]) @ Kinv.T
+            n2 = np.hstack([self._trk_px[sel], np.ones((len(sel), 1))]) @ Kinv.T
+            d1 = n1 @ kf.R_cw  # world-frame ray directions (rows): R_cw^T n
+            d2 = n2 @ R
+            cosang = np.sum(d1 * d2, 1) / (np.linalg.norm(d1, axis=1) * np.linalg.norm(d2, axis=1))
+            par = np.degrees(np.arccos(np.clip(cosang, -1, 1)))
+            go = par > c.tri_min_parallax_deg
+            if not go.any():
+                continue
+            sel, n1, n2 = sel[go], n1[go], n2[go]
+            P1 = np.hstack([kf.R_cw, kf.t_cw.reshape(3, 1)])
+            P2 = np.hstack([R, t.reshape(3, 1)])
+            Xh = cv2.triangulatePoints(P1, P2, n1[:, :2].T, n2[:, :2].T)
+            Xw = (Xh[:3] / Xh[3]).T
+            e1 = self._reproj_err(kf.R_cw, kf.t_cw, Xw, self._trk_anchor[sel])
+            e2 = self._reproj_err(R, t, Xw, self._trk_px[sel])
+            good = (e1 < c.pnp_reproj_px) & (e2 < c.pnp_reproj_px) & np.all(np.isfinite(Xw), 1)
+            new_X.append(Xw[good])
+            new_idx.append(sel[good])
+            # register the anchor observation with the keyframe for BA
+            if good.any():
+                base = len(self.map_X) + sum(len(x) for x in new_X[:-1])
+                ids = base + np.arange(good.sum())
+                kf.obs_pid = np.concatenate([kf.obs_pid, ids])
+                kf.obs_px = np.vstack([kf.obs_px, self._trk_anchor[sel[good]]])
+        if new_X:
+            Xall = np.vstack(new_X)
+            idx = np.concatenate(new_idx)
+            self._trk_pid[idx] = len(self.map_X) + np.arange(len(idx))
+            self.map_X = np.vstack([self.map_X, Xall])
+
+    def _need_keyframe(self, R, t) -> bool:
+        c = self.cfg
+        last = self.kfs[-1]
+        if self._n_inliers < c.kf_min_tracked_ratio * last.n_inliers:
+            return True
+        C = -R.T @ t
+        window = self.kfs[-max(c.ba_window_keyframes, 2):]
+        dmin = min(np.linalg.norm(C - kf.center) for kf in window)
+        return dmin > c.kf_baseline_ratio * self._median_depth
+
+    def _insert_keyframe(self, gray, pyr, t_s, R, t):
+        is_map = self._trk_pid >= 0
+        kf_id = self.kfs[-1].kf_id + 1
+        self.kfs.append(_Keyframe(kf_id, t_s, R.copy(), t.copy(), self._trk_pid[is_map].copy(),
+                                  self._trk_px[is_map].copy(), self._n_inliers))
+        self._pyr[kf_id] = pyr
+        self._add_candidates(gray, kf_id)
+        live = set(np.unique(self._trk_kf).tolist())
+        for k in list(self._pyr):
+            if k not in live:
+                del self._pyr[k]
+        if self.cfg.ba_window_keyframes >= 2:
+            self._run_ba()
+        depths = (self.map_X[self._trk_pid[self._trk_pid >= 0]] @ self._pose[0].T + self._pose[1])[:, 2]
+        if len(depths):
+            self._median_depth = float(np.median(depths))
+
+    def _add_candidates(self, gray, kf_id):
+        c = self.cfg
+        need = c.max_features - len(self._trk_px)
+        if need < 0.1 * c.max_features:
+            return
+        px = detect_corners(gray, need, c.corner_quality, c.min_corner_distance_px, self._trk_px)
+        if len(px) == 0:
+            return
+        self._trk_px = np.vstack([self._trk_px, px])
+        self._trk_anchor = np.vstack([self._trk_anchor, px])
+        self._trk_pid = np.concatenate([self._trk_pid, np.full(len(px), -1)])
+        self._trk_kf = np.concatenate([self._trk_kf, np.full(len(px), kf_id)])
+
+    def _run_ba(self):
+        c = self.cfg
+        win = list(range(max(0, len(self.kfs) - c.ba_window_keyframes), len(self.kfs)))
+        pids = np.unique(np.concatenate([self.kfs[i].obs_pid for i in win]))
+        if len(pids) < 10:
+            return
+        in_pts = np.zeros(len(self.map_X), bool)
+        in_pts[pids] = True
+        older = [i for i in range(win[0])]
+        shared = sorted(((int(in_pts[self.kfs[i].obs_pid].sum()), i) for i in older), reverse=True)
+        fixed_old = [i for n, i in shared[:2] if n >= 10]
+        if fixed_old:
+            pose_idx = fixed_old + win
+            fixed = [True] * len(fixed_old) + [False] * len(win)
+        else:
+            pose_idx = win
+            fixed = [j < 2 for j in range(len(win))]
+        if all(fixed):
+            return
+        remap = -np.ones(len(self.map_X), int)
+        remap[pids] = np.arange(len(pids))
+        op, opt, opx = [], [], []
+        for j, i in enumerate(pose_idx):
+            kf = self.kfs[i]
+            m = in_pts[kf.obs_pid]
+            op.append(np.full(m.sum(), j))
+            opt.append(remap[kf.obs_pid[m]])
+            opx.append(kf.obs_px[m])
+        poses = [(self.kfs[i].R_cw, self.kfs[i].t_cw) for i in pose_idx]
+        new_poses, X, rms = bundle_adjust(poses, fixed, self.map_X[pids], np.concatenate(op), np.concatenate(opt),
+                                          np.vstack(opx).astype(float), self.K, max_nfev=c.ba_max_nfev)
+        for (R, t), i, f in zip(new_poses, pose_idx, fixed):
+            if not f:
+                self.kfs[i].R_cw, self.kfs[i].t_cw = R, t
+        self.map_X[pids] = X
+        last = self.kfs[-1]
+        self._pose = (last.R_cw.copy(), last.t_cw.copy())
+
+    # ------------------------------------------------------------------ output
+    def _estimate(self, t_s, events, rms) -> VOEstimate:
+        ok = self.state == TrackingState.TRACKING and self._pose is not None
+        common = dict(t_s=float(t_s), state=self.state, map_id=self.map_id, n_features=len(self._trk_px),
+                      n_map_points=len(self.map_X), n_keyframes=len(self.kfs), events=events,
+                      init_baseline_units=self._init_baseline)
+        if not ok:
+            return VOEstimate(ok=False, position=NAN3.copy(), velocity=NAN3.copy(), R_out_cam=np.full((3, 3), np.nan),
+                              quaternion=np.full(4, np.nan), n_tracked=0, **common)
+        R, t = self._pose
+        R_oc = self._R_out_c0 @ R.T
+        pos = self._R_out_c0 @ (-R.T @ t)
+        vel = self._vel.x[:, 1].copy()
+        return VOEstimate(ok=True, position=pos, velocity=vel, R_out_cam=R_oc, quaternion=rot_to_quat(R_oc),
+                          n_tracked=int(getattr(self, "_n_inliers", 0)), reprojection_rms_px=rms, **common)

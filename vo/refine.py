@@ -1,0 +1,87 @@
+"""Windowed bundle adjustment with ``scipy.optimize.least_squares`` and a sparse Jacobian.
+
+Parameters are the free keyframe poses (rotation vector + translation, ``X_c = R X_w + t``) and
+the 3-D points seen in the window; fixed keyframes (older ones that see window points, or the
+two oldest of the window) pin the gauge, including the scale. Residuals are pixel reprojection
+errors with a Huber loss. The Jacobian is finite-differenced with a sparsity pattern, so one
+evaluation costs a few dozen vectorized reprojections.
+"""
+from __future__ import annotations
+
+import logging
+
+import cv2
+import numpy as np
+from scipy.optimize import least_squares
+from scipy.sparse import lil_matrix
+
+log = logging.getLogger(__name__)
+
+
+def _rotate(rvecs: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    """Rotate pts[i] by rotation vector rvecs[i] (Rodrigues, vectorized)."""
+    theta = np.linalg.norm(rvecs, axis=1, keepdims=True)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        k = np.where(theta > 1e-12, rvecs / theta, 0.0)
+    c, s = np.cos(theta), np.sin(theta)
+    dot = np.sum(k * pts, axis=1, keepdims=True)
+    return c * pts + s * np.cross(k, pts) + (1 - c) * dot * k
+
+
+def bundle_adjust(poses: list, fixed: list, points: np.ndarray, obs_pose: np.ndarray, obs_point: np.ndarray,
+                  obs_px: np.ndarray, K: np.ndarray, max_nfev: int = 8, huber_px: float = 1.5):
+    """Refine poses and points.
+
+    Args:
+        poses: list of (R_cw 3x3, t_cw 3) per keyframe in the window.
+        fixed: list of bool, same length, True = pose held constant.
+        points: Px3 world points.
+        obs_pose, obs_point: int arrays (O,) indexing poses / points of each observation.
+        obs_px: Ox2 observed pixels.
+        K: intrinsics.
+    Returns:
+        (poses, points, rms_px): refined copies and the final RMS reprojection error (pixels).
+    """
+    n_pose = len(poses)
+    free = [i for i in range(n_pose) if not fixed[i]]
+    free_slot = {p: j for j, p in enumerate(free)}
+    rv = np.array([cv2.Rodrigues(R)[0].ravel() for R, _ in poses])
+    tv = np.array([np.asarray(t, float).ravel() for _, t in poses])
+    n_pt = len(points)
+    n_free = len(free)
+    x0 = np.concatenate([np.hstack([rv[free], tv[free]]).ravel(), points.ravel()])
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    slot = np.array([free_slot.get(int(p), -1) for p in obs_pose])
+
+    def unpack(x):
+        pr = x[:6 * n_free].reshape(n_free, 6)
+        r, t = rv.copy(), tv.copy()
+        if n_free:
+            r[free], t[free] = pr[:, :3], pr[:, 3:]
+        return r, t, x[6 * n_free:].reshape(n_pt, 3)
+
+    def residual(x):
+        r, t, X = unpack(x)
+        Xc = _rotate(r[obs_pose], X[obs_point]) + t[obs_pose]
+        z = np.maximum(Xc[:, 2], 1e-6)
+        u = fx * Xc[:, 0] / z + cx
+        v = fy * Xc[:, 1] / z + cy
+        return np.column_stack([u - obs_px[:, 0], v - obs_px[:, 1]]).ravel()
+
+    n_obs = len(obs_point)
+    A = lil_matrix((2 * n_obs, len(x0)), dtype=int)
+    rows = np.arange(n_obs)
+    for k in range(3):
+        A[2 * rows, 6 * n_free + 3 * obs_point + k] = 1
+        A[2 * rows + 1, 6 * n_free + 3 * obs_point + k] = 1
+    has = slot >= 0
+    for k in range(6):
+        A[2 * rows[has], 6 * slot[has] + k] = 1
+        A[2 * rows[has] + 1, 6 * slot[has] + k] = 1
+    res = least_squares(residual, x0, jac_sparsity=A, method="trf", loss="huber", f_scale=huber_px,
+                        max_nfev=max_nfev, x_scale="jac", verbose=0)
+    r, t, X = unpack(res.x)
+    rms = float(np.sqrt(np.mean(res.fun ** 2))) if len(res.fun) else 0.0
+    out = [(cv2.Rodrigues(r[i])[0], t[i].copy()) for i in range(n_pose)]
+    log.debug("BA: %d poses (%d free), %d points, %d obs, rms %.3f px, nfev %d", n_pose, n_free, n_pt, n_obs, rms, res.nfev)
+    return out, X, rms
