@@ -198,12 +198,20 @@ def run_episode(env: Env, ep: EpisodeParams, lp: L.LawParams, record: bool = Fal
     return (out, trace) if record else out
 
 
+def materialize(env: Env) -> Env:
+    """Build the MJX model/data template outside any trace (a cached_property first touched under
+    ``jit`` would cache tracers and leak them into the next trace). Call before tracing env_step."""
+    env.mx, env.template  # noqa: B018
+    return env
+
+
 def _law_axes(lp: L.LawParams):
     return L.LawParams(*[0 if jnp.ndim(v) > 0 else None for v in lp])
 
 
 @functools.lru_cache(maxsize=32)
 def _batched_fn(env: Env, law_axes: tuple, record: bool):
+    materialize(env)
     f = lambda ep, lp: run_episode(env, ep, lp, record)
     return jax.jit(jax.vmap(f, in_axes=(0, L.LawParams(*law_axes))))
 
