@@ -55,6 +55,14 @@ class Env:
     vehicle: VehicleConfig
     law_cfg: LawConfig
     n_steps: int
+    # estimator implementation: an object with ``init`` and ``estimator_step`` of :mod:`law`'s
+    # signatures and a state with LawState's fields (e.g. diffscale.surrogate.SurrogateLaw);
+    # None = the hard law. Must be hashable.
+    law_impl: object = None
+
+    @property
+    def law(self):
+        return L if self.law_impl is None else self.law_impl
 
     @functools.cached_property
     def vs(self) -> VehicleStatic:
@@ -88,14 +96,14 @@ class Env:
 
 
 def make_env(scenario: ScenarioConfig, law_cfg: LawConfig | None = None, *, vehicle: VehicleConfig | None = None,
-             duration_s: float | None = None) -> Env:
+             duration_s: float | None = None, law_impl=None) -> Env:
     vehicle = vehicle if vehicle is not None else scenario.vehicle_config()
     if abs(vehicle.ctrl_dt_s - scenario.ctrl_dt_s) > 1e-12:
         raise ValueError(f"vehicle.ctrl_dt_s = {vehicle.ctrl_dt_s}: must equal 1 / scenarios.rate_hz "
                          f"({scenario.ctrl_dt_s})")
     dur = scenario.duration_s if duration_s is None else duration_s
     return Env(scenario=scenario, vehicle=vehicle, law_cfg=law_cfg or LawConfig(),
-               n_steps=int(round(dur * scenario.rate_hz)))
+               n_steps=int(round(dur * scenario.rate_hz)), law_impl=law_impl)
 
 
 def env_init(env: Env, ep: EpisodeParams, lp: L.LawParams) -> EnvState:
@@ -106,7 +114,7 @@ def env_init(env: Env, ep: EpisodeParams, lp: L.LawParams) -> EnvState:
     act = jnp.full((env.mj.na,), hover, jnp.float32)
     pos, vel = qpos[0:3], qvel[0:3]
     sens = sensing.init(ep, pos, vel, env.max_delay)
-    law_state = L.init(lp, env.ls, jnp, pos0=pos / ep.scale)
+    law_state = env.law.init(lp, env.ls, jnp, pos0=pos / ep.scale)
     f0 = jnp.float32(0.0)
     met = Metrics(z_ema=pos[2], peak_amp=f0, max_drift=f0, rtf_sq=f0, rtf_n=f0, crashed=jnp.asarray(False),
                   t_rtf=f0)
@@ -134,7 +142,7 @@ def env_step(env: Env, ep: EpisodeParams, lp: L.LawParams, s: EnvState, record: 
     sens, (p_vo, v_vo, valid), lam_t = sensing.step(ep, s.sens, s.tick, pos, vel, dt_s=dt,
                                                     vo_period=env.scenario.vo_period_steps)
     meas = L.Measurement(pos=p_vo, vel=v_vo, valid=valid)
-    law_state, cmd = L.estimator_step(lp, env.ls, s.law, meas, jnp)
+    law_state, cmd = env.law.estimator_step(lp, env.ls, s.law, meas, jnp)
 
     kg = jax.random.fold_in(jax.random.fold_in(ep.key, s.tick), 7)
     phi = np.exp(-dt / GUST_TAU_S)
