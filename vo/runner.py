@@ -1,0 +1,61 @@
+"""Run :class:`vo.odometry.MonocularVO` over a frame sequence and collect per-frame arrays."""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from vo.odometry import MonocularVO
+
+
+@dataclass
+class VORun:
+    """Per-frame outputs (N frames). Positions/velocities are NaN where not tracking."""
+
+    t_s: np.ndarray
+    ok: np.ndarray
+    position: np.ndarray
+    velocity: np.ndarray
+    quaternion: np.ndarray
+    map_id: np.ndarray
+    n_tracked: np.ndarray
+    process_time_s: np.ndarray
+    events: list = field(default_factory=list)   # (frame index, t_s, event name)
+
+    @property
+    def fps(self) -> float:
+        tot = float(np.sum(self.process_time_s))
+        return len(self.t_s) / tot if tot > 0 else float("nan")
+
+    def main_map_mask(self) -> np.ndarray:
+        """Tracked frames of the map (scale epoch) with the most tracked frames."""
+        ids = self.map_id[self.ok]
+        if len(ids) == 0:
+            return np.zeros(len(self.ok), bool)
+        best = np.bincount(ids - ids.min()).argmax() + ids.min()
+        return self.ok & (self.map_id == best)
+
+
+def run_vo(vo: MonocularVO, frames, progress=None) -> VORun:
+    """Feed ``frames`` (iterable of (t_s, image, attitude-or-None)) through ``vo``.
+
+    ``process_time_s`` times only ``vo.process`` (not image loading or rendering).
+    """
+    t, ok, pos, vel, q, mid, ntr, pt, ev = [], [], [], [], [], [], [], [], []
+    for i, (t_s, img, att) in enumerate(frames):
+        t0 = time.perf_counter()
+        e = vo.process(img, t_s, att)
+        pt.append(time.perf_counter() - t0)
+        t.append(t_s)
+        ok.append(e.ok)
+        pos.append(e.position)
+        vel.append(e.velocity)
+        q.append(e.quaternion)
+        mid.append(e.map_id)
+        ntr.append(e.n_tracked)
+        ev.extend((i, float(t_s), name) for name in e.events)
+        if progress is not None:
+            progress.update(1)
+    return VORun(np.array(t, float), np.array(ok, bool), np.array(pos).reshape(-1, 3), np.array(vel).reshape(-1, 3),
+                 np.array(q).reshape(-1, 4), np.array(mid, int), np.array(ntr, int), np.array(pt), ev)
