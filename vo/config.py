@@ -56,8 +56,8 @@ class VOConfig:
     klt_fb_max_px: float = 0.0
     anchor_refine: bool = True
     init_min_flow_px: float = 3.0
-    init_good_flow_px: float = 15.0
-    init_patience_s: float = 1.0
+    init_good_flow_px: float = 10.0
+    init_patience_s: float = 0.4
     init_min_parallax_deg: float = 0.2
     homography_ratio: float = 0.45
     init_depth_units: float = 1.0
@@ -69,7 +69,7 @@ class VOConfig:
     ba_window_keyframes: int = 6
     ba_max_nfev: int = 8
     lost_reinit: bool = True
-    velocity_process_accel: float = 2.0
+    velocity_process_accel: float = 10.0
     velocity_meas_sigma: float = 0.002
     R_body_cam: list = field(default_factory=lambda: R_BODY_CAM_FORWARD.tolist())
 
