@@ -1,0 +1,347 @@
+"""The flight: preflight → arm → take-off → VO init → adaptive estimate → RTF hover/waypoints → land.
+
+:class:`Flight` is a context manager that owns the vehicle: entering runs the preflight checks
+(refusing to arm with :class:`PreflightError` naming the problem), arms and takes off; leaving lands
+— also on any exception and on Ctrl-C (``KeyboardInterrupt`` is swallowed after landing, other
+exceptions propagate after landing) — and writes ``summary.json``.
+
+One control tick (:meth:`Flight._tick`): vehicle state → camera frame → VO → estimator (numpy law)
+→ safety monitor → clamps → vehicle command → log row. The loop runs at the artifact's
+``rate_hz``, one VO frame per tick (SITL: camera rate = control rate).
+"""
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from deploy.artifact import Artifact, ArtifactError, check_matches
+from deploy.log import FlightLog
+from deploy.runtime import PHASE_NAMES, Estimator
+from deploy.safety import LAND, LEVEL_HOLD, NOMINAL, SafetyEvent, SafetyMonitor, clamp_command
+
+log = logging.getLogger(__name__)
+G = 9.81
+
+
+class PreflightError(RuntimeError):
+    """A preflight check failed: the flight refuses to arm (or, after take-off, lands)."""
+
+
+@dataclass
+class FlightConfig:
+    """Flight plan and timeouts (seconds, metres).
+
+    ``duration_s`` bounds adaptation + RTF (from the companion's take-over); ``rtf_hover_s`` is the
+    RTF hover after the estimate, then each waypoint (metres from the RTF hold point) is held for
+    ``waypoint_hold_s``, then the vehicle lands.
+    """
+    duration_s: float = 60.0
+    rtf_hover_s: float = 8.0
+    waypoints: tuple = ()
+    waypoint_hold_s: float = 4.0
+    takeoff_s: float = 4.0
+    vo_init_timeout_s: float = 12.0
+    vo_stable_s: float = 0.5
+    sway_amplitude_m: float = 0.3
+    sway_period_s: float = 3.0
+    land_timeout_s: float = 20.0
+    send_vision: bool = False
+
+
+@dataclass
+class _Trace:
+    t: list = field(default_factory=list)
+    mode: list = field(default_factory=list)
+    vo_ok: list = field(default_factory=list)
+    map_id: list = field(default_factory=list)
+    vo_pos: list = field(default_factory=list)
+    true_pos: list = field(default_factory=list)
+    hold_vo: list = field(default_factory=list)
+
+
+class Flight:
+    """One flight. Args: the artifact, a vehicle (``deploy.vehicles``), a VO adapter, a frame source
+    (``callable(VehicleState) -> image``), a :class:`FlightLog` and a :class:`FlightConfig`;
+    ``meta`` is copied into the summary (seed, scene distance, ...)."""
+
+    def __init__(self, art: Artifact, vehicle, vo, frames, flog: FlightLog, cfg: FlightConfig | None = None,
+                 meta: dict | None = None, calib_present: bool = True):
+        self.art, self.vehicle, self.vo, self.frames, self.log = art, vehicle, vo, frames, flog
+        self.cfg = cfg or FlightConfig()
+        self.meta = dict(meta or {})
+        self.calib_present = calib_present
+        self.est = Estimator(art)
+        self.safety = SafetyMonitor(art.limits, art.dt_s)
+        self.mode = "preflight"
+        self.trace = _Trace()
+        self.st = None
+        self.sample = None
+        self.refused: str | None = None
+        self.ended_by: str | None = None
+        self.t_offboard: float | None = None
+        self.t_rtf: float | None = None
+        self.t_vo_init: float | None = None
+        self.u_max = self.est.static.u_max
+        self.max_tilt = float(art.limits["max_tilt_rad"])
+        self._wall0 = time.monotonic()
+        self._rtf_hover_end: float | None = None
+
+    # ------------------------------------------------------------------ context manager
+    def __enter__(self):
+        try:
+            self.preflight()
+        except (PreflightError, ArtifactError, ConnectionError) as e:
+            self.refused = str(e)
+            self.log.event(self.st.t_s if self.st else 0.0, "refused_to_arm", str(e))
+            log.error("preflight: refusing to arm: %s", e)
+            self._finish()
+            raise PreflightError(str(e)) from None
+        self.vehicle.arm()
+        self.vehicle.takeoff()
+        self._set_mode("takeoff")
+        return self
+
+    def __exit__(self, et, ev, tb):
+        if et is not None:
+            name = "ctrl_c" if issubclass(et, KeyboardInterrupt) else "exception"
+            detail = "Ctrl-C" if name == "ctrl_c" else f"{et.__name__}: {ev}"
+            self._event(name, detail + " -> land")
+            self.ended_by = name
+        try:
+            self._land_and_wait()
+        finally:
+            self._finish()
+        return et is not None and issubclass(et, KeyboardInterrupt)
+
+    # ------------------------------------------------------------------ preflight
+    def preflight(self) -> None:
+        """Artifact vs vehicle (mode, rate, mass class), camera calibration, heartbeat, attitude."""
+        v = self.vehicle
+        check_matches(self.art, control=v.control, rate_hz=v.rate_hz, mass_kg=v.mass_kg)
+        if not self.calib_present:
+            raise PreflightError("camera calibration missing: give --calib FILE.json (fx_px, fy_px, cx_px, cy_px, "
+                                 "width_px, height_px[, dist])")
+        self.st = v.state()
+        if not math.isfinite(self.st.heartbeat_age_s) or self.st.heartbeat_age_s > self.art.limits["link_lost_s"]:
+            raise PreflightError(f"no autopilot heartbeat (last {self.st.heartbeat_age_s:.2f} s ago)")
+        if self.st.R_wb is None:
+            raise PreflightError("no attitude from the autopilot (ATTITUDE_QUATERNION not received)")
+
+    # ------------------------------------------------------------------ main loop
+    def run(self) -> None:
+        """Fly the plan until landed (or an exception, which ``__exit__`` turns into a landing)."""
+        c = self.cfg
+        t0 = self.st.t_s
+        while self.mode not in ("land", "landed"):
+            self._tick()
+            t = self.st.t_s
+            if self.mode == "takeoff" and t - t0 >= c.takeoff_s:
+                self._set_mode("vo_init")
+                self.vehicle.pilot_sway(c.sway_amplitude_m, c.sway_period_s)
+                self._t_init0 = t
+            elif self.mode == "vo_init":
+                self._check_vo_init(t)
+            elif self.mode in ("adapt", "rtf", "waypoint", "level_hold"):
+                if self.t_offboard is not None and t - self.t_offboard > c.duration_s:
+                    self._event("duration", f"{c.duration_s} s after take-over -> land")
+                    self._begin_land("duration")
+                elif self._rtf_hover_end is not None and t >= self._plan_end():
+                    self._begin_land("plan_complete")
+        self._land_and_wait()
+
+    def _plan_end(self) -> float:
+        return self._rtf_hover_end + len(self.cfg.waypoints) * self.cfg.waypoint_hold_s
+
+    def _check_vo_init(self, t: float) -> None:
+        s = self.sample
+        if s is not None and s.ok and self.t_vo_init is None:
+            self.t_vo_init = t
+            self._event("vo_initialized", f"map {s.map_id}, {s.n_map_points} points")
+        if s is not None and not s.ok:
+            self.t_vo_init = None
+        sway_done = t - self._t_init0 >= self.cfg.sway_period_s
+        if self.t_vo_init is not None and sway_done and t - self.t_vo_init >= self.cfg.vo_stable_s:
+            need = int(self.art.limits["min_vo_points"])
+            if s.n_map_points < need:
+                raise PreflightError(f"VO map has {s.n_map_points} points (need {need})")
+            self.vehicle.set_offboard()
+            self.est.reset(s.pos)
+            self.t_offboard = t
+            self._set_mode("adapt")
+        elif t - self._t_init0 > self.cfg.vo_init_timeout_s:
+            raise PreflightError(f"VO not initialized {self.cfg.vo_init_timeout_s} s after the sway began "
+                                 f"(state {s.state if s else None})")
+        elif sway_done and self.t_vo_init is None and (t - self._t_init0) % self.cfg.sway_period_s < self.art.dt_s:
+            self.vehicle.pilot_sway(self.cfg.sway_amplitude_m, self.cfg.sway_period_s)
+
+    def _tick(self) -> None:
+        st = self.st
+        vo_active = self.mode in ("vo_init", "adapt", "rtf", "waypoint", "level_hold")
+        s = None
+        if vo_active:
+            img = self.frames(st)
+            s = self.vo.process(img, st.t_s, attitude=st.R_wb if st.R_wb is not None else None)
+            self.sample = s
+        u_law, a_law, cmd, new_events = 0.0, np.zeros(2), None, []
+        if self.mode in ("adapt", "rtf", "waypoint", "level_hold"):
+            if self.safety.action == NOMINAL:
+                cmd = self.est.step(s.pos, s.vel, s.ok)
+                u_law, a_law = cmd.u_z, cmd.a_xy
+                if self.est.in_rtf and self.t_rtf is None:
+                    self._enter_rtf(st.t_s)
+            new_events = self.safety.update(
+                st.t_s, vo_ok=s.ok, map_id=s.map_id, heartbeat_age_s=st.heartbeat_age_s,
+                adapting=not self.est.in_rtf, in_rtf=self.est.in_rtf, scale=self.est.scale,
+                vo_pos=s.pos if s.ok else None, hold_vo=self.est.rtf_hold_vo() if self.est.in_rtf else None)
+            for ev in new_events:
+                self.log.event(ev.t_s, ev.name, ev.detail)
+            if self.safety.action == LAND:
+                self._begin_land(new_events[-1].name if new_events else "failsafe")
+            elif self.safety.action == LEVEL_HOLD:
+                if self.mode != "level_hold":
+                    self._mode_before_hold = self.mode
+                    self._set_mode("level_hold")
+                u_law, a_law = 0.0, np.zeros(2)
+            elif self.mode == "level_hold":
+                self._set_mode(self._mode_before_hold)
+            if self._rtf_hover_end is not None and self.mode in ("rtf", "waypoint"):
+                self._update_waypoint(st.t_s)
+            if self.cfg.send_vision and self.est.in_rtf and s.ok:
+                self.vehicle.send_vision(st.t_s, self.est.scale * s.pos, self.est.scale * s.vel)
+        elif self.st.heartbeat_age_s > self.art.limits["link_lost_s"] and self.mode not in ("land", "landed"):
+            self.safety.action = LAND
+            ev = self.safety.event(st.t_s, "link_lost", f"no heartbeat for {st.heartbeat_age_s:.2f} s")
+            self.log.event(ev.t_s, ev.name, ev.detail)
+            self._begin_land("link_lost")
+        u, a, clamped = clamp_command(u_law, a_law, u_max=self.u_max, max_tilt_rad=self.max_tilt)
+        self._record(st, s, cmd, u, a, new_events, clamped)
+        self.st = self.vehicle.tick(u, a)
+
+    def _enter_rtf(self, t: float) -> None:
+        self.t_rtf = t
+        self._rtf_hover_end = t + self.cfg.rtf_hover_s
+        ph = PHASE_NAMES[self.est.phase]
+        if self.est.estimated:
+            self._event("estimate", f"scale {self.est.scale:.5g} m/VO after {self.est.t_est_s:.2f} s "
+                                    f"(k_cr {self.est.k_cr:.4g}) -> RTF")
+        else:
+            self._event("estimate_failed", f"phase {ph}: no estimate within the law's timeout; RTF on λ' "
+                                           f"{self.est.scale:.5g} then land")
+            self._rtf_hover_end = t + min(self.cfg.rtf_hover_s, 2.0)
+        self._set_mode("rtf")
+
+    def _update_waypoint(self, t: float) -> None:
+        if t < self._rtf_hover_end or not self.cfg.waypoints:
+            return
+        i = min(int((t - self._rtf_hover_end) // self.cfg.waypoint_hold_s), len(self.cfg.waypoints) - 1)
+        if getattr(self, "_wp_index", None) != i:
+            self._wp_index = i
+            self.est.set_rtf_offset(self.cfg.waypoints[i])
+            self._set_mode("waypoint")
+            self._event("waypoint", f"{i}: {list(self.cfg.waypoints[i])} m from the hold point")
+
+    # ------------------------------------------------------------------ landing
+    def _begin_land(self, why: str) -> None:
+        if self.mode in ("land", "landed"):
+            return
+        self.ended_by = self.ended_by or why
+        try:
+            self.vehicle.land()
+        except Exception as e:      # the autopilot lands on setpoint loss anyway; keep trying below
+            log.error("land command failed: %s", e)
+        self._set_mode("land")
+
+    def _land_and_wait(self) -> None:
+        if self.mode == "landed" or self.st is None or self.mode == "preflight":
+            return
+        self._begin_land(self.ended_by or "end")
+        t0 = self.st.t_s
+        w0 = time.monotonic()
+        while not self.st.landed:
+            if self.st.t_s - t0 > self.cfg.land_timeout_s or time.monotonic() - w0 > self.cfg.land_timeout_s + 5:
+                self._event("land_timeout", f"not landed {self.cfg.land_timeout_s} s after LAND")
+                break
+            if self.st.heartbeat_age_s > self.art.limits["link_lost_s"] and self.ended_by == "link_lost":
+                # the companion cannot see the vehicle any more; the autopilot lands on its own
+                if time.monotonic() - w0 > 1.0:
+                    break
+            self._tick()
+        if self.st.landed:
+            self._set_mode("landed")
+
+    # ------------------------------------------------------------------ bookkeeping
+    def _set_mode(self, mode: str) -> None:
+        if mode != self.mode:
+            t = self.st.t_s if self.st else 0.0
+            log.info("t = %.2f s: %s -> %s", t, self.mode, mode)
+            self.log.event(t, "mode", f"{self.mode} -> {mode}")
+            self.mode = mode
+
+    def _event(self, name: str, detail: str) -> None:
+        t = self.st.t_s if self.st else 0.0
+        self.safety.events.append(SafetyEvent(t, name, detail))
+        self.log.event(t, name, detail)
+
+    def _record(self, st, s, cmd, u, a, events, clamped) -> None:
+        tp = st.true_pos_m
+        e = self.est.state if self.est.state is not None else None
+        self.log.row(
+            t_s=st.t_s, wall_s=time.monotonic() - self._wall0, flight_mode=self.mode,
+            phase=int(e.phase) if e is not None else None, vo_state=s.state if s else "",
+            vo_ok=s.ok if s else None, vo_map_id=s.map_id if s else None, vo_n_tracked=s.n_tracked if s else None,
+            vo_x=s.pos[0] if s else None, vo_y=s.pos[1] if s else None, vo_z=s.pos[2] if s else None,
+            vo_vx=s.vel[0] if s else None, vo_vy=s.vel[1] if s else None, vo_vz=s.vel[2] if s else None,
+            d=cmd.d if cmd else None, k=cmd.k if cmd else None, scale=cmd.scale if cmd else None,
+            law_u_z=cmd.u_z if cmd else None, law_a_x=cmd.a_xy[0] if cmd else None,
+            law_a_y=cmd.a_xy[1] if cmd else None, cmd_u_z=u, cmd_a_x=a[0], cmd_a_y=a[1], safety=self.safety.action,
+            events="|".join([ev.name for ev in events] + [f"clamp:{c}" for c in clamped + (cmd.clamped if cmd else ())]),
+            true_x_m=tp[0] if tp is not None else None, true_y_m=tp[1] if tp is not None else None,
+            true_z_m=tp[2] if tp is not None else None,
+            true_vz_mps=st.true_vel_mps[2] if st.true_vel_mps is not None else None)
+        tr = self.trace
+        tr.t.append(st.t_s)
+        tr.mode.append(self.mode)
+        tr.vo_ok.append(bool(s.ok) if s else False)
+        tr.map_id.append(s.map_id if s else -1)
+        tr.vo_pos.append(s.pos.copy() if s else np.full(3, np.nan))
+        tr.true_pos.append(tp.copy() if tp is not None else np.full(3, np.nan))
+        tr.hold_vo.append(self.est.rtf_hold_vo() if (self.est.state is not None and self.est.in_rtf)
+                          else np.full(3, np.nan))
+
+    def _finish(self) -> None:
+        summary = self.summary()
+        self.log.write_summary(summary)
+        self.log.close()
+        log.info("summary: %s", {k: summary.get(k) for k in ("scale_est", "scale_true", "scale_error", "t_est_s",
+                                                              "rtf_hover_rmse_m", "landed", "ended_by")})
+
+    def summary(self) -> dict:
+        """Everything ``summary.json`` holds (ground-truth metrics only where the vehicle reports truth)."""
+        from deploy.metrics import flight_metrics
+        est = self.est
+        s = dict(self.meta)
+        s.update(artifact=self.art.path, artifact_sha256=self.art.sha256, control=self.art.control,
+                 rate_hz=self.art.rate_hz, alpha=self.art.law.alpha, vehicle_kind=getattr(self.vehicle, "kind", "?"),
+                 refused=self.refused, ended_by=self.ended_by,
+                 failsafes=[ev.as_dict() for ev in self.safety.events],
+                 landed=bool(self.st.landed) if self.st is not None else False,
+                 wall_time_s=time.monotonic() - self._wall0,
+                 sim_time_s=(self.st.t_s if self.st is not None else 0.0),
+                 peak_oscillation_m=self.safety.peak_amp_m)
+        if est.state is not None:
+            s.update(phase=PHASE_NAMES[est.phase], estimated=est.estimated,
+                     scale_est=est.scale if est.estimated else None,
+                     t_est_s=est.t_est_s if est.estimated else None,
+                     k_up=float(est.state.k_up), k_down=float(est.state.k_down),
+                     k_cr=est.k_cr if est.estimated else None, n_adapt=int(est.state.n_adapt))
+        else:
+            s.update(phase=None, estimated=False, scale_est=None, t_est_s=None)
+        s.update(flight_metrics(self.trace, art=self.art, scale_est=s.get("scale_est"),
+                                t_rtf=self.t_rtf, rtf_hover_end=self._rtf_hover_end))
+        if s["wall_time_s"] > 0:
+            s["realtime_factor"] = s["sim_time_s"] / s["wall_time_s"]
+        return s

@@ -1,0 +1,148 @@
+"""Flight log: one CSV row per control tick, flushed every tick; events (JSONL) and ``summary.json``.
+
+Files in the log directory:
+
+* ``flight_log.csv`` — header + one row per tick (columns :data:`COLUMNS`, units in the names).
+  Each row is written and flushed to the OS at once, so a crash or SIGKILL of the process loses at
+  most the tick being written; ``os.fsync`` runs every ``fsync_every`` ticks (default 10, 0.1 s at
+  100 Hz) against power loss.
+* ``events.jsonl`` — failsafe and flight-mode events, one JSON object a line, fsynced each.
+* ``summary.json`` — written atomically (temp + rename) at the end of the flight.
+
+:func:`read_log` reads a (possibly truncated) ``flight_log.csv`` back into numpy columns.
+"""
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import os
+from pathlib import Path
+
+import numpy as np
+
+COLUMNS = ("t_s", "wall_s", "flight_mode", "phase", "vo_state", "vo_ok", "vo_map_id", "vo_n_tracked",
+           "vo_x", "vo_y", "vo_z", "vo_vx", "vo_vy", "vo_vz", "d", "k", "scale", "law_u_z", "law_a_x", "law_a_y",
+           "cmd_u_z", "cmd_a_x", "cmd_a_y", "safety", "events",
+           "true_x_m", "true_y_m", "true_z_m", "true_vz_mps")
+TEXT_COLUMNS = ("flight_mode", "vo_state", "safety", "events")
+
+
+def _fmt(v) -> str:
+    if v is None:
+        return ""
+    if isinstance(v, (bool, np.bool_)):
+        return "1" if v else "0"
+    if isinstance(v, (int, np.integer)):
+        return str(int(v))
+    if isinstance(v, (float, np.floating)):
+        return "" if not math.isfinite(float(v)) else f"{float(v):.6g}"
+    return str(v)
+
+
+class FlightLog:
+    """Append-only per-tick log in ``log_dir`` (created). Use as a context manager or call :meth:`close`."""
+
+    def __init__(self, log_dir: str | Path, *, fsync_every: int = 10):
+        self.dir = Path(log_dir)
+        self.dir.mkdir(parents=True, exist_ok=True)
+        self.path = self.dir / "flight_log.csv"
+        self._f = open(self.path, "w", buffering=1, newline="")      # line-buffered
+        self._ev = open(self.dir / "events.jsonl", "w", buffering=1)
+        self._w = csv.writer(self._f)
+        self._w.writerow(COLUMNS)
+        self._f.flush()
+        self.fsync_every = int(fsync_every)
+        self.n_rows = 0
+
+    def row(self, **values) -> None:
+        """Write one tick; unknown keys are an error (a typo must not silently drop a column)."""
+        bad = sorted(set(values) - set(COLUMNS))
+        if bad:
+            raise KeyError(f"log column {bad[0]!r} is unknown (known: {', '.join(COLUMNS)})")
+        self._w.writerow([_fmt(values.get(c)) for c in COLUMNS])
+        self._f.flush()
+        self.n_rows += 1
+        if self.fsync_every > 0 and self.n_rows % self.fsync_every == 0:
+            os.fsync(self._f.fileno())
+
+    def event(self, t_s: float, name: str, detail: str = "") -> None:
+        self._ev.write(json.dumps({"t_s": round(float(t_s), 4), "name": name, "detail": detail}) + "\n")
+        self._ev.flush()
+        os.fsync(self._ev.fileno())
+
+    def write_summary(self, summary: dict) -> Path:
+        p = self.dir / "summary.json"
+        tmp = p.with_suffix(".json.tmp")
+        tmp.write_text(json.dumps(_jsonable(summary), indent=2, sort_keys=True) + "\n")
+        tmp.replace(p)
+        return p
+
+    def close(self) -> None:
+        for f in (self._f, self._ev):
+            if not f.closed:
+                f.flush()
+                os.fsync(f.fileno())
+                f.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+        return False
+
+
+def _jsonable(v):
+    if isinstance(v, dict):
+        return {str(k): _jsonable(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_jsonable(x) for x in v]
+    if isinstance(v, (np.floating, float)):
+        return None if not math.isfinite(float(v)) else float(v)
+    if isinstance(v, (np.integer,)):
+        return int(v)
+    if isinstance(v, np.bool_):
+        return bool(v)
+    if isinstance(v, np.ndarray):
+        return _jsonable(v.tolist())
+    return v
+
+
+def read_log(log_dir_or_csv: str | Path) -> dict:
+    """Columns of a flight log as numpy arrays (text columns as object arrays).
+
+    A truncated last line (the process died while writing it) is dropped.
+    """
+    p = Path(log_dir_or_csv)
+    if p.is_dir():
+        p = p / "flight_log.csv"
+    text = p.read_text()
+    if text and not text.endswith("\n"):
+        text = text[: text.rfind("\n") + 1]
+    rows = list(csv.reader(io.StringIO(text)))
+    if not rows or tuple(rows[0]) != COLUMNS:
+        raise ValueError(f"{p}: not a flight log (header {rows[0] if rows else None!r})")
+    body = [r for r in rows[1:] if len(r) == len(COLUMNS)]
+    out = {}
+    for j, c in enumerate(COLUMNS):
+        col = [r[j] for r in body]
+        if c in TEXT_COLUMNS:
+            out[c] = np.array(col, dtype=object)
+        else:
+            out[c] = np.array([float(x) if x != "" else np.nan for x in col])
+    return out
+
+
+def read_events(log_dir: str | Path) -> list:
+    p = Path(log_dir) / "events.jsonl"
+    if not p.exists():
+        return []
+    out = []
+    for line in p.read_text().splitlines():
+        try:
+            out.append(json.loads(line))
+        except json.JSONDecodeError:
+            break
+    return out

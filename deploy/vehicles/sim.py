@@ -1,0 +1,108 @@
+"""``--vehicle sim``: the in-process SITL vehicle (CPU MuJoCo) with its simulated camera.
+
+Wraps :class:`~deploy.vehicles.simquad.SimQuad` (physics + the autopilot's own modes) behind the
+:class:`~deploy.vehicles.base.Vehicle` interface, on simulation time (faster than real time where
+the CPU allows). Fault injection for tests: ``link_loss_at_s`` (the link to the autopilot dies: no
+heartbeats reach the companion and no setpoints reach the autopilot, which lands by itself after
+``offboard_loss_s``, like PX4's ``COM_OF_LOSS_T``) and ``camera.blackout(t0, t1)``.
+"""
+from __future__ import annotations
+
+import logging
+import math
+
+import numpy as np
+
+from deploy.vehicles.base import Vehicle, VehicleState
+from deploy.vehicles.sim_camera import SimCamera
+from deploy.vehicles.simquad import SimQuad
+
+log = logging.getLogger(__name__)
+
+
+class SimVehicle(Vehicle):
+    """SITL vehicle. Args: see :class:`SimQuad` and :class:`SimCamera`; starts disarmed on the ground."""
+    kind = "sim"
+
+    def __init__(self, *, vehicle: str = "ardrone", control: str = "thrust", rate_hz: float = 100.0, seed: int = 0,
+                 scene_distance_m: float = 4.0, image_px=(320, 240), link_loss_at_s: float | None = None,
+                 offboard_loss_s: float = 0.5, wind_mps=(0.0, 0.0, 0.0), gust_mps: float = 0.0):
+        self.quad = SimQuad(vehicle, control=control, rate_hz=rate_hz, seed=seed, wind_mps=wind_mps,
+                            gust_mps=gust_mps)
+        self.camera = SimCamera(scene_distance_m, width_px=image_px[0], height_px=image_px[1], seed=seed + 1)
+        self.control = control
+        self.rate_hz = float(rate_hz)
+        self.mass_kg = float(self.quad.cfg.mass_kg)
+        self.name = self.quad.cfg.name
+        self.mode = "pilot"
+        self.link_loss_at_s = link_loss_at_s
+        self.offboard_loss_s = float(offboard_loss_s)
+        self._sway = None
+        self._last_cmd = (0.0, np.zeros(2))
+        self._last_cmd_t = 0.0
+        self._takeoff = False
+
+    # ------------------------------------------------------------------ link
+    def _link_up(self) -> bool:
+        return self.link_loss_at_s is None or self.quad.t_s < self.link_loss_at_s
+
+    def state(self) -> VehicleState:
+        q = self.quad
+        age = 0.0 if self._link_up() else q.t_s - self.link_loss_at_s
+        R = q.R_wb
+        return VehicleState(t_s=q.t_s, heartbeat_age_s=age, R_wb=R if self._link_up() else None, armed=q.armed,
+                            landed=q.landed, mode=self.mode, true_pos_m=q.pos, true_vel_mps=q.vel, true_R_wb=R)
+
+    # ------------------------------------------------------------------ commands
+    def arm(self) -> None:
+        if self._link_up():
+            self.quad.armed = True
+
+    def takeoff(self) -> None:
+        if self._link_up():
+            self.mode = "pilot"
+            self._takeoff = True
+
+    def pilot_sway(self, amplitude_m: float, period_s: float) -> None:
+        if self._link_up():
+            self._sway = (self.quad.t_s, float(amplitude_m), float(period_s))
+
+    def set_offboard(self) -> None:
+        if self._link_up():
+            self.mode = "offboard"
+            self._last_cmd_t = self.quad.t_s
+
+    def land(self) -> None:
+        if self._link_up():
+            self.mode = "land"
+
+    def _pilot_target(self) -> np.ndarray:
+        tgt = self.quad.home.copy()
+        if self._sway is not None:
+            t0, a, T = self._sway
+            s = (self.quad.t_s - t0) / T
+            if s < 1.0:
+                tgt[1] += a * 0.5 * (1.0 - math.cos(2.0 * math.pi * s))
+            else:
+                self._sway = None
+        return tgt
+
+    def tick(self, u_z: float = 0.0, a_xy=(0.0, 0.0)) -> VehicleState:
+        q = self.quad
+        if self._link_up():
+            self._last_cmd = (float(u_z), np.asarray(a_xy, float))
+            self._last_cmd_t = q.t_s
+        elif self.mode == "offboard" and q.t_s - self._last_cmd_t > self.offboard_loss_s:
+            log.warning("autopilot: offboard setpoints lost for %.2f s -> LAND", q.t_s - self._last_cmd_t)
+            self.mode = "land"
+        if self.mode == "offboard":
+            q.step(*self._last_cmd, mode="offboard")
+        elif self.mode == "land":
+            q.step(0.0, (0.0, 0.0), mode="land")
+        else:
+            q.step(0.0, (0.0, 0.0), mode="pilot", pilot_target=self._pilot_target())
+        return self.state()
+
+    def frame(self, st: VehicleState) -> np.ndarray:
+        """The camera frame at this tick, rendered from the true pose."""
+        return self.camera.render(st.t_s, st.true_R_wb, st.true_pos_m)

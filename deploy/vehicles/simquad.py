@@ -1,0 +1,173 @@
+"""CPU-MuJoCo quadrotor for software-in-the-loop flights: the study's MJCF vehicle and autopilot.
+
+The same vehicle as :mod:`diffscale.rollout` (``diffscale.vehicle.mjcf`` + ``autopilot`` with
+``xp = numpy``, drag through ``xfrc_applied``), stepped with ``mujoco.mj_step``: ``n_substeps``
+physics steps per control tick. On top of the companion's commands it models what the autopilot
+does by itself without the companion:
+
+* ``pilot`` mode: the hover a pilot (or the autopilot's ALT_HOLD/POSCTL on its own sensors) keeps
+  before the companion takes over, including an optional sideways sway that gives the monocular
+  VO the parallax it needs to initialize. It uses the true state (it stands in for the pilot).
+* ``land`` mode: the autopilot's LAND: level attitude, descent at ``land_speed_mps`` on its own
+  vertical-speed estimate (baro + IMU), then disarm on touchdown.
+* touchdown at ``z <= ground_z_m`` (the MJCF has no contacts, so the ground is modelled here).
+
+World frame ENU-like: x towards the wall, z up; body FLU. Units: metres, seconds, newtons.
+"""
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+
+from diffscale.config import VEHICLE_PRESETS, VehicleConfig
+from diffscale.vehicle import G, autopilot, drag_force, euler_from_quat, mjcf, vehicle_static
+
+log = logging.getLogger(__name__)
+
+
+def quat_to_rot(q) -> np.ndarray:
+    """Body-to-world rotation from a unit quaternion ``(w, x, y, z)``."""
+    w, x, y, z = q
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+
+
+class SimQuad:
+    """One simulated quadrotor.
+
+    Args:
+        vehicle: preset name or :class:`VehicleConfig` (``ctrl_dt_s`` = control tick).
+        control: ``"thrust"`` or ``"velocity"`` (what the companion's ``u_z`` means).
+        rate_hz: control rate; the vehicle's ``ctrl_dt_s`` is set to ``1 / rate_hz``.
+        seed: seeds the initial velocity disturbance and the gusts.
+        wind_mps: constant wind (3,), m/s; gust_mps: 1-sigma of a 1-s first-order gust per axis.
+        initial_velocity_mps: 1-sigma initial velocity per axis.
+    """
+
+    def __init__(self, vehicle: str | VehicleConfig = "ardrone", *, control: str = "thrust", rate_hz: float = 100.0,
+                 seed: int = 0, wind_mps=(0.0, 0.0, 0.0), gust_mps: float = 0.0, initial_velocity_mps: float = 0.02,
+                 ground_z_m: float = 0.0, land_speed_mps: float = 0.5, start_on_ground: bool = True):
+        import dataclasses
+
+        import mujoco
+        self._mujoco = mujoco
+        cfg = VEHICLE_PRESETS[vehicle] if isinstance(vehicle, str) else vehicle
+        ctrl = 1.0 / float(rate_hz)
+        n = max(1, int(round(ctrl / cfg.sim_dt_s)))
+        self.cfg = dataclasses.replace(cfg, ctrl_dt_s=ctrl, sim_dt_s=ctrl / n)
+        self.control = control
+        self.vs = vehicle_static(self.cfg, control)
+        self.vs_thrust = vehicle_static(self.cfg, "thrust")   # pilot/land modes fly on thrust
+        self.model = mujoco.MjModel.from_xml_string(mjcf(self.cfg))
+        self.data = mujoco.MjData(self.model)
+        self.rng = np.random.default_rng(seed)
+        self.data.qvel[0:3] = self.rng.normal(0.0, initial_velocity_mps, 3)
+        self.data.act[:] = self.cfg.mass_kg * G / 4
+        self.home = self.data.qpos[0:3].copy()          # hover point (x0, y0, hover_height_m)
+        self.ground_z_m = float(ground_z_m)
+        self.on_ground = bool(start_on_ground)
+        if self.on_ground:
+            self.data.qpos[2] = self.ground_z_m
+            self.data.qvel[:] = 0.0
+            self.data.act[:] = 0.0
+        mujoco.mj_forward(self.model, self.data)
+        self.wind = np.asarray(wind_mps, float)
+        self.gust_mps = float(gust_mps)
+        self.gust = np.zeros(3)
+        self.land_speed_mps = float(land_speed_mps)
+        self.t_s = 0.0
+        self.armed = False
+        self.touchdown_speed_mps = float("nan")
+        self.max_tilt_seen = 0.0
+
+    # ------------------------------------------------------------------ state
+    @property
+    def dt_s(self) -> float:
+        return self.cfg.ctrl_dt_s
+
+    @property
+    def pos(self) -> np.ndarray:
+        return self.data.qpos[0:3].copy()
+
+    @property
+    def vel(self) -> np.ndarray:
+        return self.data.qvel[0:3].copy()
+
+    @property
+    def quat(self) -> np.ndarray:
+        return self.data.qpos[3:7].copy()
+
+    @property
+    def R_wb(self) -> np.ndarray:
+        return quat_to_rot(self.data.qpos[3:7])
+
+    @property
+    def landed(self) -> bool:
+        """On the ground with the motors disarmed."""
+        return self.on_ground and not self.armed
+
+    def euler(self) -> tuple:
+        return tuple(float(a) for a in euler_from_quat(self.data.qpos[3:7], np))
+
+    # ------------------------------------------------------------------ stepping
+    def step(self, u_z: float, a_xy, *, mode: str = "offboard", pilot_target=None) -> None:
+        """Advance one control tick.
+
+        Args:
+            u_z, a_xy: the companion's command (used in ``mode="offboard"``): thrust offset N (thrust
+                control) or vertical velocity m/s (velocity control); horizontal acceleration m/s².
+            mode: ``"offboard"`` (companion), ``"pilot"`` (hold/take off to ``pilot_target`` on the true
+                state), ``"land"`` (autopilot LAND; disarms at touchdown).
+        Disarmed, the motors are off (on the ground it stays there; in the air it falls).
+        """
+        m = self.cfg.mass_kg
+        if mode not in ("offboard", "pilot", "land"):
+            raise ValueError(f"mode = {mode!r}: expected offboard, pilot or land")
+        for _ in range(self.vs.n_substeps):
+            if self.on_ground and (not self.armed or mode == "land"):
+                break
+            qpos, qvel = self.data.qpos, self.data.qvel
+            if not self.armed:
+                vs, uz, axy = self.vs_thrust, -m * G, np.zeros(2)
+            elif mode == "offboard":
+                vs, uz, axy = self.vs, float(u_z), np.asarray(a_xy, float)
+            elif mode == "pilot":
+                tgt = self.home if pilot_target is None else np.asarray(pilot_target, float)
+                e, v = tgt - qpos[0:3], qvel[0:3]
+                vs = self.vs_thrust
+                uz = m * float(np.clip(6.0 * e[2] - 4.0 * v[2], -3.0, 3.0))
+                axy = np.clip(3.0 * e[:2] - 3.0 * v[:2], -2.0, 2.0)
+            else:
+                vs = self.vs_thrust
+                uz = m * 4.0 * (-self.land_speed_mps - qvel[2])
+                axy = -1.0 * qvel[0:2]
+            self.data.ctrl[:] = autopilot(vs, qpos, qvel, uz, axy, np) if self.armed else 0.0
+            if self.gust_mps > 0:
+                phi = np.exp(-self.vs.sim_dt / 1.0)
+                self.gust = phi * self.gust + self.gust_mps * np.sqrt(1 - phi ** 2) * self.rng.normal(size=3)
+            self.data.xfrc_applied[1, 0:3] = drag_force(self.vs, qvel[0:3].copy(), self.wind + self.gust, np)
+            self._mujoco.mj_step(self.model, self.data)
+            if not self.on_ground:
+                r, p, _ = euler_from_quat(self.data.qpos[3:7], np)
+                self.max_tilt_seen = max(self.max_tilt_seen, float(np.hypot(r, p)))
+            if self.data.qpos[2] <= self.ground_z_m:
+                self._ground_contact()
+            elif self.data.qpos[2] > self.ground_z_m + 0.02:
+                self.on_ground = False
+        self.t_s += self.dt_s
+        if self.on_ground and mode == "land" and self.armed:
+            self.armed = False
+            log.info("landed and disarmed at t = %.2f s", self.t_s)
+
+    def _ground_contact(self) -> None:
+        v = float(self.data.qvel[2])
+        if not self.on_ground:
+            self.touchdown_speed_mps = abs(v)
+            log.info("touchdown at t = %.2f s, %.2f m/s", self.t_s, abs(v))
+        self.data.qpos[2] = self.ground_z_m
+        self.data.qpos[3:7] = (1.0, 0.0, 0.0, 0.0) if not self.armed else self.data.qpos[3:7]
+        self.data.qvel[:] = 0.0
+        self.on_ground = True
+        self._mujoco.mj_forward(self.model, self.data)
