@@ -15,8 +15,11 @@ Fit (method of moments on the vertical axis, the one the estimator closes its lo
    velocity (parabolic sub-sample interpolation), pooled over distances into one number.
 3. residual ``r = v_meas(t) - v_true(t - latency)``, sign-folded ``s = sign(v_true) r`` on frames
    with ``|v_true| >= min_speed_mps``.
-4. ``sigma = 1.4826 * MAD(s)`` (robust: the Gaussian core), ``overestimation = max(0, mean(s))``
-   (n is zero-mean, so the mean of the folded residual is the mean of the one-sided term).
+4. ``overestimation = max(0, mean(s))`` (n is zero-mean, so the mean of the folded residual is
+   the mean of the one-sided term); ``sigma = min(sqrt(var(s) - overestimation^2),
+   1.4826 * MAD(s))``: the moment estimate (var of Gaussian + exponential = sigma^2 + mean_e^2)
+   is unbiased under the model, the MAD guards against gross outliers (heavy tails beyond the
+   model inflate the variance but not the MAD).
 5. dropout rate = losses / tracked time; duration = mean time from a loss to the next
    initialization (when no loss happened, the duration of the first initialization is used,
    since recovery from a loss is a re-initialization).
@@ -89,8 +92,10 @@ def fit_distance(raw: dict, min_speed_mps: float = 0.02, latency_s: float | None
     fast = main & (np.abs(v_true_lag) >= min_speed_mps)
     folded = np.sign(v_true_lag[fast]) * (v_meas[fast] - v_true_lag[fast])
     med = np.median(folded)
-    sigma = 1.4826 * float(np.median(np.abs(folded - med)))
     over = max(0.0, float(np.mean(folded)))
+    sigma_mad = 1.4826 * float(np.median(np.abs(folded - med)))
+    sigma_mom = float(np.sqrt(max(np.var(folded) - over ** 2, 0.0)))
+    sigma = min(sigma_mad, sigma_mom)
     losses = raw.get("lost_t_s", np.zeros(0))
     inits = raw.get("init_t_s", np.zeros(0))
     tracked_time = float(ok.sum()) * dt
