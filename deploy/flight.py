@@ -78,6 +78,7 @@ class Flight:
         self.safety = SafetyMonitor(art.limits, art.dt_s)
         self.mode = "preflight"
         self.trace = _Trace()
+        self.events: list = []
         self.st = None
         self.sample = None
         self.refused: str | None = None
@@ -109,7 +110,7 @@ class Flight:
         if et is not None:
             name = "ctrl_c" if issubclass(et, KeyboardInterrupt) else "exception"
             detail = "Ctrl-C" if name == "ctrl_c" else f"{et.__name__}: {ev}"
-            self._event(name, detail + " -> land")
+            self._event(name, detail + " -> land", failsafe=True)
             self.ended_by = name
         try:
             self._land_and_wait()
@@ -147,7 +148,7 @@ class Flight:
                 self._check_vo_init(t)
             elif self.mode in ("adapt", "rtf", "waypoint", "level_hold"):
                 if self.t_offboard is not None and t - self.t_offboard > c.duration_s:
-                    self._event("duration", f"{c.duration_s} s after take-over -> land")
+                    self._event("duration", f"{c.duration_s} s after take-over -> land", failsafe=True)
                     self._begin_land("duration")
                 elif self._rtf_hover_end is not None and t >= self._plan_end():
                     self._begin_land("plan_complete")
@@ -230,7 +231,7 @@ class Flight:
                                     f"(k_cr {self.est.k_cr:.4g}) -> RTF")
         else:
             self._event("estimate_failed", f"phase {ph}: no estimate within the law's timeout; RTF on λ' "
-                                           f"{self.est.scale:.5g} then land")
+                                           f"{self.est.scale:.5g} then land", failsafe=True)
             self._rtf_hover_end = t + min(self.cfg.rtf_hover_s, 2.0)
         self._set_mode("rtf")
 
@@ -263,7 +264,7 @@ class Flight:
         w0 = time.monotonic()
         while not self.st.landed:
             if self.st.t_s - t0 > self.cfg.land_timeout_s or time.monotonic() - w0 > self.cfg.land_timeout_s + 5:
-                self._event("land_timeout", f"not landed {self.cfg.land_timeout_s} s after LAND")
+                self._event("land_timeout", f"not landed {self.cfg.land_timeout_s} s after LAND", failsafe=True)
                 break
             if self.st.heartbeat_age_s > self.art.limits["link_lost_s"] and self.ended_by == "link_lost":
                 # the companion cannot see the vehicle any more; the autopilot lands on its own
@@ -281,9 +282,13 @@ class Flight:
             self.log.event(t, "mode", f"{self.mode} -> {mode}")
             self.mode = mode
 
-    def _event(self, name: str, detail: str) -> None:
+    def _event(self, name: str, detail: str, *, failsafe: bool = False) -> None:
+        """Record a flight event; ``failsafe=True`` also lists it in the summary's ``failsafes``."""
         t = self.st.t_s if self.st else 0.0
-        self.safety.events.append(SafetyEvent(t, name, detail))
+        ev = SafetyEvent(t, name, detail)
+        self.events.append(ev)
+        if failsafe:
+            self.safety.events.append(ev)
         self.log.event(t, name, detail)
 
     def _record(self, st, s, cmd, u, a, events, clamped) -> None:
@@ -328,6 +333,7 @@ class Flight:
                  rate_hz=self.art.rate_hz, alpha=self.art.law.alpha, vehicle_kind=getattr(self.vehicle, "kind", "?"),
                  refused=self.refused, ended_by=self.ended_by,
                  failsafes=[ev.as_dict() for ev in self.safety.events],
+                 events=[ev.as_dict() for ev in self.events],
                  landed=bool(self.st.landed) if self.st is not None else False,
                  wall_time_s=time.monotonic() - self._wall0,
                  sim_time_s=(self.st.t_s if self.st is not None else 0.0),

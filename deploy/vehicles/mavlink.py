@@ -1,0 +1,257 @@
+"""``--vehicle mavlink``: the companion computer's link to a PX4 or ArduPilot flight controller (pymavlink).
+
+Adaptive phase without GPS (the autopilot has no metric velocity): **thrust mode** streams
+``SET_ATTITUDE_TARGET`` at the control rate — attitude quaternion (NED/FRD) from the horizontal
+acceleration command, body rates ignored, normalized collective ``thrust`` from ``u_z`` with the
+hover-thrust mapping of :mod:`deploy.vehicles.frames` (``thrust = hover_thrust_norm * T_body / (m g)``,
+``hover_thrust_norm`` from the artifact's vehicle block = PX4 ``MPC_THR_HOVER`` / ArduPilot
+``MOT_THST_HOVER``). PX4 flies it in ``OFFBOARD``, ArduPilot in ``GUIDED_NOGPS``. **Velocity mode**
+(vehicles that hold velocity themselves, the paper's AR.Drone) streams ``SET_POSITION_TARGET_LOCAL_NED``
+with ``vz`` and horizontal acceleration (``type_mask`` :data:`VEL_Z_ACC_XY_MASK`). After the estimate
+scaled VO can be forwarded as ``VISION_POSITION_ESTIMATE`` (``--send-vision``).
+
+Landing is the autopilot's own LAND mode (baro/IMU; needs no VO). Link health = time since the last
+message from the autopilot (heartbeats and telemetry). ``lockstep=True`` (loopback/SITL autopilots):
+each setpoint advances the simulation one tick and the tick ends when its telemetry arrives;
+otherwise the loop is paced by the wall clock at ``rate_hz``.
+
+Loopback-only extras (ignored by real autopilots): ``LOCAL_POSITION_NED`` is the simulator's ground
+truth (used only for the simulated camera and the summary, never for control) and
+``MAV_CMD_USER_1`` asks the simulated pilot for the VO-initialization sway.
+"""
+from __future__ import annotations
+
+import logging
+import math
+import os
+import time
+
+import numpy as np
+
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink import mavutil  # noqa: E402
+
+from deploy.vehicles.base import Vehicle, VehicleState  # noqa: E402
+from deploy.vehicles.frames import (R_flu_enu_to_frd_ned, R_frd_ned_to_flu_enu, R_to_quat, attitude_setpoint,  # noqa: E402
+                                    enu_to_ned, euler_zyx_to_R, ned_to_enu, quat_to_R, thrust_norm_from_uz)
+
+log = logging.getLogger(__name__)
+M = mavutil.mavlink
+
+ATT_IGNORE_RATES = 0b00000111           # SET_ATTITUDE_TARGET: ignore body roll/pitch/yaw rates
+VEL_Z_ACC_XY_MASK = 1 | 2 | 4 | 8 | 16 | 256 | 1024 | 2048   # use vz, afx, afy (3359)
+VELOCITY_ONLY_MASK = 3527
+
+PX4_MAIN = {"MANUAL": 1, "ALTCTL": 2, "POSCTL": 3, "AUTO": 4, "OFFBOARD": 6}
+PX4_AUTO_LAND = 6
+APM_MODES = {"STABILIZE": 0, "ALT_HOLD": 2, "GUIDED": 4, "LAND": 9, "GUIDED_NOGPS": 20}
+
+
+def px4_custom_mode(main: int, sub: int = 0) -> int:
+    return (main << 16) | (sub << 24)
+
+
+def decode_mode(autopilot: str, custom_mode: int) -> str:
+    """Flight-loop mode name (pilot/offboard/land) from a heartbeat's custom mode."""
+    if autopilot == "px4":
+        main, sub = (custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF
+        if main == PX4_MAIN["OFFBOARD"]:
+            return "offboard"
+        if main == PX4_MAIN["AUTO"] and sub == PX4_AUTO_LAND:
+            return "land"
+        return "pilot"
+    if custom_mode == APM_MODES["GUIDED_NOGPS"]:
+        return "offboard"
+    if custom_mode == APM_MODES["LAND"]:
+        return "land"
+    return "pilot"
+
+
+def mode_command(autopilot: str, mode: str) -> tuple:
+    """(param1, param2, param3) of ``MAV_CMD_DO_SET_MODE`` for flight-loop mode ``offboard``/``land``/``pilot``."""
+    base = M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+    if autopilot == "px4":
+        main, sub = {"offboard": (PX4_MAIN["OFFBOARD"], 0), "land": (PX4_MAIN["AUTO"], PX4_AUTO_LAND),
+                     "pilot": (PX4_MAIN["ALTCTL"], 0)}[mode]
+        return base, main, sub
+    return base, {"offboard": APM_MODES["GUIDED_NOGPS"], "land": APM_MODES["LAND"], "pilot": APM_MODES["ALT_HOLD"]}[mode], 0
+
+
+class MavlinkVehicle(Vehicle):
+    """MAVLink vehicle. ``url``: pymavlink connection string (``udpout:127.0.0.1:14560``, ``/dev/ttyAMA0,921600``)."""
+    kind = "mavlink"
+
+    def __init__(self, url: str, *, control: str = "thrust", rate_hz: float = 100.0, autopilot: str = "px4",
+                 mass_kg: float, hover_thrust_norm: float, lockstep: bool = False, max_tilt_rad: float = 0.35,
+                 reply_timeout_s: float = 0.25):
+        if autopilot not in ("px4", "ardupilot"):
+            raise ValueError(f"autopilot = {autopilot!r}: expected 'px4' or 'ardupilot'")
+        if not 0.05 <= hover_thrust_norm <= 0.95:
+            raise ValueError(f"hover_thrust_norm = {hover_thrust_norm!r}: expected 0.05..0.95")
+        self.url, self.control, self.rate_hz, self.autopilot = url, control, float(rate_hz), autopilot
+        self.mass_kg, self.hover = float(mass_kg), float(hover_thrust_norm)
+        self.lockstep, self.max_tilt = bool(lockstep), float(max_tilt_rad)
+        self.reply_timeout_s = float(reply_timeout_s)
+        self.conn = None
+        self._t0 = time.monotonic()
+        self._last_rx = -math.inf
+        self._att_t_ms = -1
+        self._R_wb = None
+        self._true_pos = None
+        self._true_vel = None
+        self._armed = False
+        self._landed_state = M.MAV_LANDED_STATE_UNDEFINED
+        self._mode = "pilot"
+        self._sim_t = 0.0
+        self._next_tick = None
+        self.n_sent = 0
+        self.acks: list = []
+
+    # ------------------------------------------------------------------ link
+    def connect(self, timeout_s: float = 10.0) -> None:
+        self.conn = mavutil.mavlink_connection(self.url, source_system=1, source_component=M.MAV_COMP_ID_ONBOARD_COMPUTER,
+                                               autoreconnect=True)
+        w0 = time.monotonic()
+        while time.monotonic() - w0 < timeout_s:
+            self._heartbeat()
+            self._drain(0.2)
+            if self._att_t_ms >= 0 and math.isfinite(self._last_rx):
+                log.info("MAVLink: %s autopilot on %s, mode %s, armed %s", self.autopilot, self.url, self._mode,
+                         self._armed)
+                return
+        raise ConnectionError(f"--connect {self.url}: no heartbeat/attitude from the autopilot within {timeout_s} s")
+
+    def _heartbeat(self) -> None:
+        self.conn.mav.heartbeat_send(M.MAV_TYPE_ONBOARD_CONTROLLER, M.MAV_AUTOPILOT_INVALID, 0, 0, M.MAV_STATE_ACTIVE)
+
+    def _drain(self, wait_s: float = 0.0, until_att_after: int | None = None) -> None:
+        """Read pending messages; with ``until_att_after`` block (up to ``wait_s``) for a newer attitude."""
+        w0 = time.monotonic()
+        while True:
+            left = wait_s - (time.monotonic() - w0)
+            msg = self.conn.recv_match(blocking=left > 0, timeout=max(left, 0.0) if left > 0 else None)
+            if msg is None:
+                if until_att_after is None or left <= 0:
+                    return
+                continue
+            self._handle(msg)
+            if until_att_after is not None and self._att_t_ms > until_att_after:
+                # also take what arrived with it
+                until_att_after, wait_s = None, 0.0
+
+    def _handle(self, msg) -> None:
+        t = msg.get_type()
+        if t == "BAD_DATA" or msg.get_srcSystem() == 1 and msg.get_srcComponent() == M.MAV_COMP_ID_ONBOARD_COMPUTER:
+            return
+        self._last_rx = time.monotonic()
+        if t == "HEARTBEAT" and msg.type != M.MAV_TYPE_GCS and msg.type != M.MAV_TYPE_ONBOARD_CONTROLLER:
+            self._armed = bool(msg.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED)
+            self._mode = decode_mode(self.autopilot, msg.custom_mode)
+        elif t == "ATTITUDE_QUATERNION":
+            self._R_wb = R_frd_ned_to_flu_enu(quat_to_R([msg.q1, msg.q2, msg.q3, msg.q4]))
+            self._att_t_ms = msg.time_boot_ms
+            self._sim_t = msg.time_boot_ms / 1000.0
+        elif t == "ATTITUDE" and self._att_t_ms < 0:
+            R = euler_zyx_to_R(msg.roll, msg.pitch, msg.yaw)
+            self._R_wb = R_frd_ned_to_flu_enu(R)
+        elif t == "LOCAL_POSITION_NED":
+            self._true_pos = ned_to_enu([msg.x, msg.y, msg.z])
+            self._true_vel = ned_to_enu([msg.vx, msg.vy, msg.vz])
+        elif t == "EXTENDED_SYS_STATE":
+            self._landed_state = msg.landed_state
+        elif t == "COMMAND_ACK":
+            self.acks.append((msg.command, msg.result))
+            if msg.result != M.MAV_RESULT_ACCEPTED:
+                log.warning("autopilot rejected command %d (result %d)", msg.command, msg.result)
+
+    def state(self, poll: bool = True) -> VehicleState:
+        if poll and self.conn is not None:
+            self._drain(0.0)
+        now = time.monotonic()
+        t = self._sim_t if self.lockstep else now - self._t0
+        landed = self._landed_state == M.MAV_LANDED_STATE_ON_GROUND and not self._armed
+        return VehicleState(t_s=t, heartbeat_age_s=now - self._last_rx, R_wb=self._R_wb, armed=self._armed,
+                            landed=landed, mode=self._mode, true_pos_m=self._true_pos, true_vel_mps=self._true_vel,
+                            true_R_wb=self._R_wb if self._true_pos is not None else None)
+
+    # ------------------------------------------------------------------ commands
+    def _command(self, cmd: int, *params, wait_ack_s: float = 1.0) -> bool:
+        p = list(params) + [0.0] * (7 - len(params))
+        self.acks = []
+        self.conn.mav.command_long_send(1, 1, cmd, 0, *p)
+        w0 = time.monotonic()
+        while time.monotonic() - w0 < wait_ack_s:
+            self._drain(0.05)
+            for c, r in self.acks:
+                if c == cmd:
+                    return r == M.MAV_RESULT_ACCEPTED
+        log.warning("no COMMAND_ACK for command %d", cmd)
+        return False
+
+    def arm(self) -> None:
+        if not self._command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1):
+            raise ConnectionError("the autopilot refused to arm")
+        self._armed = True
+
+    def takeoff(self) -> None:
+        """Loopback/SITL: NAV_TAKEOFF in the pilot mode. Real vehicles: take off manually (ALTCTL/ALT_HOLD)."""
+        if not self._command(M.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 0):
+            log.warning("take-off command not accepted: take off manually and hover (ALTCTL / ALT_HOLD)")
+
+    def pilot_sway(self, amplitude_m: float, period_s: float) -> None:
+        self._command(M.MAV_CMD_USER_1, amplitude_m, period_s, wait_ack_s=0.3)
+
+    def set_offboard(self) -> None:
+        # PX4 needs setpoints streaming before it accepts OFFBOARD: the loop has streamed them every tick
+        p1, p2, p3 = mode_command(self.autopilot, "offboard")
+        if not self._command(M.MAV_CMD_DO_SET_MODE, p1, p2, p3):
+            raise ConnectionError(f"the autopilot refused {'OFFBOARD' if self.autopilot == 'px4' else 'GUIDED_NOGPS'}")
+        self._mode = "offboard"
+
+    def land(self) -> None:
+        p1, p2, p3 = mode_command(self.autopilot, "land")
+        self._command(M.MAV_CMD_DO_SET_MODE, p1, p2, p3, wait_ack_s=0.3)
+        self._mode = "land"
+
+    # ------------------------------------------------------------------ streaming
+    def send_setpoint(self, u_z: float, a_xy) -> None:
+        R = self._R_wb if self._R_wb is not None else np.eye(3)
+        t_ms = int(self._sim_t * 1000) if self.lockstep else int((time.monotonic() - self._t0) * 1000)
+        if self.control == "thrust":
+            roll, pitch, yaw = attitude_setpoint(a_xy, R, self.max_tilt)
+            q = R_to_quat(R_flu_enu_to_frd_ned(euler_zyx_to_R(roll, pitch, yaw)))
+            thrust = thrust_norm_from_uz(u_z, R, mass_kg=self.mass_kg, hover_thrust_norm=self.hover)
+            self.conn.mav.set_attitude_target_send(t_ms, 1, 1, ATT_IGNORE_RATES, [float(x) for x in q], 0.0, 0.0, 0.0,
+                                                   thrust)
+        else:
+            a_ned = enu_to_ned([a_xy[0], a_xy[1], 0.0])
+            self.conn.mav.set_position_target_local_ned_send(t_ms, 1, 1, M.MAV_FRAME_LOCAL_NED, VEL_Z_ACC_XY_MASK,
+                                                             0, 0, 0, 0, 0, -float(u_z), float(a_ned[0]),
+                                                             float(a_ned[1]), 0, 0, 0)
+        self.n_sent += 1
+
+    def tick(self, u_z: float = 0.0, a_xy=(0.0, 0.0)) -> VehicleState:
+        before = self._att_t_ms
+        self.send_setpoint(u_z, a_xy)
+        if self.n_sent % max(1, int(self.rate_hz)) == 0:
+            self._heartbeat()
+        if self.lockstep:
+            self._drain(self.reply_timeout_s, until_att_after=before)
+            return self.state(poll=False)
+        else:
+            dt = 1.0 / self.rate_hz
+            now = time.monotonic()
+            self._next_tick = (self._next_tick or now) + dt
+            if self._next_tick < now - 5 * dt:       # fell behind: do not try to catch up in a burst
+                self._next_tick = now
+            self._drain(max(0.0, self._next_tick - now))
+        return self.state(poll=False)
+
+    def send_vision(self, t_s: float, pos_m, vel_mps) -> None:
+        p = enu_to_ned(pos_m)
+        self.conn.mav.vision_position_estimate_send(int(t_s * 1e6), float(p[0]), float(p[1]), float(p[2]),
+                                                    0.0, 0.0, 0.0)
+
+    def close(self) -> None:
+        if self.conn is not None:
+            self.conn.close()
