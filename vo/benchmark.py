@@ -147,14 +147,14 @@ def run_benchmark(cfg: HoverBenchConfig, vo_config: VOConfig | None = None, show
 def format_table(results: list) -> str:
     """Plain-text table of the per-distance results."""
     hdr = (f"{'d [m]':>6} {'amp[m]':>6} {'f[Hz]':>5} {'tracked':>8} {'ATE [m]':>9} {'ATE/d%':>7} {'drift%':>7} "
-           f"{'|λV|-|V| mean':>13} {'std':>7} {'skew':>6} {'p95':>7} {'fps':>6} {'maps':>4}")
+           f"{'|λV|-|V| mean':>13} {'std':>7} {'skew':>6} {'p95':>7} {'fps':>6} {'fpsCPU':>7} {'maps':>4}")
     lines = [hdr, "-" * len(hdr)]
     for r in results:
         se = r.get("speed_error_mps", {})
         lines.append(f"{r['distance_m']:6.1f} {r['amplitude_m']:6.3f} {r['frequency_hz']:5.2f} "
                      f"{100 * r['tracked_fraction']:7.2f}% {r['ate_rmse_m']:9.5f} {r['ate_percent_of_distance']:7.3f} "
                      f"{100 * r['scale_drift']:7.3f} {se.get('mean', np.nan):13.4f} {se.get('std', np.nan):7.4f} "
-                     f"{se.get('skewness', np.nan):6.2f} {se.get('p95', np.nan):7.4f} {r['fps']:6.1f} {r['maps']:4d}")
+                     f"{se.get('skewness', np.nan):6.2f} {se.get('p95', np.nan):7.4f} {r['fps']:6.1f} {r['fps_cpu']:7.1f} {r['maps']:4d}")
     return "\n".join(lines)
 
 

@@ -66,7 +66,7 @@ def compute_metrics(run: VORun, gt_pos: np.ndarray) -> dict:
     out = dict(frames=int(n), tracked_frames=int(run.ok.sum()), tracked_fraction=float(run.ok.mean()) if n else 0.0,
                maps=int(len(np.unique(run.map_id[run.ok]))) if run.ok.any() else 0,
                lost_events=sum(1 for e in run.events if e[2] == "lost"),
-               main_map_frames=int(main.sum()), fps=float(run.fps))
+               main_map_frames=int(main.sum()), fps=float(run.fps), fps_cpu=float(run.fps_cpu))
     if main.sum() >= 3:
         s, R, t, _ = align(run.position[main], gt_pos[main])
         out.update(ate_rmse_m=ate_rmse(run.position[main], gt_pos[main]), scale_m_per_unit=float(s),

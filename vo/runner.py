@@ -21,11 +21,19 @@ class VORun:
     map_id: np.ndarray
     n_tracked: np.ndarray
     process_time_s: np.ndarray
+    cpu_time_s: np.ndarray
     events: list = field(default_factory=list)   # (frame index, t_s, event name)
 
     @property
     def fps(self) -> float:
+        """Frames per wall-clock second of ``process`` (affected by other load on the machine)."""
         tot = float(np.sum(self.process_time_s))
+        return len(self.t_s) / tot if tot > 0 else float("nan")
+
+    @property
+    def fps_cpu(self) -> float:
+        """Frames per CPU second of the calling thread (= one core when ``cv2.setNumThreads(1)``)."""
+        tot = float(np.sum(self.cpu_time_s))
         return len(self.t_s) / tot if tot > 0 else float("nan")
 
     def main_map_mask(self) -> np.ndarray:
@@ -40,13 +48,14 @@ class VORun:
 def run_vo(vo: MonocularVO, frames, progress=None) -> VORun:
     """Feed ``frames`` (iterable of (t_s, image, attitude-or-None)) through ``vo``.
 
-    ``process_time_s`` times only ``vo.process`` (not image loading or rendering).
+    ``process_time_s`` (wall) and ``cpu_time_s`` (thread CPU) time only ``vo.process``.
     """
-    t, ok, pos, vel, q, mid, ntr, pt, ev = [], [], [], [], [], [], [], [], []
+    t, ok, pos, vel, q, mid, ntr, pt, ct, ev = [], [], [], [], [], [], [], [], [], []
     for i, (t_s, img, att) in enumerate(frames):
-        t0 = time.perf_counter()
+        c0, t0 = time.thread_time(), time.perf_counter()
         e = vo.process(img, t_s, att)
         pt.append(time.perf_counter() - t0)
+        ct.append(time.thread_time() - c0)
         t.append(t_s)
         ok.append(e.ok)
         pos.append(e.position)
@@ -58,4 +67,4 @@ def run_vo(vo: MonocularVO, frames, progress=None) -> VORun:
         if progress is not None:
             progress.update(1)
     return VORun(np.array(t, float), np.array(ok, bool), np.array(pos).reshape(-1, 3), np.array(vel).reshape(-1, 3),
-                 np.array(q).reshape(-1, 4), np.array(mid, int), np.array(ntr, int), np.array(pt), ev)
+                 np.array(q).reshape(-1, 4), np.array(mid, int), np.array(ntr, int), np.array(pt), np.array(ct), ev)
