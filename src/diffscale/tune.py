@@ -1,0 +1,612 @@
+r"""Tuning the estimator law: objective, gradient descent through MJX rollouts, baselines, checkpoints.
+
+**Parameters and reparametrization.** The tuned parameters are a subset of
+``config.TUNABLE = (d_thr, p_gain, alpha, k0, decrease_rate_per_s)``; all are positive, so the optimizer
+works on ``θ = log x`` (``x = exp θ``), projected onto a box ``[log lo, log hi]`` per parameter
+(:data:`BOUNDS`) after each step. With ``alpha_model="delay"`` the ``alpha`` slot holds a
+dimensionless factor ``c`` and each episode uses ``α(N) = c · α_theory(N + N_lag)``
+(:func:`alpha_table`, from :func:`diffscale.theory.alpha_prediction`; ``N`` is the link delay, measured
+on the drone from frame timestamps; ``N_lag = round(τ_motor / T_s)`` counts the motor lag as dead time).
+
+**Objective** (per episode ``i``, averaged over the scenario distribution):
+
+.. math::
+
+    J = \frac{1}{n}\sum_i \Big[ e_i \min\big(\log^2(\hat\lambda_i/\lambda_i),\,c_{e}\big)
+        + (1-e_i)\,w_f \Big]
+        + w_t \frac{1}{n}\sum_i \frac{t_{est,i}}{t_{max}}
+        + w_a \frac{1}{n}\sum_i \frac{A_i}{A_{ref}}
+
+``e_i`` = 1 if the episode produced an estimate without crashing (else a failure: crash, NaN or no
+detection within the time limit ``t_max``; failed episodes count ``t_est = t_max``), ``A_i`` the peak
+vertical oscillation amplitude while adapting (m). Weights: :class:`ObjectiveWeights`. The *hard*
+objective evaluates this on the hard law; the *soft* objective on the surrogate (:mod:`surrogate`),
+where ``λ̂``, ``t_est`` and ``A`` are smooth in θ and ``e_i`` comes from the hard skeleton (no gradient).
+
+**Protocol.** Train, validation, test and calibration episodes come from disjoint seeds
+(:func:`seeds`). Every method (paper defaults, random search, CMA-ES, gradient) gets the same budget
+of training episode-rollouts, proposes a few candidates, the one with the best *hard* objective on the
+validation episodes is kept, and all kept candidates are evaluated with the hard law on the same test
+episodes. Everything is deterministic given the seed; a run interrupted at any point resumes from its
+last checkpoint (:func:`run`) with the same numbers.
+"""
+from __future__ import annotations
+
+import dataclasses
+import io as _io
+import json
+import math
+import pickle
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from . import io as dio
+from . import law as L
+from .config import TUNABLE, LawConfig, ScenarioConfig, to_dict
+from .montecarlo import CALIBRATION_SEED_OFFSET, PAPER_D_THR, fit_alpha
+
+# box of each parameter (natural units; thrust-mode D_thr in m/s²); alpha's box is for "constant"
+BOUNDS = {"d_thr": (0.1, 20.0), "p_gain": (0.02, 3.0), "alpha": (0.3, 1000.0), "k0": (0.05, 100.0),
+          "decrease_rate_per_s": (0.002, 2.0)}
+C_BOUNDS = (0.1, 10.0)    # the delay model's factor c
+
+
+@dataclass(frozen=True)
+class ObjectiveWeights:
+    """Weights of the objective (module docstring)."""
+    err_cap: float = 1.0       # c_e: a log error beyond e^1 counts as e^1
+    failure: float = 1.0       # w_f
+    time: float = 0.005        # w_t (per t_est / t_max)
+    amp: float = 0.005         # w_a
+    amp_ref_m: float = 0.05    # A_ref
+
+
+@dataclass(frozen=True)
+class TuneConfig:
+    """Everything that defines a tuning run (saved in ``config.json``)."""
+    seed: int = 0
+    episodes: int = 48                 # training episodes per gradient iteration
+    iterations: int = 16
+    train_duration_s: float = 25.0     # training episodes (the law's timeout there = this)
+    eval_duration_s: float = 45.0      # validation/test episodes (hard law, LawConfig.timeout_s)
+    val_episodes: int = 128
+    test_episodes: int = 1024
+    calibration_episodes: int = 256    # the paper's α regression batch
+    eval_chunk: int = 128              # episodes per compiled hard-evaluation call
+    tuned: tuple = TUNABLE
+    alpha_model: str = "constant"      # or "delay"
+    surrogate_mode: str = "soft"       # or "st"
+    temp_start: float = 0.3
+    temp_end: float = 0.05
+    lr: float = 0.06                   # adam, in log-parameter units
+    warmup_iterations: int = 2
+    clip_norm: float = 1.0
+    val_every: int = 4
+    patience: int = 3                  # validation checks without improvement before stopping
+    checkpoint_every: int = 2
+    remat_ticks: int = 250             # ticks per jax.checkpoint chunk
+    cma_sigma: float = 0.3
+    cma_popsize: int = 8
+    baseline_episodes: int = 12        # episodes per candidate for random search / CMA-ES
+    rs_box: float = 1.4                # random search: θ0 ± rs_box (log units, ×/÷ 4)
+    baselines: tuple = ("paper", "random", "cma")
+    compare_alpha_models: bool = True  # α(N) vs constant α on a wide-delay distribution
+    compare_delay_steps: tuple = (0, 12)
+    compare_episodes: int = 256
+    weights: ObjectiveWeights = field(default_factory=ObjectiveWeights)
+
+    def __post_init__(self):
+        bad = [k for k in self.tuned if k not in TUNABLE]
+        if bad or not self.tuned:
+            raise ValueError(f"tuned = {self.tuned!r}: expected a non-empty subset of {TUNABLE}")
+        if self.alpha_model not in ("constant", "delay"):
+            raise ValueError(f"alpha_model = {self.alpha_model!r}: expected 'constant' or 'delay'")
+        if self.surrogate_mode not in ("soft", "st"):
+            raise ValueError(f"surrogate_mode = {self.surrogate_mode!r}: expected 'soft' or 'st'")
+        for k in ("episodes", "iterations", "val_episodes", "test_episodes", "calibration_episodes",
+                  "eval_chunk", "val_every", "checkpoint_every", "remat_ticks", "cma_popsize",
+                  "baseline_episodes"):
+            if int(getattr(self, k)) < 1:
+                raise ValueError(f"{k} = {getattr(self, k)!r}: expected >= 1")
+
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["tuned"], d["baselines"] = list(self.tuned), list(self.baselines)
+        d["compare_delay_steps"] = list(self.compare_delay_steps)
+        return d
+
+
+PRESETS = {
+    # fits <= 15 min on a 2-core CPU (measured; see README)
+    "cpu": TuneConfig(),
+    # one H100: thousands of episodes
+    "gpu": TuneConfig(episodes=1024, iterations=30, train_duration_s=30.0, val_episodes=1024,
+                      test_episodes=4096, calibration_episodes=1024, eval_chunk=1024, baseline_episodes=128,
+                      cma_popsize=8, val_every=5, patience=3, checkpoint_every=5, compare_episodes=1024,
+                      remat_ticks=300),
+}
+
+
+def seeds(seed: int) -> dict:
+    """Disjoint episode streams of one run."""
+    return {"train": seed * 10_007 + 101, "val": seed * 10_007 + 202, "test": seed * 10_007 + 303,
+            "baseline": seed * 10_007 + 404, "calibration": seed + CALIBRATION_SEED_OFFSET}
+
+
+# =========================================================================== parameter space
+def alpha_table(scenario: ScenarioConfig, n_max: int) -> np.ndarray:
+    """``α_theory(N + N_lag)`` for ``N = 0..n_max`` (the delay-aware calibration's shape)."""
+    from .theory import alpha_prediction
+    v = scenario.vehicle_config()
+    if scenario.control == "thrust":
+        lag = int(round(v.motor_tau_s / v.ctrl_dt_s))
+        return np.asarray(alpha_prediction(mass_kg=v.mass_kg, ts_s=v.ctrl_dt_s,
+                                           delay_steps=np.arange(n_max + 1) + lag, mode="thrust"), float)
+    return np.asarray(alpha_prediction(ts_s=v.ctrl_dt_s, delay_steps=np.arange(n_max + 1), mode="velocity",
+                                       tau_s=v.velocity_loop_tau_s), float)
+
+
+@dataclass(frozen=True)
+class Space:
+    """Map between the optimizer's vector θ (log units, ``names`` order) and law parameters."""
+    base: LawConfig
+    names: tuple
+    alpha_model: str
+    table: tuple          # α_theory(N + N_lag) per delay N (delay model)
+
+    @property
+    def lo(self) -> np.ndarray:
+        return np.log([C_BOUNDS[0] if (n == "alpha" and self.alpha_model == "delay") else BOUNDS[n][0]
+                       for n in self.names])
+
+    @property
+    def hi(self) -> np.ndarray:
+        return np.log([C_BOUNDS[1] if (n == "alpha" and self.alpha_model == "delay") else BOUNDS[n][1]
+                       for n in self.names])
+
+    def natural(self, theta) -> dict:
+        """θ → {name: value} (``alpha`` is ``c`` in the delay model)."""
+        return {n: float(np.exp(t)) for n, t in zip(self.names, np.asarray(theta, float))}
+
+    def law_config(self, theta) -> LawConfig:
+        """The LawConfig of θ. Delay model: ``alpha`` = α at the table's middle delay (the JSON also
+        carries ``alpha_model`` with ``c`` and the table)."""
+        nat = self.natural(theta)
+        if self.alpha_model == "delay" and "alpha" in nat:
+            c = nat.pop("alpha")
+            nat["alpha"] = c * float(np.median(self.table))
+        return dataclasses.replace(self.base, **nat)
+
+    def theta0(self, law: LawConfig, c: float = 1.0) -> np.ndarray:
+        vals = []
+        for n in self.names:
+            v = c if (n == "alpha" and self.alpha_model == "delay") else getattr(law, n)
+            vals.append(math.log(v))
+        return np.clip(np.array(vals), self.lo, self.hi)
+
+    def law_params(self, theta, delay_steps, xp=np) -> L.LawParams:
+        """Per-episode LawParams (leading axis = episodes) for θ; differentiable under jax.numpy."""
+        delay_steps = xp.asarray(delay_steps)
+        n = delay_steps.shape[0]
+        vals = {k: getattr(self.base, k) for k in TUNABLE}
+        for i, name in enumerate(self.names):
+            vals[name] = xp.exp(theta[i])
+        out = {k: xp.zeros(n) + v for k, v in vals.items()}
+        if self.alpha_model == "delay":
+            c = vals["alpha"] if "alpha" in self.names else 1.0
+            out["alpha"] = c * xp.asarray(np.asarray(self.table))[delay_steps]
+        return L.LawParams(**out)
+
+
+def make_space(scenario: ScenarioConfig, base: LawConfig, tc: TuneConfig, *, n_max: int | None = None) -> Space:
+    n_max = int(scenario.delay_steps[1]) if n_max is None else n_max
+    table = tuple(alpha_table(scenario, n_max + 64).tolist()) if tc.alpha_model == "delay" else ()
+    return Space(base=base, names=tuple(tc.tuned), alpha_model=tc.alpha_model, table=table)
+
+
+# =========================================================================== objective
+def hard_objective(m: dict, w: ObjectiveWeights, t_max_s: float) -> tuple[float, dict]:
+    """The objective on hard-law metrics (``rollout.run_batch`` output). Returns (J, parts)."""
+    est = m["estimated"].astype(bool) & ~m["crashed"].astype(bool) & np.isfinite(m["scale_error"])
+    le2 = np.where(est, np.minimum(np.log(np.where(est, m["scale_error"] + 1.0, 1.0)) ** 2, w.err_cap), 0.0)
+    t = np.where(est, np.nan_to_num(m["t_est_s"], nan=t_max_s), t_max_s)
+    amp = np.nan_to_num(m["peak_amp_m"], nan=1.0)
+    parts = {"err": float(np.mean(le2)), "fail": float(np.mean(~est)), "time": float(np.mean(t / t_max_s)),
+             "amp": float(np.mean(amp / w.amp_ref_m))}
+    j = parts["err"] + w.failure * parts["fail"] + w.time * parts["time"] + w.amp * parts["amp"]
+    return float(j), parts
+
+
+def _soft_episode(env, ep, lp, temp, remat_ticks: int):
+    """One surrogate episode with time-chunked rematerialization; returns smooth outputs."""
+    import jax
+    import jax.numpy as jnp
+    from . import rollout
+    s = rollout.env_init(env, ep, lp)
+    s = s._replace(law=s.law._replace(temp=jnp.asarray(temp, s.law.temp.dtype)))
+
+    def chunk(s, ep, lp, length):
+        body = lambda s, _: (rollout.env_step(env, ep, lp, s)[0], None)
+        return jax.lax.scan(body, s, None, length=length)[0]
+
+    n_out, rem = divmod(env.n_steps, remat_ticks)
+    full = jax.checkpoint(lambda s, ep, lp: chunk(s, ep, lp, remat_ticks))
+    if n_out:
+        s = jax.lax.scan(lambda s, _: (full(s, ep, lp), None), s, None, length=n_out)[0]
+    if rem:
+        s = jax.checkpoint(lambda s, ep, lp: chunk(s, ep, lp, rem))(s, ep, lp)
+    ls = s.law
+    finite = jnp.all(jnp.isfinite(s.qpos)) & jnp.isfinite(ls.k)
+    return dict(k_cr=ls.k_cr, t_est=ls.t_est_s, done=(ls.phase == L.DONE) & ~s.met.crashed & finite,
+                peak=s.met.peak_amp, w_done=ls.w_done)
+
+
+def soft_objective_fn(env, space: Space, w: ObjectiveWeights, t_max_s: float, remat_ticks: int):
+    """``f(θ, ep, temp) -> (J_soft, aux)``, differentiable in θ (not jitted)."""
+    import jax
+    import jax.numpy as jnp
+
+    def f(theta, ep, temp):
+        lp = space.law_params(theta, ep.delay_steps, jnp)
+        out = jax.vmap(lambda e, p: _soft_episode(env, e, p, temp, remat_ticks))(ep, lp)
+        est = out["done"]
+        ratio = jnp.where(est, out["k_cr"] / (lp.alpha * ep.scale), 1.0)
+        le2 = jnp.where(est, jnp.minimum(jnp.log(jnp.maximum(ratio, 1e-6)) ** 2, w.err_cap), 0.0)
+        t = jnp.where(est & jnp.isfinite(out["t_est"]), out["t_est"], t_max_s)
+        fail = 1.0 - est.astype(le2.dtype)
+        j = (jnp.mean(le2) + w.failure * jnp.mean(fail) + w.time * jnp.mean(t / t_max_s)
+             + w.amp * jnp.mean(out["peak"] / w.amp_ref_m))
+        return j, {"err": jnp.mean(le2), "fail": jnp.mean(fail)}
+    return f
+
+
+# =========================================================================== the runner
+class Runner:
+    """Holds the scenario, environments and cached episode sets of one tuning run."""
+
+    def __init__(self, scenario: ScenarioConfig, base: LawConfig, tc: TuneConfig):
+        from . import rollout
+        from .surrogate import SurrogateLaw
+        self.sc, self.base, self.tc = scenario, base, tc
+        self.seeds = seeds(tc.seed)
+        self.space = make_space(scenario, base, tc)
+        self.eval_env = rollout.materialize(rollout.make_env(scenario, base, duration_s=tc.eval_duration_s))
+        train_law = dataclasses.replace(base, timeout_s=tc.train_duration_s)
+        self.train_law = train_law
+        self.train_env_hard = rollout.materialize(rollout.make_env(scenario, train_law,
+                                                                   duration_s=tc.train_duration_s))
+        self.train_env_soft = rollout.materialize(rollout.make_env(
+            scenario, train_law, duration_s=tc.train_duration_s,
+            law_impl=SurrogateLaw(tc.surrogate_mode, tc.temp_start)))
+        self._eps = {}
+        self._grad_fn = None
+        self.rollout_episodes = {"train": 0, "eval": 0}   # bookkeeping for episodes/s
+
+    def episodes(self, stream: str, n: int, start: int = 0, scenario=None):
+        from . import scenarios
+        sc = scenario or self.sc
+        key = (stream, n, start, id(sc) if scenario is not None else 0)
+        if key not in self._eps:
+            self._eps[key] = scenarios.sample(sc, self.seeds[stream], n, start=start)
+        return self._eps[key]
+
+    # ------------------------------------------------------------------ hard evaluations
+    def hard_eval(self, theta, ep, *, env=None, space=None, chunk=None) -> dict:
+        """Hard-law metrics of θ on episodes ``ep`` (per-episode parameter arrays: one compile)."""
+        from . import rollout
+        env = env or self.eval_env
+        space = space or self.space
+        lp = space.law_params(np.asarray(theta, float), np.asarray(ep.delay_steps), np)
+        self.rollout_episodes["eval" if env is self.eval_env else "train"] += int(ep.scale.shape[0])
+        return rollout.run_batch(env, ep, lp, chunk_size=chunk or self.tc.eval_chunk)
+
+    def hard_eval_many(self, thetas, ep, *, env) -> list[float]:
+        """Hard objective of several θ on the same episodes, batched into one rollout call."""
+        import jax
+        from . import rollout
+        n = int(ep.scale.shape[0])
+        k = len(thetas)
+        eps = jax.tree.map(lambda x: np.concatenate([np.asarray(x)] * k, axis=0), ep)
+        lps = [self.space.law_params(np.asarray(t, float), np.asarray(ep.delay_steps), np) for t in thetas]
+        lp = L.LawParams(*[np.concatenate([getattr(p, f) for p in lps]) for f in L.LawParams._fields])
+        m = rollout.run_batch(env, eps, lp)
+        self.rollout_episodes["train"] += n * k
+        t_max = env.law_cfg.timeout_s
+        return [hard_objective({kk: v[i * n:(i + 1) * n] for kk, v in m.items()}, self.tc.weights, t_max)[0]
+                for i in range(k)]
+
+    def objective_on(self, m) -> tuple[float, dict]:
+        return hard_objective(m, self.tc.weights, self.eval_env.law_cfg.timeout_s)
+
+    # ------------------------------------------------------------------ gradients
+    def grad_fn(self):
+        if self._grad_fn is None:
+            import jax
+            f = soft_objective_fn(self.train_env_soft, self.space, self.tc.weights, self.tc.train_duration_s,
+                                  self.tc.remat_ticks)
+            self._grad_fn = jax.jit(jax.value_and_grad(f, has_aux=True))
+        return self._grad_fn
+
+
+# =========================================================================== checkpoints
+def _save_pickle(path: Path, obj) -> None:
+    dio.write_bytes_atomic(path, pickle.dumps(obj, protocol=pickle.HIGHEST_PROTOCOL))
+
+
+def _load_pickle(path: Path):
+    with open(path, "rb") as f:
+        return pickle.load(f)
+
+
+class Stages:
+    """Completed stages of a run in ``DIR/state/`` (atomic pickles); ``--resume`` reloads them."""
+
+    def __init__(self, out: Path, resume: bool, fingerprint: str):
+        self.dir = Path(out) / "state"
+        self.dir.mkdir(parents=True, exist_ok=True)
+        fp = self.dir / "fingerprint.txt"
+        if resume and fp.exists() and fp.read_text() != fingerprint:
+            raise ValueError(f"--resume: {out} holds a run with a different configuration "
+                             f"({fp.read_text()} != {fingerprint}); use a new --out")
+        if not resume:
+            for p in self.dir.glob("*.pkl"):
+                p.unlink()
+        dio.write_text_atomic(fp, fingerprint)
+
+    def get(self, name):
+        p = self.dir / f"{name}.pkl"
+        return _load_pickle(p) if p.exists() else None
+
+    def put(self, name, obj) -> None:
+        _save_pickle(self.dir / f"{name}.pkl", obj)
+
+
+# =========================================================================== methods
+def paper_stage(r: Runner, stages: Stages) -> dict:
+    """The paper's choices: D_thr = 1.5 (thrust) and α by the zero-intercept regression on a calibration
+    batch from the same distribution with a different seed (as ``montecarlo.paper_law``)."""
+    got = stages.get("paper")
+    if got is not None:
+        return got
+    law = dataclasses.replace(r.base, d_thr=PAPER_D_THR[r.sc.control])
+    cspace = Space(base=law, names=("d_thr",), alpha_model="constant", table=())
+    ep = r.episodes("calibration", r.tc.calibration_episodes)
+    m = r.hard_eval(cspace.theta0(law), ep, space=cspace)
+    ok = m["estimated"].astype(bool) & ~m["crashed"].astype(bool)
+    alpha, r2 = fit_alpha(m["k_cr_est"][ok], m["scale"][ok])
+    if not np.isfinite(alpha) or alpha <= 0:
+        raise RuntimeError(f"paper α calibration failed: {int(ok.sum())} of {len(ok)} episodes estimated")
+    law = dataclasses.replace(law, alpha=alpha)
+    c = 1.0
+    if r.space.alpha_model == "delay":   # the same regression for c on α_theory(N) λ
+        tab = np.asarray(r.space.table)[np.asarray(m["delay_steps"], int)]
+        c, _ = fit_alpha(m["k_cr_est"][ok], (tab * m["scale"])[ok])
+    res = {"law": law, "theta": r.space.theta0(law, c), "alpha_fit": alpha, "r2_zero_intercept": r2, "c_fit": c}
+    stages.put("paper", res)
+    return res
+
+
+def gradient_stage(r: Runner, stages: Stages, theta0, *, progress=True, stop_after: int | None = None,
+                   log: Callable[[str], None] = print) -> dict:
+    """Adam (warmup + cosine decay, global-norm clipping) on the soft objective; temperature annealed
+    geometrically; hard validation every ``val_every`` iterations with early stopping; checkpoint every
+    ``checkpoint_every`` iterations (``stop_after`` simulates an interruption, for tests)."""
+    import jax
+    import jax.numpy as jnp
+    import optax
+    tc = r.tc
+    done = stages.get("gradient")
+    if done is not None:
+        return done
+    sched = optax.warmup_cosine_decay_schedule(0.0, tc.lr, max(tc.warmup_iterations, 1), max(tc.iterations, 2),
+                                               tc.lr * 0.1)
+    opt = optax.chain(optax.clip_by_global_norm(tc.clip_norm), optax.adam(sched))
+    lo, hi = jnp.asarray(r.space.lo, jnp.float32), jnp.asarray(r.space.hi, jnp.float32)
+    ck = stages.get("gradient_ckpt")
+    if ck is None:
+        theta = jnp.asarray(theta0, jnp.float32)
+        st = {"it": 0, "theta": np.asarray(theta), "opt": jax.tree.map(np.asarray, opt.init(theta)),
+              "history": [], "candidates": [], "best_val": math.inf, "bad_checks": 0, "stopped": False,
+              "wall_s": 0.0}
+    else:
+        st = ck
+    theta = jnp.asarray(st["theta"])
+    opt_state = jax.tree.map(jnp.asarray, st["opt"])
+    gfn = r.grad_fn()
+    val_ep = r.episodes("val", tc.val_episodes)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+        bar = tqdm(total=tc.iterations, initial=st["it"], desc="gradient", unit="it", dynamic_ncols=True)
+    ratio = tc.temp_end / tc.temp_start
+
+    def validate(th, it):
+        m = r.hard_eval(np.asarray(th), val_ep)
+        j, parts = r.objective_on(m)
+        st["candidates"].append({"it": it, "theta": np.asarray(th, float), "val": j, "parts": parts})
+        if j < st["best_val"] - 1e-9:
+            st["best_val"], st["bad_checks"] = j, 0
+        else:
+            st["bad_checks"] += 1
+        return j
+
+    if st["it"] == 0 and not st["candidates"]:
+        validate(theta, 0)
+    while st["it"] < tc.iterations and not st["stopped"]:
+        it = st["it"]
+        t0 = time.perf_counter()
+        temp = tc.temp_start * ratio ** (it / max(tc.iterations - 1, 1))
+        ep = r.episodes("train", tc.episodes, start=it * tc.episodes)
+        (loss, aux), g = gfn(theta, ep, jnp.float32(temp))
+        if not bool(jnp.all(jnp.isfinite(g))):
+            log(f"iteration {it}: non-finite gradient {np.asarray(g)}; step skipped")
+            g = jnp.zeros_like(g)
+        upd, opt_state = opt.update(g, opt_state, theta)
+        theta = jnp.clip(optax.apply_updates(theta, upd), lo, hi)
+        r.rollout_episodes["train"] += tc.episodes
+        st["it"] = it + 1
+        val = None
+        if st["it"] % tc.val_every == 0 or st["it"] == tc.iterations:
+            val = validate(theta, st["it"])
+            if st["bad_checks"] >= tc.patience:
+                st["stopped"] = True
+        st["wall_s"] += time.perf_counter() - t0
+        row = {"iteration": st["it"], "loss_soft": float(loss), "err_soft": float(aux["err"]),
+               "fail_soft": float(aux["fail"]), "temperature": temp, "lr": float(sched(it)),
+               "grad_norm": float(jnp.linalg.norm(g)), "val_hard": val if val is not None else float("nan"),
+               "episodes_seen": st["it"] * tc.episodes, "wall_s": st["wall_s"]}
+        row.update({f"theta_{n}": float(v) for n, v in zip(r.space.names, np.asarray(theta))})
+        row.update({n: v for n, v in r.space.natural(np.asarray(theta)).items()})
+        st["history"].append(row)
+        st["theta"], st["opt"] = np.asarray(theta), jax.tree.map(np.asarray, opt_state)
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix(loss=f"{float(loss):.4f}", T=f"{temp:.3f}",
+                            val=("-" if val is None else f"{val:.4f}"))
+        if st["it"] % tc.checkpoint_every == 0 or st["stopped"] or st["it"] == tc.iterations:
+            stages.put("gradient_ckpt", st)
+        if stop_after is not None and st["it"] >= stop_after:
+            stages.put("gradient_ckpt", st)
+            if bar is not None:
+                bar.close()
+            raise KeyboardInterrupt(f"stopped after iteration {st['it']} (stop_after)")
+    if bar is not None:
+        bar.close()
+    best = min(st["candidates"], key=lambda c: c["val"])
+    res = {"theta": best["theta"], "val": best["val"], "history": st["history"], "candidates": st["candidates"],
+           "budget_episodes": st["it"] * tc.episodes, "stopped_early": st["stopped"], "wall_s": st["wall_s"]}
+    stages.put("gradient", res)
+    return res
+
+
+def _select_by_val(r: Runner, thetas) -> tuple[np.ndarray, float, list]:
+    val_ep = r.episodes("val", r.tc.val_episodes)
+    vals = [r.objective_on(r.hard_eval(t, val_ep))[0] for t in thetas]
+    i = int(np.argmin(vals))
+    return np.asarray(thetas[i], float), float(vals[i]), vals
+
+
+def random_stage(r: Runner, stages: Stages, theta0, budget: int, n_select: int = 3) -> dict:
+    """Random search: θ uniform in ``θ0 ± rs_box`` (∩ bounds), each on ``baseline_episodes`` fresh training
+    episodes (common per block), the best ``n_select`` by training objective go to validation."""
+    got = stages.get("random")
+    if got is not None:
+        return got
+    tc = r.tc
+    per = tc.baseline_episodes
+    block = max(tc.cma_popsize, 1)
+    n_cand = max((budget // per) // block * block, block)       # whole blocks: one compiled shape
+    rng = np.random.default_rng(r.seeds["baseline"])
+    lo = np.maximum(theta0 - tc.rs_box, r.space.lo)
+    hi = np.minimum(theta0 + tc.rs_box, r.space.hi)
+    thetas = [np.asarray(theta0, float)] + [rng.uniform(lo, hi) for _ in range(n_cand - 1)]
+    ck = stages.get("random_ckpt") or {"train": []}
+    while len(ck["train"]) < n_cand:
+        b0 = len(ck["train"])
+        blk = thetas[b0:b0 + block]
+        ep = r.episodes("baseline", per, start=10_000_000 + b0 * per)
+        ck["train"] += r.hard_eval_many(blk, ep, env=r.train_env_hard)
+        stages.put("random_ckpt", ck)
+    order = np.argsort(ck["train"])[:n_select]
+    theta, val, vals = _select_by_val(r, [thetas[i] for i in order])
+    res = {"theta": theta, "val": val, "val_candidates": vals, "train": ck["train"], "thetas": thetas,
+           "budget_episodes": n_cand * per}
+    stages.put("random", res)
+    return res
+
+
+def cma_stage(r: Runner, stages: Stages, theta0, budget: int) -> dict:
+    """CMA-ES (``cma`` package) on the hard training objective: each generation's population shares
+    ``baseline_episodes`` fresh episodes; candidates = best-ever and the final mean, picked on validation."""
+    import cma
+    got = stages.get("cma")
+    if got is not None:
+        return got
+    tc = r.tc
+    per, pop = tc.baseline_episodes, tc.cma_popsize
+    gens = max(budget // (per * pop), 1)
+    ck = stages.get("cma_ckpt")
+    if ck is None:
+        es = cma.CMAEvolutionStrategy(np.asarray(theta0, float).tolist(), tc.cma_sigma,
+                                      {"popsize": pop, "seed": int(r.seeds["baseline"] % (2 ** 31 - 1)) + 1,
+                                       "bounds": [r.space.lo.tolist(), r.space.hi.tolist()], "verbose": -9})
+        ck = {"gen": 0, "es": es, "best": (math.inf, np.asarray(theta0, float)), "trace": []}
+    es = ck["es"]
+    while ck["gen"] < gens:
+        X = es.ask()
+        ep = r.episodes("baseline", per, start=20_000_000 + ck["gen"] * per)
+        f = r.hard_eval_many(X, ep, env=r.train_env_hard)
+        es.tell(X, f)
+        i = int(np.argmin(f))
+        if f[i] < ck["best"][0]:
+            ck["best"] = (float(f[i]), np.asarray(X[i], float))
+        ck["trace"].append({"gen": ck["gen"] + 1, "best_f": float(min(f)), "mean_f": float(np.mean(f)),
+                            "mean": np.asarray(es.mean, float).tolist()})
+        ck["gen"] += 1
+        stages.put("cma_ckpt", ck)
+    cands = [ck["best"][1], np.asarray(es.mean, float)]
+    theta, val, vals = _select_by_val(r, cands)
+    res = {"theta": theta, "val": val, "val_candidates": vals, "trace": ck["trace"], "budget_episodes": gens * per * pop}
+    stages.put("cma", res)
+    return res
+
+
+def test_stage(r: Runner, stages: Stages, name: str, theta, space: Space | None = None) -> dict:
+    """Hard-law metrics of θ on the shared test episodes (cached per method)."""
+    got = stages.get(f"test_{name}")
+    if got is not None:
+        return got
+    ep = r.episodes("test", r.tc.test_episodes)
+    m = r.hard_eval(theta, ep, space=space)
+    stages.put(f"test_{name}", m)
+    return m
+
+
+def alpha_model_stage(r: Runner, stages: Stages, law: LawConfig) -> dict:
+    """Constant α vs delay-aware α(N) = c α_theory(N) on a wide-delay distribution, each calibrated by the
+    paper's zero-intercept regression on a calibration batch, evaluated on held-out episodes."""
+    from . import rollout
+    got = stages.get("alpha_models")
+    if got is not None:
+        return got
+    tc = r.tc
+    sc = dataclasses.replace(r.sc, delay_steps=tuple(tc.compare_delay_steps))
+    env = rollout.materialize(rollout.make_env(sc, r.base, duration_s=tc.eval_duration_s))
+    const = Space(base=law, names=("d_thr",), alpha_model="constant", table=())
+    cal = r.episodes("calibration", tc.compare_episodes, start=5_000_000, scenario=sc)
+    m = r.hard_eval(const.theta0(law), cal, env=env, space=const)
+    ok = m["estimated"].astype(bool) & ~m["crashed"].astype(bool)
+    alpha, r2 = fit_alpha(m["k_cr_est"][ok], m["scale"][ok])
+    tab = alpha_table(sc, int(sc.delay_steps[1]))
+    c, r2c = fit_alpha(m["k_cr_est"][ok], (tab[np.asarray(m["delay_steps"], int)] * m["scale"])[ok])
+    test = r.episodes("test", tc.compare_episodes, start=5_000_000, scenario=sc)
+    out = {"delay_steps": list(sc.delay_steps), "alpha_const": alpha, "r2_const": r2, "c": c, "r2_delay": r2c,
+           "table": tab.tolist()}
+    law_c = dataclasses.replace(law, alpha=alpha)
+    sp_c = Space(base=law_c, names=("d_thr",), alpha_model="constant", table=())
+    out["constant"] = r.hard_eval(sp_c.theta0(law_c), test, env=env, space=sp_c)
+    sp_d = Space(base=law, names=("alpha",), alpha_model="delay", table=tuple(tab.tolist()))
+    out["delay"] = r.hard_eval(np.log([c]), test, env=env, space=sp_d)
+    stages.put("alpha_models", out)
+    return out
+
+
+def tuned_params_doc(scenario: ScenarioConfig, space: Space, theta, metrics: dict, prov: dict, extra=None) -> dict:
+    """The ``tuned_params.json`` document (loads with ``config.load_law``)."""
+    law = space.law_config(theta)
+    doc = {"law": to_dict(law), "control": scenario.control, "rate_hz": scenario.rate_hz,
+           "vehicle": scenario.vehicle, "metrics": metrics,
+           "provenance": {k: prov[k] for k in ("git_rev", "config_hash", "created")}}
+    if space.alpha_model == "delay":
+        nat = space.natural(theta)
+        doc["alpha_model"] = {"mode": "delay", "c": nat.get("alpha", 1.0),
+                              "alpha_by_delay_steps": [nat.get("alpha", 1.0) * a for a in space.table[:65]],
+                              "note": "alpha(N) = c * alpha_theory(N + N_lag); law.alpha is alpha at the "
+                                      "median table delay"}
+    if extra:
+        doc.update(extra)
+    return doc
