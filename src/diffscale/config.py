@@ -239,6 +239,7 @@ class ScenarioConfig:
     vertical_wind_mps: tuple = (0.0, 0.0)      # vertical mean wind, uniform
     gust_mps: float = 0.0                      # 1-sigma of a first-order (1 s) gust process per axis
     initial_velocity_mps: float = 0.05         # 1-sigma initial velocity disturbance per axis
+    initial_offset_m: float = 0.0              # 1-sigma initial displacement from the hover setpoint per axis
     vo_noise: VONoiseTable | None = None       # calibrated per-distance table; overrides the parametric model
 
     def __post_init__(self):
@@ -268,7 +269,7 @@ class ScenarioConfig:
                                                      lo=0.0 if k == "wind_mps" else None))
         for k in ("vo_velocity_noise_mps", "noise_distance_exponent", "vo_overestimation_mps",
                   "overestimation_distance_exponent", "vo_position_noise_m", "dropout_rate_per_s",
-                  "dropout_duration_s", "gust_mps", "initial_velocity_mps"):
+                  "dropout_duration_s", "gust_mps", "initial_velocity_mps", "initial_offset_m"):
             _check_number(w, k, getattr(self, k), lo=0.0)
         if self.vo_noise is not None and not isinstance(self.vo_noise, VONoiseTable):
             object.__setattr__(self, "vo_noise", _apply(VONoiseTable, "vo_noise", self.vo_noise))

@@ -108,13 +108,14 @@ def make_env(scenario: ScenarioConfig, law_cfg: LawConfig | None = None, *, vehi
 
 def env_init(env: Env, ep: EpisodeParams, lp: L.LawParams) -> EnvState:
     """Initial state of one episode: hovering at the start height with a small velocity disturbance."""
-    qpos = jnp.asarray(env.mj.qpos0, jnp.float32)
+    setpoint = jnp.asarray(env.mj.qpos0[0:3], jnp.float32)
+    qpos = jnp.asarray(env.mj.qpos0, jnp.float32).at[0:3].add(ep.p0_offset_m)
     qvel = jnp.zeros(6, jnp.float32).at[0:3].set(ep.v0_mps)
     hover = env.vehicle.mass_kg * 9.81 / 4
     act = jnp.full((env.mj.na,), hover, jnp.float32)
     pos, vel = qpos[0:3], qvel[0:3]
     sens = sensing.init(ep, pos, vel, env.max_delay)
-    law_state = env.law.init(lp, env.ls, jnp, pos0=pos / ep.scale)
+    law_state = env.law.init(lp, env.ls, jnp, pos0=setpoint / ep.scale)   # the law holds the hover setpoint
     f0 = jnp.float32(0.0)
     met = Metrics(z_ema=pos[2], peak_amp=f0, max_drift=f0, rtf_sq=f0, rtf_n=f0, crashed=jnp.asarray(False),
                   t_rtf=f0)

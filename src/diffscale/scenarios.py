@@ -26,6 +26,7 @@ class EpisodeParams(NamedTuple):
     wind_mps: object              # [3] mean wind
     gust_mps: object              # 1-sigma gust per axis
     v0_mps: object                # [3] initial velocity disturbance
+    p0_offset_m: object           # [3] initial displacement from the hover setpoint
     key: object                   # [2] uint32, the episode's own noise stream
 
 
@@ -46,6 +47,7 @@ def _one(cfg: ScenarioConfig, key) -> EpisodeParams:
     import jax
     import jax.numpy as jnp
     ks = jax.random.split(key, 10)
+    k_off = jax.random.fold_in(key, 11)
     u = lambda k, lo_hi: jax.random.uniform(k, (), minval=lo_hi[0], maxval=lo_hi[1])
     lo, hi = cfg.scale
     scale = jnp.exp(u(ks[0], (np.log(lo), np.log(hi))))                           # log-uniform λ
@@ -66,6 +68,7 @@ def _one(cfg: ScenarioConfig, key) -> EpisodeParams:
         over_mean_mps=over, pos_sigma_m=pos_sigma, dropout_rate_per_s=drop_rate,
         dropout_duration_s=drop_dur, drift_per_s=drift, wind_mps=wind,
         gust_mps=jnp.asarray(cfg.gust_mps, jnp.float32), v0_mps=v0,
+        p0_offset_m=cfg.initial_offset_m * jax.random.normal(k_off, (3,)),
         key=ks[8])
 
 

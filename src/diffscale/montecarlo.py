@@ -1,0 +1,91 @@
+"""Monte-Carlo evaluation of the estimator law over a scenario distribution.
+
+* :func:`evaluate` rolls out episodes ``start .. start+n`` of a seed's stream with the hard law.
+* :func:`fit_alpha` is the paper's zero-intercept regression of K_cr on λ (Fig. 7) with the
+  *centered* R² = 1 − Σ(K − α̂λ)² / Σ(K − K̄)².
+* :func:`paper_law` gives the paper's choices: D_thr = 1.5 m/s² (Fig. 6; thrust mode), the
+  remaining law constants as in :class:`~diffscale.config.LawConfig` (P = 0.3, W = 50 samples = 0.5 s,
+  n = 4, K0 = 1, decrease 5 %/s), and α calibrated as the paper did: the zero-intercept regression
+  over a calibration batch from the same distribution with a different seed.
+* :func:`summarize` gives the headline statistics; crashed/NaN/unestimated episodes count as
+  failures and are excluded from error statistics (they never poison them).
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import Callable
+
+import numpy as np
+
+from .config import LawConfig, ScenarioConfig
+
+# the paper's threshold is for thrust mode (m/s²); velocity mode's D is in m/s (eq. 28) — ours:
+PAPER_D_THR = {"thrust": 1.5, "velocity": 0.3}
+CALIBRATION_SEED_OFFSET = 1_000_003
+
+
+def fit_alpha(k_cr, scale) -> tuple[float, float]:
+    """Zero-intercept least squares ``K = α λ``; returns ``(α̂, centered R²)`` over finite pairs."""
+    k, lam = np.asarray(k_cr, float), np.asarray(scale, float)
+    ok = np.isfinite(k) & np.isfinite(lam)
+    k, lam = k[ok], lam[ok]
+    if len(k) < 2:
+        return float("nan"), float("nan")
+    alpha = float(np.sum(k * lam) / np.sum(lam * lam))
+    ss_res = float(np.sum((k - alpha * lam) ** 2))
+    ss_tot = float(np.sum((k - k.mean()) ** 2))
+    return alpha, (1.0 - ss_res / ss_tot) if ss_tot > 0 else float("nan")
+
+
+def evaluate(scenario: ScenarioConfig, law: LawConfig, episodes: int, seed: int, *, start: int = 0,
+             chunk_size: int | None = None, progress: Callable[[int], None] | None = None,
+             vehicle=None, overrides: dict | None = None) -> dict[str, np.ndarray]:
+    """Per-episode metrics of the hard law (numpy arrays, one entry per episode)."""
+    from . import rollout, scenarios
+    env = rollout.make_env(scenario, law, vehicle=vehicle)
+    ep = scenarios.sample(scenario, seed, episodes, start=start)
+    if overrides:
+        ep = scenarios.with_overrides(ep, **overrides)
+    return rollout.run_batch(env, ep, law, chunk_size=chunk_size, progress=progress)
+
+
+def paper_law(scenario: ScenarioConfig, seed: int, *, calibration_episodes: int = 256, base: LawConfig | None = None,
+              chunk_size: int | None = None, progress=None) -> tuple[LawConfig, dict]:
+    """The paper's parameters with α fitted on a calibration batch (seed + offset). Returns (law, info)."""
+    base = base or LawConfig()
+    law = dataclasses.replace(base, d_thr=PAPER_D_THR[scenario.control])
+    cal = evaluate(scenario, law, calibration_episodes, seed + CALIBRATION_SEED_OFFSET, chunk_size=chunk_size,
+                   progress=progress)
+    ok = cal["estimated"].astype(bool)
+    alpha, r2 = fit_alpha(cal["k_cr_est"][ok], cal["scale"][ok])
+    if not np.isfinite(alpha) or alpha <= 0:
+        raise RuntimeError(f"alpha calibration failed: only {int(ok.sum())} of {len(ok)} calibration "
+                           "episodes produced an estimate")
+    return dataclasses.replace(law, alpha=alpha), {"alpha_fit": alpha, "r2_zero_intercept": r2,
+                                                   "calibration_episodes": calibration_episodes,
+                                                   "calibration_seed": seed + CALIBRATION_SEED_OFFSET}
+
+
+def summarize(ep: dict[str, np.ndarray]) -> dict:
+    """Headline statistics of an :func:`evaluate` result."""
+    n = len(ep["scale"])
+    ok = ep["estimated"].astype(bool) & ~ep["crashed"].astype(bool) & np.isfinite(ep["scale_error"])
+    err = np.abs(ep["scale_error"][ok])
+    alpha, r2 = fit_alpha(ep["k_cr_est"][ok], ep["scale"][ok])
+    q = lambda a, p: float(np.percentile(a, p)) if len(a) else float("nan")
+    return {
+        "episodes": int(n),
+        "valid_episodes": int(ok.sum()),
+        "failure_rate": float(1.0 - ok.mean()) if n else float("nan"),
+        "crash_rate": float(np.mean(ep["crashed"])) if n else float("nan"),
+        "median_abs_scale_error": q(err, 50),
+        "mean_abs_scale_error": float(err.mean()) if len(err) else float("nan"),
+        "p90_abs_scale_error": q(err, 90),
+        "median_scale_error": q(ep["scale_error"][ok], 50),
+        "r2_zero_intercept": r2,
+        "alpha_fit": alpha,
+        "median_t_est_s": q(ep["t_est_s"][ok], 50),
+        "median_peak_amp_m": q(ep["peak_amp_m"][ok], 50),
+        "median_drift_xy_m": q(ep["drift_xy_m"][ok], 50),
+        "median_rtf_rmse_m": q(ep["rtf_rmse_m"][ok & np.isfinite(ep["rtf_rmse_m"])], 50),
+    }
