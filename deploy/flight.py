@@ -330,7 +330,7 @@ class Flight:
         est = self.est
         s = dict(self.meta)
         s.update(artifact=self.art.path, artifact_sha256=self.art.sha256, control=self.art.control,
-                 rate_hz=self.art.rate_hz, alpha=self.art.law.alpha, vehicle_kind=getattr(self.vehicle, "kind", "?"),
+                 rate_hz=self.art.rate_hz, alpha=self.art.law.alpha, d_thr=self.art.law.d_thr, vehicle_kind=getattr(self.vehicle, "kind", "?"),
                  refused=self.refused, ended_by=self.ended_by,
                  failsafes=[ev.as_dict() for ev in self.safety.events],
                  events=[ev.as_dict() for ev in self.events],

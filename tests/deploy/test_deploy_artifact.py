@@ -1,0 +1,128 @@
+"""Artifact freeze/load: round trip, checksum, schema version, types, ranges, mismatch refusals."""
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from deploy.artifact import ArtifactError, check_matches, load_artifact, mass_class
+from deploy.freeze import freeze, provisional_tuned
+
+ROOT = Path(__file__).resolve().parents[2]
+DEFAULT = ROOT / "deploy" / "estimator_default.json"
+
+
+@pytest.fixture()
+def frozen(tmp_path):
+    tuned = provisional_tuned()
+    tp = tmp_path / "tuned_params.json"
+    tp.write_text(json.dumps(tuned))
+    out = tmp_path / "estimator.json"
+    freeze(tp, out)
+    return out
+
+
+def _edit(path, fn, *, rehash=True):
+    from deploy.artifact import checksum
+    obj = json.loads(path.read_text())
+    fn(obj)
+    if rehash:
+        obj["sha256"] = checksum(obj)
+    path.write_text(json.dumps(obj))
+
+
+def test_round_trip_keeps_every_law_parameter_with_units(frozen):
+    art = load_artifact(frozen)
+    obj = json.loads(frozen.read_text())
+    assert set(obj["law"]) == set(obj["units"])
+    assert obj["units"]["d_thr"] == "m/s^2" and obj["units"]["decrease_rate_per_s"] == "1/s"
+    assert art.control == "thrust" and art.rate_hz == 100.0 and art.vehicle["mass_class"] == "small"
+    assert {"git_rev", "config_hash", "frozen_at"} <= set(art.provenance)
+    assert art.provenance["provisional"] is True
+
+
+def test_shipped_default_artifact_loads():
+    art = load_artifact(DEFAULT)
+    assert art.provenance.get("provisional") is True      # until the tuning job re-freezes it
+
+
+def test_corrupted_bytes_refused(frozen):
+    frozen.write_text(frozen.read_text()[:-40])
+    with pytest.raises(ArtifactError, match="not valid JSON"):
+        load_artifact(frozen)
+
+
+def test_edited_value_fails_checksum(frozen):
+    _edit(frozen, lambda o: o["law"].__setitem__("alpha", 99.0), rehash=False)
+    with pytest.raises(ArtifactError, match="sha256 .* does not match"):
+        load_artifact(frozen)
+
+
+@pytest.mark.parametrize("edit, message", [
+    (lambda o: o.__setitem__("schema_version", 2), r"schema_version = 2: this runtime reads version 1"),
+    (lambda o: o["law"].__setitem__("alpha", -3.0), r"law.alpha = -3.0: expected > 0"),
+    (lambda o: o["law"].__setitem__("window_samples", 2.5), r"law.window_samples = 2.5: expected an integer"),
+    (lambda o: o["law"].pop("p_gain"), r"law.p_gain is missing"),
+    (lambda o: o["limits"].__setitem__("max_tilt_rad", 2.0), r"limits.max_tilt_rad \[rad\] = 2.0: expected <= 0.8"),
+    (lambda o: o.__setitem__("control", "attitude"), r"control = 'attitude'"),
+    (lambda o: o["vehicle"].__setitem__("mass_class", "large"), r"vehicle.mass_class = 'large'"),
+    (lambda o: o.__setitem__("extra", 1), r"key 'extra' is unknown"),
+])
+def test_bad_content_refused_naming_the_key(frozen, edit, message):
+    _edit(frozen, edit)
+    with pytest.raises(ArtifactError, match=message):
+        load_artifact(frozen)
+
+
+def test_mismatch_refused(frozen):
+    art = load_artifact(frozen)
+    with pytest.raises(ArtifactError, match="control = 'thrust' but the vehicle flies control = 'velocity'"):
+        check_matches(art, control="velocity", rate_hz=100.0)
+    with pytest.raises(ArtifactError, match="rate_hz = 100.0 but the control loop runs at 50.0 Hz"):
+        check_matches(art, control="thrust", rate_hz=50.0)
+    with pytest.raises(ArtifactError, match="mass_class = 'small' but this vehicle .* is 'medium'"):
+        check_matches(art, control="thrust", rate_hz=100.0, mass_kg=1.5)
+    assert mass_class(0.42) == "small"
+
+
+def test_freeze_cli(tmp_path):
+    tp = tmp_path / "tuned_params.json"
+    r = subprocess.run([sys.executable, "-m", "deploy.freeze", "--write-provisional", str(tp)], cwd=ROOT,
+                       capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    out = tmp_path / "estimator.json"
+    r = subprocess.run([sys.executable, "-m", "deploy.freeze", str(tp), "--out", str(out)], cwd=ROOT,
+                       capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    load_artifact(out)
+    bad = json.loads(tp.read_text())
+    bad["law"]["d_thr"] = "high"
+    tp.write_text(json.dumps(bad))
+    r = subprocess.run([sys.executable, "-m", "deploy.freeze", str(tp), "--out", str(tmp_path / "x.json")], cwd=ROOT,
+                       capture_output=True, text=True)
+    assert r.returncode == 2 and "law.d_thr = 'high'" in r.stderr
+    assert not (tmp_path / "x.json").exists()
+
+
+@pytest.mark.parametrize("case", ["corrupted", "mismatched_rate", "mismatched_mode"])
+def test_fly_refuses_to_arm(tmp_path, frozen, case):
+    args = ["--artifact", str(frozen)]
+    if case == "corrupted":
+        _edit(frozen, lambda o: o["law"].__setitem__("k0", 3.0), rehash=False)
+        expect = "does not match the content"
+    elif case == "mismatched_rate":
+        args += ["--rate-hz", "50"]
+        expect = "rate_hz = 100.0 but the control loop runs at 50.0 Hz"
+    else:
+        args += ["--vehicle-control", "velocity"]
+        expect = "control = 'thrust' but the vehicle flies control = 'velocity'"
+    log = tmp_path / "log"
+    r = subprocess.run([sys.executable, str(ROOT / "deploy" / "fly.py"), "--vehicle", "sim", *args, "--log", str(log)],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2, r.stderr[-2000:]
+    assert expect in r.stderr
+    s = json.loads((log / "summary.json").read_text())
+    assert expect in s["refused"]
+    events = [json.loads(x)["name"] for x in (log / "events.jsonl").read_text().splitlines()]
+    assert "refused_to_arm" in events and "mode" not in events     # never armed, never took off
