@@ -33,8 +33,7 @@ last checkpoint (:func:`run`) with the same numbers.
 from __future__ import annotations
 
 import dataclasses
-import io as _io
-import json
+import functools
 import math
 import pickle
 import time
@@ -283,7 +282,6 @@ class Runner:
             scenario, train_law, duration_s=tc.train_duration_s,
             law_impl=SurrogateLaw(tc.surrogate_mode, tc.temp_start)))
         self._eps = {}
-        self._grad_fn = None
         self.rollout_episodes = {"train": 0, "eval": 0}   # bookkeeping for episodes/s
 
     def episodes(self, stream: str, n: int, start: int = 0, scenario=None):
@@ -324,12 +322,16 @@ class Runner:
 
     # ------------------------------------------------------------------ gradients
     def grad_fn(self):
-        if self._grad_fn is None:
-            import jax
-            f = soft_objective_fn(self.train_env_soft, self.space, self.tc.weights, self.tc.train_duration_s,
-                                  self.tc.remat_ticks)
-            self._grad_fn = jax.jit(jax.value_and_grad(f, has_aux=True))
-        return self._grad_fn
+        """``jit(value_and_grad(J_soft))``, shared by every Runner with the same env/space (one compile)."""
+        return _grad_fn(self.train_env_soft, self.space, self.tc.weights, self.tc.train_duration_s,
+                        self.tc.remat_ticks)
+
+
+@functools.lru_cache(maxsize=8)
+def _grad_fn(env, space, weights, t_max_s, remat_ticks):
+    import jax
+    f = soft_objective_fn(env, space, weights, t_max_s, remat_ticks)
+    return jax.jit(jax.value_and_grad(f, has_aux=True))
 
 
 # =========================================================================== checkpoints
@@ -610,3 +612,126 @@ def tuned_params_doc(scenario: ScenarioConfig, space: Space, theta, metrics: dic
     if extra:
         doc.update(extra)
     return doc
+
+
+# =========================================================================== orchestration
+def distance_bands(m: dict, edges=(2.0, 3.0, 4.0, 5.0, 6.0)) -> list[dict]:
+    """Median |scale error| and failure rate per scene-distance band."""
+    from .montecarlo import summarize
+    out = []
+    d = np.asarray(m["scene_distance_m"])
+    for lo, hi in zip(edges[:-1], edges[1:]):
+        sel = (d >= lo) & (d < hi if hi < edges[-1] else d <= hi)
+        if sel.any():
+            s = summarize({k: np.asarray(v)[sel] for k, v in m.items()})
+            out.append({"band_m": [lo, hi], "episodes": int(sel.sum()), "median_abs_scale_error":
+                        s["median_abs_scale_error"], "failure_rate": s["failure_rate"]})
+    return out
+
+
+def method_summary(r: Runner, m: dict) -> dict:
+    from .montecarlo import summarize
+    s = summarize(m)
+    j, parts = r.objective_on(m)
+    s.update({"objective": j, "objective_parts": parts})
+    return s
+
+
+def run(scenario: ScenarioConfig, tc: TuneConfig, out, *, base: LawConfig | None = None, resume: bool = False,
+        argv=None, progress: bool = True, stop_after: int | None = None, log: Callable[[str], None] = print,
+        report: bool = True) -> dict:
+    """The whole tuning job; writes ``out/`` (see ``sweeps/tune_thresholds.py``). Returns the results."""
+    t_start = time.perf_counter()
+    base = base or LawConfig()
+    out = Path(out)
+    cfg = {"scenarios": scenario.to_dict(), "law_base": to_dict(base), "tune": tc.to_dict()}
+    prov = dio.write_resolved_config(out, cfg, argv)
+    stages = Stages(out, resume, prov["config_hash"])
+    r = Runner(scenario, base, tc)
+    stamps = {}
+
+    log("[1/6] paper defaults: alpha calibration (zero-intercept regression)")
+    paper = paper_stage(r, stages)
+    log(f"      alpha_fit = {paper['alpha_fit']:.3f}, R^2 = {paper['r2_zero_intercept']:.3f}")
+    theta0 = paper["theta"]
+    log(f"[2/6] gradient descent ({tc.surrogate_mode}, alpha model {tc.alpha_model}): "
+        f"{tc.iterations} x {tc.episodes} episodes of {tc.train_duration_s:g} s")
+    grad = gradient_stage(r, stages, theta0, progress=progress, stop_after=stop_after, log=log)
+    stamps["tuned_params_s"] = time.perf_counter() - t_start
+    budget = int(grad["budget_episodes"])
+    res = {"paper": paper, "gradient": grad}
+    if "random" in tc.baselines:
+        log(f"[3/6] random search, {budget} episodes")
+        res["random"] = random_stage(r, stages, theta0, budget)
+    if "cma" in tc.baselines:
+        log(f"[4/6] CMA-ES, {budget} episodes")
+        res["cma"] = cma_stage(r, stages, theta0, budget)
+    log(f"[5/6] hard-law test on {tc.test_episodes} held-out episodes")
+    paper_space = Space(base=paper["law"], names=("d_thr",), alpha_model="constant", table=())
+    tests = {"paper": test_stage(r, stages, "paper", paper_space.theta0(paper["law"]), paper_space)}
+    for name in ("random", "cma", "gradient"):
+        if name in res:
+            tests[name] = test_stage(r, stages, name, res[name]["theta"])
+    summaries = {k: method_summary(r, m) for k, m in tests.items()}
+    for k, s in summaries.items():
+        s["distance_bands"] = distance_bands(tests[k])
+        s["budget_episodes"] = res[k].get("budget_episodes", tc.calibration_episodes) if k != "paper" else \
+            tc.calibration_episodes
+        s["params"] = (paper_space.natural(paper_space.theta0(paper["law"])) | {"alpha": paper["alpha_fit"]}
+                       if k == "paper" else r.space.natural(res[k]["theta"]))
+        if k != "paper":
+            s["val_objective"] = res[k]["val"]
+    alpha_cmp = None
+    if tc.compare_alpha_models:
+        log(f"[6/6] alpha model comparison on delay_steps = {list(tc.compare_delay_steps)}")
+        alpha_cmp = alpha_model_stage(r, stages, r.space.law_config(grad["theta"]))
+    wall = time.perf_counter() - t_start
+    n_ep = r.rollout_episodes
+    timings = {"wall_s": wall, "wall_to_tuned_params_s": stamps["tuned_params_s"],
+               "gradient_wall_s": grad["wall_s"],
+               "episodes_simulated_this_process": dict(n_ep),
+               "episodes_per_s": (n_ep["train"] + n_ep["eval"]) / wall if wall > 0 else float("nan"),
+               "resumed": bool(resume), "devices": _devices()}
+    # outputs
+    metrics = {k: v for k, v in summaries["gradient"].items()}
+    paper_med = summaries["paper"]["median_abs_scale_error"]
+    metrics["reduction_vs_paper"] = 1.0 - metrics["median_abs_scale_error"] / paper_med if paper_med else None
+    metrics["test_episodes"] = tc.test_episodes
+    doc = tuned_params_doc(scenario, r.space, grad["theta"], metrics, prov,
+                           extra={"method": "gradient", "objective": "see diffscale.tune"})
+    dio.write_json_atomic(out / "tuned_params.json", doc)
+    for k in ("random", "cma"):
+        if k in res:
+            dio.write_json_atomic(out / f"params_{k}.json", tuned_params_doc(scenario, r.space, res[k]["theta"],
+                                                                             summaries[k], prov, {"method": k}))
+    dio.write_json_atomic(out / "params_paper.json", {
+        "law": to_dict(paper["law"]), "control": scenario.control, "rate_hz": scenario.rate_hz,
+        "vehicle": scenario.vehicle, "metrics": summaries["paper"], "method": "paper",
+        "provenance": {k: prov[k] for k in ("git_rev", "config_hash", "created")}})
+    hist = grad["history"]
+    if hist:
+        dio.write_csv_atomic(out / "history.csv", {k: np.array([h[k] for h in hist]) for k in hist[0]})
+    for k, m in tests.items():
+        dio.write_csv_atomic(out / f"test_episodes_{k}.csv", {kk: np.asarray(v) for kk, v in m.items()})
+    summary = {"methods": summaries, "timings": timings,
+               "alpha_models": None if alpha_cmp is None else _alpha_cmp_summary(alpha_cmp)}
+    dio.write_json_atomic(out / "summary.json", summary)
+    dio.write_json_atomic(out / "timings.json", timings)
+    result = {"res": res, "tests": tests, "summaries": summaries, "alpha_models": alpha_cmp, "timings": timings,
+              "space": r.space, "config": cfg, "provenance": prov}
+    if report:
+        from .tune_report import write_report
+        write_report(out, result)
+    return result
+
+
+def _alpha_cmp_summary(a: dict) -> dict:
+    from .montecarlo import summarize
+    return {"delay_steps": a["delay_steps"], "alpha_const": a["alpha_const"], "r2_const": a["r2_const"],
+            "c": a["c"], "r2_delay": a["r2_delay"],
+            "constant": summarize(a["constant"]), "delay": summarize(a["delay"])}
+
+
+def _devices() -> list[str]:
+    import jax
+    return [str(d.device_kind) for d in jax.local_devices()]

@@ -1,0 +1,77 @@
+"""Tune the estimator law's D_thr, P, α (and K0, decrease rate) by gradient descent through MJX rollouts.
+
+    python sweeps/tune_thresholds.py [--scenarios FILE.toml] [--episodes N] [--iterations K] [--seed S]
+                                     [--out DIR] [--resume] [--preset cpu|gpu] [--alpha-model constant|delay]
+
+Compares against the paper's defaults, random search and CMA-ES at the same rollout budget and evaluates
+every method with the hard law on the same held-out episodes. Writes ``DIR/tuned_params.json`` (loads with
+``diffscale.config.load_law`` and ``sweeps/monte_carlo.py --params``), ``history.csv``, ``report.html``,
+``summary.json``, ``timings.json``, ``config.json`` + ``provenance.json``; ``DIR/state/`` holds the
+checkpoints that ``--resume`` continues from. The embedded default (``--preset cpu``) finishes in about
+15 minutes on a 2-core CPU; ``--preset gpu`` runs thousands of episodes on one GPU.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import sys
+from pathlib import Path
+
+
+def parse_args(argv):
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--scenarios", help="scenario TOML (default: the embedded default distribution)")
+    p.add_argument("--law", help="base law parameters (JSON/TOML; structural W, n, timeout... come from here)")
+    p.add_argument("--preset", choices=("cpu", "gpu"), default="cpu")
+    p.add_argument("--episodes", type=int, help="training episodes per gradient iteration")
+    p.add_argument("--iterations", type=int, help="gradient iterations")
+    p.add_argument("--test-episodes", type=int, help="held-out test episodes (hard law)")
+    p.add_argument("--val-episodes", type=int)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", default="runs/tune")
+    p.add_argument("--resume", action="store_true", help="continue an interrupted run in --out")
+    p.add_argument("--alpha-model", choices=("constant", "delay"), help="α constant or α(N) = c·α_theory(N)")
+    p.add_argument("--mode", choices=("soft", "st"), help="surrogate: smooth or straight-through")
+    p.add_argument("--no-compare-alpha", action="store_true", help="skip the α-model comparison")
+    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--jax-cache", default=os.environ.get("DIFFSCALE_JAX_CACHE", "~/.cache/diffscale/jax"),
+                   help="persistent XLA compilation cache ('' disables)")
+    return p.parse_args(argv)
+
+
+def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    a = parse_args(argv)
+    if a.jax_cache:
+        import jax
+        jax.config.update("jax_compilation_cache_dir", str(Path(a.jax_cache).expanduser()))
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 2.0)
+    from diffscale import config, tune
+    try:
+        scenario = config.load_scenarios(a.scenarios)
+        base = config.load_law(a.law) if a.law else config.LawConfig()
+        over = {k: v for k, v in (("episodes", a.episodes), ("iterations", a.iterations),
+                                   ("test_episodes", a.test_episodes), ("val_episodes", a.val_episodes),
+                                   ("alpha_model", a.alpha_model), ("surrogate_mode", a.mode)) if v is not None}
+        over["seed"] = a.seed
+        if a.no_compare_alpha:
+            over["compare_alpha_models"] = False
+        tc = dataclasses.replace(tune.PRESETS[a.preset], **over)
+    except (config.ConfigError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    out = Path(a.out)
+    res = tune.run(scenario, tc, out, base=base, resume=a.resume, argv=["sweeps/tune_thresholds.py", *argv],
+                   progress=not a.no_progress)
+    from diffscale.tune_report import markdown_table
+    print(markdown_table(res["summaries"]))
+    t = res["timings"]
+    print(f"wall {t['wall_s']:.0f} s (tuned params after {t['wall_to_tuned_params_s']:.0f} s), "
+          f"{t['episodes_per_s']:.1f} episodes/s; wrote {out / 'tuned_params.json'}, {out / 'report.html'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

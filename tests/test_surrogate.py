@@ -1,0 +1,91 @@
+"""The surrogate law reproduces the hard law as the temperature goes to zero (and exactly in
+straight-through mode), open-loop on input sequences and closed-loop in MJX rollouts."""
+import numpy as np
+import pytest
+
+jax = pytest.importorskip("jax")
+import jax.numpy as jnp  # noqa: E402
+
+from diffscale import config, law as L, rollout, scenarios, surrogate as S  # noqa: E402
+
+LAW = config.LawConfig(alpha=10.0, window_samples=20, n_windows=2, n_windows_stable=2, timeout_s=30.0)
+STATIC = L.static_from_config(LAW, control="thrust", dt_s=0.01, mass_kg=0.42, max_thrust_n=10.0,
+                              max_tilt_rad=0.35)
+LP = rollout.law_params(LAW)
+
+
+def _sequences():
+    """Vertical VO velocities that exercise: noise only (timeout), one burst (detect, recover),
+    a growing oscillation, and a burst that straddles window boundaries."""
+    rng = np.random.default_rng(0)
+    T = 3000
+    t = np.arange(T) * 0.01
+    noise = 0.02 * rng.standard_normal(T)
+    burst = noise + 0.3 * np.sin(2 * np.pi * 3 * t) * ((t > 8) & (t < 14))
+    growing = noise + 0.02 * np.exp(0.25 * t).clip(0, 40) * np.sin(2 * np.pi * 2.5 * t) * (t < 16)
+    late = noise + 0.5 * np.sin(2 * np.pi * 4 * t) * ((t > 12.1) & (t < 12.9))
+    return {"noise": noise, "burst": burst, "growing": growing, "late": late}
+
+
+def _run(impl, v, temp=None):
+    f = jax.jit(lambda v, temp: S.run_law_sequence(impl, LP, STATIC, v, temp=temp))
+    return f(jnp.asarray(v, jnp.float32), jnp.float32(1.0 if temp is None else temp))
+
+
+@pytest.mark.parametrize("name", list(_sequences()))
+@pytest.mark.parametrize("mode,temp,rtol", [("soft", 1e-5, 1e-3), ("st", 0.2, 1e-6)])
+def test_limit_reproduces_hard_law_open_loop(name, mode, temp, rtol):
+    v = _sequences()[name]
+    sh, (kh, ph, dh) = _run(None, v)
+    ss, (ks, ps, ds) = _run(S.SurrogateLaw(mode), v, temp)
+    # same phase switches at the same ticks, same gains, same K_cr
+    np.testing.assert_array_equal(np.asarray(ph), np.asarray(ps))
+    np.testing.assert_allclose(np.asarray(ks), np.asarray(kh), rtol=rtol)
+    assert int(ss.phase) == int(sh.phase)
+    for a, b in ((ss.k_up, sh.k_up), (ss.k_down, sh.k_down), (ss.k_cr, 0.5 * (sh.k_up + sh.k_down))):
+        np.testing.assert_allclose(float(a), float(b), rtol=rtol, atol=1e-6)
+    if int(sh.phase) == L.DONE:
+        assert abs(float(ss.t_est_s) - float(sh.t_est_s)) < 1e-3
+    np.testing.assert_allclose(float(ss.scale_est), float(sh.scale_est), rtol=rtol)
+
+
+def test_sequences_cover_both_outcomes():
+    """The sequences above hit detection + recovery and also a timeout (so the test means something)."""
+    phases = {name: int(_run(None, v)[0].phase) for name, v in _sequences().items()}
+    assert phases["noise"] == L.FAILED
+    assert phases["burst"] == L.DONE
+
+
+def test_soft_weights_are_a_partition_and_smooth():
+    v = _sequences()["burst"]
+    ss, _ = _run(S.SurrogateLaw("soft"), v, 0.3)
+    total = float(ss.w_rise + ss.w_fall + ss.w_done)
+    assert abs(total - 1.0) < 1e-5
+    # at a finite temperature the end gains are averages over several ticks, not the hard picks
+    sh, _ = _run(None, v)
+    assert float(ss.k_up) != float(sh.k_up)
+
+
+def test_gradient_flows_through_latches():
+    v = jnp.asarray(_sequences()["burst"], jnp.float32)
+
+    def k_cr(theta):
+        lp = LP._replace(d_thr=jnp.exp(theta[0]), decrease_rate_per_s=jnp.exp(theta[1]))
+        s, _ = S.run_law_sequence(S.SurrogateLaw("soft"), lp, STATIC, v, temp=0.2)
+        return s.k_cr
+
+    g = jax.grad(k_cr)(jnp.log(jnp.array([LAW.d_thr, LAW.decrease_rate_per_s], jnp.float32)))
+    assert np.all(np.isfinite(np.asarray(g)))
+    assert float(jnp.abs(g[1])) > 0          # a faster decrease lowers k_down
+
+
+def test_rollout_metrics_match_hard_law_at_zero_temperature():
+    sc = config.ScenarioConfig(duration_s=8.0)
+    law = config.LawConfig(alpha=10.0, window_samples=20, n_windows=2, n_windows_stable=2, timeout_s=8.0)
+    ep = scenarios.sample(sc, 3, 4)
+    hard = rollout.run_batch(rollout.make_env(sc, law), ep, law)
+    soft = rollout.run_batch(rollout.make_env(sc, law, law_impl=S.SurrogateLaw("soft", 1e-6)), ep, law)
+    assert np.isfinite(hard["k_cr_est"]).sum() >= 2          # some episodes estimate within 8 s
+    for k in ("k_up", "k_down", "k_cr_est", "scale_error", "t_est_s", "peak_amp_m", "n_adapt"):
+        np.testing.assert_allclose(soft[k], hard[k], rtol=2e-3, atol=1e-4, err_msg=k)
+    np.testing.assert_array_equal(soft["estimated"], hard["estimated"])

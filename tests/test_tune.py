@@ -1,0 +1,116 @@
+"""Tuning: gradient through the MJX rollouts vs central finite differences, the objective, the
+parameter space, tuned_params.json and resume-after-interrupt (small batches on CPU)."""
+import dataclasses
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+jax = pytest.importorskip("jax")
+import jax.numpy as jnp  # noqa: E402
+
+from diffscale import config, tune  # noqa: E402
+
+LAW = config.LawConfig(alpha=10.0, window_samples=10, n_windows=2, n_windows_stable=2, timeout_s=3.0)
+SC = config.ScenarioConfig(duration_s=3.0)
+TC = tune.TuneConfig(episodes=4, iterations=4, train_duration_s=3.0, eval_duration_s=3.0, val_episodes=4,
+                     test_episodes=8, calibration_episodes=16, eval_chunk=8, baseline_episodes=2, cma_popsize=4,
+                     val_every=2, checkpoint_every=1, remat_ticks=100, compare_episodes=8,
+                     compare_delay_steps=(0, 6), baselines=(), compare_alpha_models=False, temp_start=0.3,
+                     temp_end=0.2)
+
+
+@pytest.fixture(scope="module")
+def runner():
+    return tune.Runner(SC, LAW, TC)
+
+
+def test_space_roundtrip_and_bounds(runner):
+    sp = runner.space
+    th = sp.theta0(LAW)
+    law = sp.law_config(th)
+    for k in config.TUNABLE:
+        assert math.isclose(getattr(law, k), getattr(LAW, k), rel_tol=1e-9)
+    assert np.all(sp.lo < th) and np.all(th < sp.hi)
+    lp = sp.law_params(th, np.array([3, 4, 5]), np)
+    assert lp.alpha.shape == (3,) and np.allclose(lp.alpha, LAW.alpha)
+
+
+def test_delay_alpha_model_follows_theory():
+    """α(N) = c α_theory(N + N_lag) falls with delay as eq. 20 does."""
+    tab = tune.alpha_table(config.ScenarioConfig(), 12)
+    assert np.all(np.diff(tab) < 0)
+    from diffscale.theory import alpha_prediction
+    assert math.isclose(tab[3], alpha_prediction(mass_kg=0.42, ts_s=0.01, delay_steps=5), rel_tol=1e-12)
+    sp = tune.make_space(config.ScenarioConfig(), LAW, dataclasses.replace(TC, alpha_model="delay"))
+    lp = sp.law_params(np.log([1.5, 0.3, 2.0, 1.0, 0.05]), np.array([0, 3]), np)
+    assert np.allclose(lp.alpha, 2.0 * tab[[0, 3]])
+
+
+def test_hard_objective_counts_failures():
+    w = tune.ObjectiveWeights()
+    m = {"estimated": np.array([1, 1, 0, 1], bool), "crashed": np.array([0, 0, 0, 1], bool),
+         "scale_error": np.array([0.1, -0.1, np.nan, 0.0]), "t_est_s": np.array([10.0, 20.0, np.nan, 5.0]),
+         "peak_amp_m": np.array([0.01, 0.02, 0.03, 0.5])}
+    j, parts = tune.hard_objective(m, w, 40.0)
+    assert parts["fail"] == 0.5
+    le = math.log(1.1) ** 2 + math.log(0.9) ** 2
+    assert math.isclose(parts["err"], le / 4, rel_tol=1e-9)
+    assert math.isclose(parts["time"], (10 + 20 + 40 + 40) / 40 / 4)
+    assert math.isclose(j, parts["err"] + w.failure * 0.5 + w.time * parts["time"] + w.amp * parts["amp"])
+
+
+def test_gradient_matches_central_differences(runner):
+    """d J_soft / dθ_i from backprop through the checkpointed MJX scan vs central differences of the same
+    smoothed objective (float32, step 0.02 in log units): relative error <= 10 % per component."""
+    g_fn = runner.grad_fn()
+    th = jnp.asarray(runner.space.theta0(LAW), jnp.float32)
+    ep = runner.episodes("train", TC.episodes)
+    temp = jnp.float32(0.3)
+    (j0, _), g = g_fn(th, ep, temp)
+    g = np.asarray(g, float)
+    assert np.all(np.isfinite(g))
+    h = 0.02
+    checked = 0
+    for i, name in enumerate(runner.space.names):
+        if abs(g[i]) < 1e-3 * np.abs(g).max():
+            continue   # a (near-)zero component: FD is pure round-off there
+        e = jnp.zeros_like(th).at[i].set(h)
+        jp = float(g_fn(th + e, ep, temp)[0][0])
+        jm = float(g_fn(th - e, ep, temp)[0][0])
+        fd = (jp - jm) / (2 * h)
+        assert abs(fd - g[i]) <= 0.10 * abs(fd), f"{name}: backprop {g[i]:.6g} vs central FD {fd:.6g}"
+        checked += 1
+    assert checked >= 3
+
+
+def _read_history(out):
+    from diffscale.io import read_csv
+    return read_csv(Path(out) / "history.csv")
+
+
+def test_resume_after_interrupt_gives_the_same_run(tmp_path):
+    ref = tune.run(SC, TC, tmp_path / "ref", base=LAW, progress=False, log=lambda s: None, report=False)
+    with pytest.raises(KeyboardInterrupt):
+        tune.run(SC, TC, tmp_path / "cut", base=LAW, progress=False, stop_after=2, log=lambda s: None,
+                 report=False)
+    assert not (tmp_path / "cut" / "tuned_params.json").exists()
+    ck = tune.Stages(tmp_path / "cut", True, json.loads((tmp_path / "cut" / "provenance.json").read_text())
+                     ["config_hash"]).get("gradient_ckpt")
+    assert ck["it"] == 2                       # work before the interruption was kept
+    res = tune.run(SC, TC, tmp_path / "cut", base=LAW, resume=True, progress=False, log=lambda s: None,
+                   report=False)
+    np.testing.assert_array_equal(res["res"]["gradient"]["theta"], ref["res"]["gradient"]["theta"])
+    h_ref, h_cut = _read_history(tmp_path / "ref"), _read_history(tmp_path / "cut")
+    for k in ("loss_soft", "d_thr", "alpha", "val_hard"):
+        np.testing.assert_array_equal(h_cut[k], h_ref[k])
+    # tuned_params.json loads as a LawConfig with the tuned values and carries held-out metrics
+    doc = json.loads((tmp_path / "cut" / "tuned_params.json").read_text())
+    law = config.load_law(tmp_path / "cut" / "tuned_params.json")
+    th = res["res"]["gradient"]["theta"]
+    assert math.isclose(law.d_thr, float(np.exp(th[0])), rel_tol=1e-6)
+    assert {"git_rev", "config_hash", "created"} <= set(doc["provenance"])
+    assert doc["metrics"]["episodes"] == TC.test_episodes
+    assert (tmp_path / "cut" / "config.json").exists()
