@@ -89,3 +89,69 @@ def summarize(ep: dict[str, np.ndarray]) -> dict:
         "median_drift_xy_m": q(ep["drift_xy_m"][ok], 50),
         "median_rtf_rmse_m": q(ep["rtf_rmse_m"][ok & np.isfinite(ep["rtf_rmse_m"])], 50),
     }
+
+
+def resolve_law(spec: str | None, scenario: ScenarioConfig, seed: int, *, calibration_episodes: int = 256,
+                chunk_size: int | None = None, progress=None) -> tuple[LawConfig, dict]:
+    """``spec`` = ``"paper"`` (or None), or a path to ``tuned_params.json`` / a law TOML."""
+    from .config import load_law
+    if spec in (None, "paper"):
+        return paper_law(scenario, seed, calibration_episodes=calibration_episodes, chunk_size=chunk_size,
+                         progress=progress)
+    return load_law(spec), {"params_file": str(spec)}
+
+
+def run_to_dir(out, scenario: ScenarioConfig, law: LawConfig, *, episodes: int, seed: int, chunk_size: int = 512,
+               law_info: dict | None = None, argv: list[str] | None = None, progress_factory=None) -> dict:
+    """Evaluate ``episodes`` episodes in resumable chunks and write ``out``.
+
+    ``out`` receives ``episodes.csv``, ``summary.json``, figures, ``report.html``, ``config.json`` and
+    ``provenance.json``. Finished chunks are kept in ``out/chunks/`` (atomic ``.npz``), keyed by the
+    config hash, so an interrupted run picks up where it stopped; same seed, same numbers.
+    """
+    import time
+    from pathlib import Path
+    from . import io as dio
+    from .config import to_dict
+    out = Path(out)
+    config = {"scenarios": scenario.to_dict(), "law": to_dict(law), "episodes": episodes, "seed": seed,
+              "chunk_size": chunk_size, "law_info": law_info or {}}
+    key = dio.config_hash(config)
+    chunk_dir = out / "chunks"
+    chunk_dir.mkdir(parents=True, exist_ok=True)
+    parts, t0, done_new = [], time.time(), 0
+    bar = progress_factory(episodes) if progress_factory else None
+    for lo in range(0, episodes, chunk_size):
+        n = min(chunk_size, episodes - lo)
+        f = chunk_dir / f"{key}_{lo:08d}_{n}.npz"
+        if f.exists():
+            with np.load(f) as z:
+                parts.append({k: z[k] for k in z.files})
+        else:
+            res = evaluate(scenario, law, n, seed, start=lo)
+            buf = __import__("io").BytesIO()
+            np.savez(buf, **res)
+            dio.write_bytes_atomic(f, buf.getvalue())
+            parts.append(res)
+            done_new += n
+        if bar is not None:
+            bar.update(n)
+    if bar is not None:
+        bar.close()
+    elapsed = time.time() - t0
+    ep = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+    summary = summarize(ep)
+    summary.update({"episodes_per_s": done_new / elapsed if done_new else None, "wall_s": elapsed,
+                    "alpha_used": law.alpha, **{k: v for k, v in (law_info or {}).items() if k != "params_file"}})
+    # one episode's time evolution for Fig. 6 (the first episode of the stream)
+    from . import rollout, scenarios as scn
+    env = rollout.make_env(scenario, law)
+    _, trace = rollout.run_batch(env, scn.sample(scenario, seed, 1), law, record=True)
+    trace = {k: np.asarray(v)[0] for k, v in trace.items()}
+    dio.write_csv_atomic(out / "episodes.csv", ep)
+    dio.write_json_atomic(out / "summary.json", summary)
+    prov = dio.write_resolved_config(out, config, argv)
+    from .report import write_montecarlo_report
+    write_montecarlo_report(out, ep, summary, trace, law, scenario, meta={"git_rev": prov["git_rev"],
+                                                                          "config_hash": prov["config_hash"]})
+    return summary
