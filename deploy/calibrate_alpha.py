@@ -9,7 +9,7 @@ Usage::
 
 Each flight is ``deploy/fly.py --vehicle sim`` (a subprocess) with the base artifact; α only enters
 the flight through λ' (horizontal gains) and λ̂, not through ``K_cr``, so any base α works. The fit:
-``α̂ = Σ K λ / Σ λ²`` and the centered ``R² = 1 − Σ(K − α̂λ)² / Σ(K − K̄)²``. Writes
+``α̂ = Σ K λ / Σ λ²`` with λ the realized vertical VO scale (``deploy.metrics``), and the centered ``R² = 1 − Σ(K − α̂λ)² / Σ(K − K̄)²``. Writes
 ``calibration.json`` (every flight + the fit) and ``tuned_params.json`` (the base law with α̂,
 provenance naming this calibration, the calibration numbers as metrics).
 """
@@ -44,14 +44,22 @@ def fit_alpha(k_cr, lam) -> tuple:
     return a, r2
 
 
-def run_flight(artifact: str, scale: float, distance: float, seed: int, out: Path, extra=()) -> dict:
+def run_flight(artifact: str, scale: float, distance: float, seed: int, out: Path, extra=(), reuse=False) -> dict:
     """One SITL flight as a subprocess; returns its summary (plus the command)."""
     out.mkdir(parents=True, exist_ok=True)
+    if reuse and (out / "summary.json").exists():
+        from deploy.metrics import realized_scale_from_log
+        s = json.loads((out / "summary.json").read_text())
+        s.update(realized_scale_from_log(out))
+        return s
     cmd = [sys.executable, str(FLY), "--vehicle", "sim", "--artifact", artifact, "--sim-scale", str(scale),
            "--sim-scene-distance-m", str(distance), "--seed", str(seed), "--log", str(out), *extra]
     p = subprocess.run(cmd, capture_output=True, text=True)
     (out / "stderr.txt").write_text(p.stderr[-20000:])
     s = json.loads((out / "summary.json").read_text()) if (out / "summary.json").exists() else {}
+    if (out / "flight_log.csv").exists():
+        from deploy.metrics import realized_scale_from_log
+        s.update(realized_scale_from_log(out))       # the realized λ with this checkout's definition
     s["returncode"] = p.returncode
     s["command"] = " ".join(cmd)
     return s
@@ -65,6 +73,7 @@ def main(argv=None) -> int:
     ap.add_argument("--seeds", default="101")
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--out", default="runs/alpha_cal")
+    ap.add_argument("--reuse", action="store_true", help="re-evaluate flights already in --out instead of flying")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     out = Path(args.out)
@@ -72,14 +81,16 @@ def main(argv=None) -> int:
                                   [float(x) for x in args.distances.split(",")],
                                   [int(x) for x in args.seeds.split(",")]))
     with cf.ThreadPoolExecutor(max_workers=args.jobs) as ex:
-        futs = {ex.submit(run_flight, args.artifact, lam, d, seed, out / f"lam{lam:g}_d{d:g}_s{seed}"): (lam, d, seed)
+        futs = {ex.submit(run_flight, args.artifact, lam, d, seed, out / f"lam{lam:g}_d{d:g}_s{seed}",
+                          reuse=args.reuse): (lam, d, seed)
                 for lam, d, seed in grid}
         flights = []
         for f in cf.as_completed(futs):
             lam, d, seed = futs[f]
             s = f.result()
             flights.append(dict(scale_requested=lam, scene_distance_m=d, seed=seed, k_cr=s.get("k_cr"),
-                                scale_true=s.get("scale_true"), t_est_s=s.get("t_est_s"),
+                                scale_true=s.get("scale_true"), scale_true_xyz=s.get("scale_true_xyz"),
+                                t_est_s=s.get("t_est_s"),
                                 estimated=s.get("estimated"), failsafes=[e["name"] for e in s.get("failsafes", [])]))
             log.info("flight λ=%g d=%g seed=%d: k_cr %s, realized λ %s", lam, d, seed, s.get("k_cr"), s.get("scale_true"))
     good = [f for f in flights if f["estimated"] and f["k_cr"] and f["scale_true"]]
@@ -104,10 +115,12 @@ def main(argv=None) -> int:
              "provenance": {"git_rev": git_rev(), "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
                             "config_hash": hashlib.sha256(canonical_json(law)).hexdigest()[:16],
                             "provisional": True,
-                            "source": ("PROVISIONAL: LawConfig defaults; alpha from SITL calibration flights "
+                            "source": ("PROVISIONAL: law of the base artifact ("
+                                       + str(base.provenance.get("source", "?")).split(";")[0]
+                                       + "); alpha from SITL calibration flights "
                                        f"(python -m deploy.calibrate_alpha {' '.join(argv or sys.argv[1:])}) "
-                                       "with the real VO, zero-intercept regression of k_cr on realized λ; "
-                                       "the tuning job re-freezes the other parameters"),
+                                       "with the real VO, zero-intercept regression of k_cr on the realized "
+                                       "vertical VO scale; the tuning job re-freezes the other parameters"),
                             "base_artifact_sha256": base.sha256}}
     (out / "tuned_params.json").write_text(json.dumps(tuned, indent=2, sort_keys=True) + "\n")
     log.info("alpha = %.4g (R² %.3f, %d flights) -> %s", alpha, r2, len(good), out / "tuned_params.json")

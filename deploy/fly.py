@@ -27,6 +27,7 @@ if __package__ in (None, ""):                         # `python deploy/fly.py`: 
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 DEFAULT_ARTIFACT = Path(__file__).resolve().parent / "estimator_default.json"
+SITL_ARTIFACT = Path(__file__).resolve().parent / "estimator_sitl.json"     # α calibrated for the SITL + real VO
 log = logging.getLogger("deploy.fly")
 
 
@@ -50,7 +51,9 @@ def _pair(text: str) -> tuple:
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="deploy/fly.py", description=__doc__.split("\n\n")[0],
                                  formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__.split("\n\n", 1)[1])
-    ap.add_argument("--artifact", default=str(DEFAULT_ARTIFACT), help="frozen estimator artifact (deploy.freeze)")
+    ap.add_argument("--artifact", default=None,
+                    help="frozen estimator artifact (deploy.freeze); default deploy/estimator_sitl.json with "
+                         "--vehicle sim or --camera sim, else deploy/estimator_default.json")
     ap.add_argument("--vehicle", choices=("sim", "mavlink"), default="sim")
     ap.add_argument("--connect", default="udpout:127.0.0.1:14560", help="pymavlink URL (mavlink vehicle)")
     ap.add_argument("--autopilot", choices=("px4", "ardupilot"), default="px4",
@@ -90,6 +93,9 @@ def main(argv=None) -> int:
 
     flog = FlightLog(args.log)
     meta = dict(seed=args.seed, vehicle=args.vehicle, argv=list(sys.argv[1:] if argv is None else argv))
+    if args.artifact is None:
+        args.artifact = str(SITL_ARTIFACT if (args.vehicle == "sim" or args.camera == "sim") else DEFAULT_ARTIFACT)
+    log.info("artifact %s", args.artifact)
     try:
         art = load_artifact(args.artifact)
     except ArtifactError as e:

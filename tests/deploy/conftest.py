@@ -1,0 +1,103 @@
+"""Shared SITL flights for the deploy tests: every flight is a real `deploy/fly.py` subprocess with the
+real VO in the loop. They are started together once per session (at most ``MAX_PARALLEL`` at a
+time on the 2-core CI box) and each test waits for the ones it needs."""
+from __future__ import annotations
+
+import json
+import os
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
+FLY = ROOT / "deploy" / "fly.py"
+SITL_ARTIFACT = ROOT / "deploy" / "estimator_sitl.json"
+MAX_PARALLEL = int(os.environ.get("DEPLOY_TEST_PARALLEL", "3"))
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+# name -> (fly.py arguments, loopback autopilot arguments or None)
+FLIGHTS = {
+    "sitl_lam0.5_d2.5": (["--vehicle", "sim", "--sim-scale", "0.5", "--sim-scene-distance-m", "2.5", "--seed", "11"], None),
+    "sitl_lam2_d5.5": (["--vehicle", "sim", "--sim-scale", "2", "--sim-scene-distance-m", "5.5", "--seed", "12"], None),
+    "mav_lam2_d5.5": (["--vehicle", "mavlink", "--lockstep", "--camera", "sim", "--sim-scale", "2",
+                       "--sim-scene-distance-m", "5.5", "--seed", "12", "--send-vision"], []),
+    "vo_lost": (["--vehicle", "sim", "--sim-scale", "1", "--sim-scene-distance-m", "4", "--seed", "13",
+                 "--sim-vo-blackout", "14,100"], None),
+    "link_lost": (["--vehicle", "mavlink", "--lockstep", "--camera", "sim", "--sim-scale", "1",
+                   "--sim-scene-distance-m", "4", "--seed", "14"], ["--drop-link-after-s", "14"]),
+}
+
+
+class FlightRunner:
+    def __init__(self, base: Path):
+        self.base = base
+        self.done: dict[str, threading.Event] = {k: threading.Event() for k in FLIGHTS}
+        self.results: dict[str, dict] = {}
+        self.sem = threading.Semaphore(MAX_PARALLEL)
+        self.threads = [threading.Thread(target=self._run, args=(k,), daemon=True) for k in FLIGHTS]
+        for t in self.threads:
+            t.start()
+
+    def _run(self, name: str) -> None:
+        args, ap_args = FLIGHTS[name]
+        out = self.base / name
+        res = {"log": out}
+        with self.sem:
+            t0 = time.monotonic()
+            ap = None
+            try:
+                cmd = [sys.executable, str(FLY), "--artifact", str(SITL_ARTIFACT), "--rtf-hover-s", "6",
+                       "--log", str(out), *args]
+                if ap_args is not None:
+                    port = free_udp_port()
+                    state = self.base / f"{name}_autopilot.json"
+                    ap = subprocess.Popen([sys.executable, "-m", "deploy.vehicles.loopback_autopilot", "--port", str(port),
+                                           "--state-out", str(state), "--seed", "12" if "lam2" in name else "14",
+                                           "--max-wall-s", "400", *ap_args], cwd=ROOT,
+                                          stdout=subprocess.DEVNULL, stderr=open(self.base / f"{name}_autopilot.err", "w"))
+                    cmd += ["--connect", f"udpout:127.0.0.1:{port}"]
+                    res["autopilot_state"] = state
+                    time.sleep(0.5)
+                p = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=400)
+                res["returncode"] = p.returncode
+                res["stderr"] = p.stderr[-6000:]
+                if ap is not None:
+                    try:
+                        ap.wait(timeout=30)
+                    except subprocess.TimeoutExpired:
+                        ap.kill()
+                s = out / "summary.json"
+                res["summary"] = json.loads(s.read_text()) if s.exists() else None
+                if ap is not None and res["autopilot_state"].exists():
+                    res["autopilot"] = json.loads(res["autopilot_state"].read_text())
+            except Exception as e:          # reported by the test that needs this flight
+                res["error"] = repr(e)
+            finally:
+                if ap is not None and ap.poll() is None:
+                    ap.kill()
+                res["wall_s"] = time.monotonic() - t0
+                self.results[name] = res
+                self.done[name].set()
+
+    def get(self, name: str) -> dict:
+        self.done[name].wait(timeout=900)
+        res = self.results[name]
+        if "error" in res:
+            raise AssertionError(f"flight {name} failed to run: {res['error']}")
+        return res
+
+
+@pytest.fixture(scope="session")
+def flights(tmp_path_factory):
+    return FlightRunner(tmp_path_factory.mktemp("flights"))

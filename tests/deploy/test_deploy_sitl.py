@@ -1,0 +1,69 @@
+"""Software-in-the-loop acceptance: CPU MuJoCo vehicle, rendered wall, the real VO, the numpy runtime.
+
+Targets (issue 5): estimate within 10 % of the true scale in <= 40 s, then RTF hover RMSE <= 5 cm;
+the same flight through the MAVLink loopback autopilot; VO loss and link loss land the vehicle.
+The true scale is the one the VO actually realized (``summary.scale_true``, measured against
+ground truth on the vertical channel the law observes; see deploy/metrics.py).
+"""
+import numpy as np
+import pytest
+
+from deploy.log import read_log
+
+
+def _ok(res):
+    assert res["returncode"] == 0, res["stderr"]
+    s = res["summary"]
+    assert s is not None and s["refused"] is None
+    return s
+
+
+def _check_estimate(s):
+    assert s["estimated"], s
+    assert s["failsafes"] == [], s["failsafes"]
+    assert abs(s["scale_error"]) <= 0.10, (s["scale_est"], s["scale_true"], s["scale_error"])
+    assert s["t_est_s"] <= 40.0
+    assert s["rtf_hover_rmse_m"] <= 0.05
+    assert s["landed"] and s["ended_by"] == "plan_complete"
+
+
+@pytest.mark.parametrize("name", ["sitl_lam0.5_d2.5", "sitl_lam2_d5.5"])
+def test_sitl_estimates_scale_then_hovers(flights, name):
+    _check_estimate(_ok(flights.get(name)))
+
+
+def test_same_flight_through_mavlink_loopback(flights):
+    res = flights.get("mav_lam2_d5.5")
+    s = _ok(res)
+    _check_estimate(s)
+    ap = res["autopilot"]
+    assert ap["landed"] and ap["flown"] and ap["land_reason"] == "commanded" and ap["offboard_losses"] == 0
+    assert ap["setpoints"] > 2000 and ap["vision"] > 100          # attitude/thrust stream + scaled VO after RTF
+    sim = flights.get("sitl_lam2_d5.5")["summary"]
+    # lockstep MAVLink flies the same vehicle: the estimate agrees with the in-process SITL flight
+    assert s["scale_est"] == pytest.approx(sim["scale_est"], rel=0.1)
+
+
+def test_vo_lost_mid_adaptation_holds_level_then_lands(flights):
+    res = flights.get("vo_lost")
+    s = _ok(res)
+    names = [e["name"] for e in s["failsafes"]]
+    assert names[:2] == ["vo_lost_level_hold", "vo_lost_land"], names
+    assert not s["estimated"] and s["landed"] and s["ended_by"] == "vo_lost_land"
+    L = read_log(res["log"])
+    hold = L["flight_mode"] == "level_hold"
+    assert hold.sum() > 100
+    assert np.all(L["cmd_a_x"][hold] == 0) and np.all(L["cmd_a_y"][hold] == 0) and np.all(L["cmd_u_z"][hold] == 0)
+    # the loss began during the adaptation (after take-over, before any estimate)
+    first_hold = L["t_s"][hold][0]
+    assert (L["flight_mode"][L["t_s"] < first_hold] == "adapt").any()
+    assert L["true_z_m"][-1] == pytest.approx(0.0, abs=1e-6)
+
+
+def test_link_lost_lands(flights):
+    res = flights.get("link_lost")
+    s = _ok(res)
+    assert [e["name"] for e in s["failsafes"]][:1] == ["link_lost"]
+    ap = res["autopilot"]
+    assert ap["landed"] and ap["land_reason"] == "offboard_loss" and not ap["link_up"]
+    assert ap["touchdown_speed_mps"] < 1.0
