@@ -273,6 +273,7 @@ class Flight:
             self._tick()
         if self.st.landed:
             self._set_mode("landed")
+            self._record(self.st, None, None, 0.0, np.zeros(2), [], ())      # the final, landed state
 
     # ------------------------------------------------------------------ bookkeeping
     def _set_mode(self, mode: str) -> None:

@@ -1,9 +1,9 @@
 """Ground-truth flight metrics for SITL summaries: realized scale λ and RTF hover RMSE.
 
-* Realized λ, ``scale_true``: the scale of the channel the law observes — the vertical axis over the
-  last 6 s of the adaptation (the self-induced oscillation around K_cr), high-passed (0.5 s) to drop
-  slow VO drift: ``1/λ = cov(z_true, z_vo) / var(z_true)`` (truth as the regressor, so VO noise does
-  not bias it). This is what the VO actually delivered to the estimator,
+* Realized λ, ``scale_true``: the scale of the channel the law observes — the vertical VO position
+  over the last 3 s of the adaptation (the self-induced oscillation around K_cr), as the amplitude
+  ratio true/VO at the oscillation frequency (:func:`spectral_scale`: Welch cross-spectrum, so VO
+  noise does not bias it and the VO's lag does not matter; slow VO drift is outside the band). This is what the VO actually delivered to the estimator,
   not the λ that was requested. ``scale_true_xyz``: the 3-axis fit ``C_t = c + λ p_t`` from VO
   initialization to the end of the RTF hover (dominated by the sideways initialization sway); the
   two differ when the VO's scale is anisotropic or drifts, and both are reported.
@@ -29,26 +29,27 @@ def fit_scale(true_pos: np.ndarray, vo_pos: np.ndarray) -> tuple:
     return lam, c, rms
 
 
-def _highpass(x, n: int):
-    k = np.ones(n) / n
-    return x - np.convolve(np.pad(x, (n // 2, n - 1 - n // 2), mode="edge"), k, mode="valid")
-
-
-def vertical_scale(true_z, vo_z, *, highpass_samples: int = 50) -> float:
-    """``λ`` from ``z_vo ≈ z_true / λ`` on the high-passed heights (truth as the regressor).
-
-    The high-pass (minus a ``highpass_samples`` moving average, 0.5 s at 100 Hz) keeps the oscillation
-    the detector sees and removes slow VO drift. NaN with < 0.2 mm (1-sigma) of high-passed true motion.
-    """
-    true_z, vo_z = np.asarray(true_z, float), np.asarray(vo_z, float)
-    if len(true_z) < 2 * highpass_samples:
+def spectral_scale(true_x, vo_x, *, fs_hz: float, min_hz: float = 2.0, nperseg: int = 128) -> float:
+    """``λ`` from ``x_vo ≈ x_true / λ`` at the dominant oscillation: ``λ = ΣS_tt / |ΣS_tv|`` over the band
+    where the true signal's spectrum is within 20 % of its peak above ``min_hz`` (Welch auto- and cross-
+    spectra; the cross-spectrum is unbiased by VO noise and insensitive to the VO's phase lag).
+    NaN when the true signal has < 0.1 mm of motion in that band."""
+    from scipy.signal import csd, welch
+    a, b = np.asarray(true_x, float), np.asarray(vo_x, float)
+    if len(a) < nperseg:
         return float("nan")
-    a = _highpass(true_z, highpass_samples)
-    b = _highpass(vo_z, highpass_samples)
-    if a.std() < 2e-4:
+    f, s_tt = welch(a, fs=fs_hz, nperseg=nperseg)
+    _, s_tv = csd(a, b, fs=fs_hz, nperseg=nperseg)
+    band = f > min_hz
+    if not band.any():
         return float("nan")
-    cov = float(np.dot(a, b))
-    return float(np.dot(a, a) / cov) if cov > 0 else float("nan")
+    peak = np.max(s_tt[band])
+    sel = band & (s_tt >= 0.2 * peak)
+    power = float(np.sum(s_tt[sel]) * (f[1] - f[0]))
+    cross = float(np.abs(np.sum(s_tv[sel])))
+    if power < (1e-4) ** 2 or cross <= 0:
+        return float("nan")
+    return float(np.sum(s_tt[sel]) / cross)
 
 
 def flight_metrics(tr, *, art, scale_est, t_rtf, rtf_hover_end) -> dict:
@@ -73,14 +74,15 @@ def flight_metrics(tr, *, art, scale_est, t_rtf, rtf_hover_end) -> dict:
     lam, c, rms = fit_scale(C[sel], P[sel])
     out["scale_true_xyz"] = lam if np.isfinite(lam) else None
     out["scale_fit_rms_m"] = rms if np.isfinite(rms) else None
-    # the last 6 s of the adaptation (the oscillation around K_cr); contiguous ticks, VO tracking
+    # the last 3 s of the adaptation (the self-induced oscillation around K_cr), VO tracking
     adapt = np.flatnonzero(mode == "adapt")
     lam_z = float("nan")
     if len(adapt):
-        w = adapt[t[adapt] >= t[adapt[-1]] - 6.0]
+        w = adapt[t[adapt] >= t[adapt[-1]] - 3.0]
         w = w[ok[w] & (mid[w] == final_map) & have_truth[w]]
-        if len(w) > 100:
-            lam_z = vertical_scale(C[w, 2], P[w, 2])
+        if len(w) > 150:
+            fs = 1.0 / float(np.median(np.diff(t[w])))
+            lam_z = spectral_scale(C[w, 2], P[w, 2], fs_hz=fs)
     out["scale_true"] = lam_z if np.isfinite(lam_z) else None
     out["scale_error"] = (scale_est / lam_z - 1.0) if (scale_est is not None and np.isfinite(lam_z)) else None
     out["scale_error_xyz"] = (scale_est / lam - 1.0) if (scale_est is not None and np.isfinite(lam)) else None
