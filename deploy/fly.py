@@ -76,6 +76,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--sim-image-px", type=_pair, default=(320, 240), help="SITL camera size WxH (default 320x240)")
     ap.add_argument("--sim-link-loss-at-s", type=float, default=None, help="SITL fault: link dies at this sim time")
     ap.add_argument("--sim-vo-blackout", type=_pair, default=None, help="SITL fault: camera dark 't0,t1' (sim s)")
+    ap.add_argument("--sim-gust-mps", type=float, default=0.0, help="SITL: 1-sigma gust per axis (1-s process), m/s")
+    ap.add_argument("--sim-wind-mps", type=_pair, default=(0.0, 0.0), help="SITL: constant wind 'east,north' m/s")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--log", default="runs/flight", help="log directory (flight_log.csv, events.jsonl, summary.json)")
     ap.add_argument("-v", "--verbose", action="store_true")
@@ -112,12 +114,13 @@ def main(argv=None) -> int:
         from deploy.vehicles.sim import SimVehicle
         veh = SimVehicle(vehicle=art.vehicle["name"], control=control, rate_hz=args.rate_hz, seed=args.seed,
                          scene_distance_m=args.sim_scene_distance_m, image_px=tuple(int(x) for x in args.sim_image_px),
-                         link_loss_at_s=args.sim_link_loss_at_s)
+                         link_loss_at_s=args.sim_link_loss_at_s, gust_mps=args.sim_gust_mps,
+                         wind_mps=(args.sim_wind_mps[0], args.sim_wind_mps[1], 0.0))
         if args.sim_vo_blackout:
             veh.camera.blackout(*args.sim_vo_blackout)
         cam_model, frames, truth = veh.camera.camera, veh.frame, veh.camera.true_center
         meta.update(scale_requested=args.sim_scale, scene_distance_m=args.sim_scene_distance_m,
-                    image_px=list(args.sim_image_px))
+                    image_px=list(args.sim_image_px), gust_mps=args.sim_gust_mps, wind_mps=list(args.sim_wind_mps))
         sim_scale = args.sim_scale
     else:
         from deploy.vehicles.mavlink import MavlinkVehicle
