@@ -70,8 +70,9 @@ def _apply(cls, where: str, data: Mapping[str, Any], base=None):
     if unknown:
         raise ConfigError(f"{where}.{unknown[0]} = {data[unknown[0]]!r}: unknown key "
                           f"(known: {', '.join(sorted(names))})")
-    obj = base if base is not None else cls()
-    return dataclasses.replace(obj, **dict(data))
+    if base is None:
+        return cls(**dict(data))
+    return dataclasses.replace(base, **dict(data))
 
 
 def _load_file(path: str | Path) -> dict:

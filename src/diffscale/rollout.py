@@ -25,12 +25,13 @@ from .scenarios import EpisodeParams, max_delay_steps
 from .vehicle import VehicleStatic, autopilot, drag_force, mjcf, vehicle_static
 
 GUST_TAU_S = 1.0
+LANE = 16          # episodes per device are padded to a multiple of this (see run_batch)
 
 
 class Metrics(NamedTuple):
     z_ema: jax.Array        # 1-s running mean of height (to measure oscillation about it)
     peak_amp: jax.Array     # max |z - z_ema| while adapting, m
-    max_drift: jax.Array    # max horizontal distance from the start while adapting, m
+    max_drift: jax.Array    # max squared horizontal distance from the start while adapting, m²
     rtf_sq: jax.Array       # Σ |p - setpoint|² in RTF after the settling time
     rtf_n: jax.Array
     crashed: jax.Array
@@ -159,13 +160,13 @@ def env_step(env: Env, ep: EpisodeParams, lp: L.LawParams, s: EnvState, record: 
     z_ema = (1 - a) * m.z_ema + a * z
     z0 = env.vehicle.hover_height_m
     peak = jnp.where(adapting, jnp.maximum(m.peak_amp, jnp.abs(z - z_ema)), m.peak_amp)
-    drift = jnp.where(adapting, jnp.maximum(m.max_drift, jnp.linalg.norm(qpos[0:2] - env.mj.qpos0[0:2])),
+    drift = jnp.where(adapting, jnp.maximum(m.max_drift, _sq_norm(qpos[0:2] - jnp.asarray(env.mj.qpos0[0:2], jnp.float32))),
                       m.max_drift)
     # RTF setpoint in world units: the VO-unit references times the true scale
     sp = lam_t * jnp.concatenate([law_state.xy_ref, (law_state.z_hold / law_state.scale_est)[None]])
     t_rtf = jnp.where(in_rtf, m.t_rtf + dt, m.t_rtf)
     settled = in_rtf & (t_rtf > env.law_cfg.rtf_settle_s)
-    err2 = jnp.sum((qpos[0:3] - sp) ** 2)
+    err2 = _sq_norm(qpos[0:3] - sp)
     roll_pitch_bad = (qpos[4] ** 2 + qpos[5] ** 2) > 0.25    # tilt beyond ~60 degrees
     crashed = m.crashed | (jnp.abs(z - z0) > env.vehicle.crash_height_deviation_m) | roll_pitch_bad
     met = Metrics(z_ema=z_ema, peak_amp=peak, max_drift=drift,
@@ -177,6 +178,10 @@ def env_step(env: Env, ep: EpisodeParams, lp: L.LawParams, s: EnvState, record: 
         trace = dict(t_s=s.tick * dt, z_m=z, vz_mps=qvel[2], x_m=qpos[0], y_m=qpos[1], k=cmd.k, d=cmd.d,
                      phase=cmd.phase, u_z=cmd.u_z, scale_est=s.law.scale_est, vz_vo=v_vo[2], valid=valid)
     return new, trace
+
+
+def _sq_norm(v):
+    return jnp.sum(v * v)
 
 
 def episode_metrics(env: Env, ep: EpisodeParams, lp: L.LawParams, s: EnvState) -> dict:
@@ -194,7 +199,7 @@ def episode_metrics(env: Env, ep: EpisodeParams, lp: L.LawParams, s: EnvState) -
         k_up=jnp.where(ls.k_up > 0, ls.k_up, jnp.nan), k_down=jnp.where(done, ls.k_down, jnp.nan),
         k_cr_est=jnp.where(done, k_cr, jnp.nan), scale_est=scale_est, scale_error=scale_est / ep.scale - 1.0,
         t_est_s=jnp.where(done, ls.t_est_s, jnp.nan), n_adapt=ls.n_adapt,
-        peak_amp_m=s.met.peak_amp, drift_xy_m=s.met.max_drift, rtf_rmse_m=rtf_rmse,
+        peak_amp_m=s.met.peak_amp, drift_xy_m=jnp.sqrt(s.met.max_drift), rtf_rmse_m=rtf_rmse,
         crashed=s.met.crashed | nan, nan=nan, estimated=done & ~s.met.crashed & finite)
 
 
@@ -219,10 +224,20 @@ def _law_axes(lp: L.LawParams):
 
 
 @functools.lru_cache(maxsize=32)
-def _batched_fn(env: Env, law_axes: tuple, record: bool):
+def _batched_fn(env: Env, law_axes: tuple, record: bool, devices: tuple = ()):
+    """jit(vmap(episode)); over several devices a ``shard_map`` along the episode axis, so each device
+    runs the single-device program on its shard. On CPU, XLA's thread partitioning of loops can still
+    change float32 results in the last bit between device counts (see tests/test_montecarlo.py)."""
     materialize(env)
     f = lambda ep, lp: run_episode(env, ep, lp, record)
-    return jax.jit(jax.vmap(f, in_axes=(0, L.LawParams(*law_axes))))
+    batched = jax.vmap(f, in_axes=(0, L.LawParams(*law_axes)))
+    if len(devices) <= 1:
+        return jax.jit(batched)
+    P = jax.sharding.PartitionSpec
+    mesh = jax.sharding.Mesh(np.array(devices), ("batch",))
+    lp_spec = L.LawParams(*[P("batch") if a == 0 else P() for a in law_axes])
+    return jax.jit(jax.shard_map(batched, mesh=mesh, in_specs=(P("batch"), lp_spec), out_specs=P("batch"),
+                                 check_vma=False))
 
 
 def law_params(cfg: LawConfig | L.LawParams) -> L.LawParams:
@@ -236,24 +251,29 @@ def run_batch(env: Env, ep: EpisodeParams, lp, *, record: bool = False, devices=
 
     ``lp`` leaves may be scalars (shared) or arrays with the episode axis. The batch is sharded over
     ``devices`` (default: all local devices) along the episode axis, padded to a multiple of the
-    device count, and processed in chunks of ``chunk_size`` episodes (default: all at once) so a
+    device count times ``LANE``, and processed in chunks of ``chunk_size`` episodes (default: all at once) so a
     sweep larger than device memory streams through. ``progress`` is called with the number of
-    episodes finished after each chunk. Results are identical for any device count or chunking.
+    episodes finished after each chunk. Results do not depend on device count or chunking beyond
+    float32 rounding (discrete outcomes identical; continuous ones to ~1e-6 relative on CPU).
     """
     lp = law_params(lp)
     axes = tuple(_law_axes(lp))
-    fn = _batched_fn(env, axes, record)
     n = int(ep.scale.shape[0])
     devices = list(devices) if devices is not None else jax.local_devices()
     nd = len(devices)
+    fn = _batched_fn(env, axes, record, tuple(devices))
+    # every device gets a whole number of LANE episodes (padding episodes are copies, dropped after):
+    # one compiled shape for all chunks, and no vector-remainder code paths on CPU
+    unit = nd * LANE
     chunk = n if chunk_size is None else int(chunk_size)
-    chunk = max(nd, ((chunk + nd - 1) // nd) * nd)
+    chunk = max(1, min(chunk, n))
+    full = -(-chunk // unit) * unit          # every chunk, the last one too, has this shape: one compile
     mesh = jax.sharding.Mesh(np.array(devices), ("batch",))
     shard = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("batch"))
     outs = []
     for lo in range(0, n, chunk):
         hi = min(n, lo + chunk)
-        pad = chunk - (hi - lo) if n > chunk else ((hi - lo + nd - 1) // nd) * nd - (hi - lo)
+        pad = full - (hi - lo)
         take = lambda x: _pad(x[lo:hi], pad)
         ep_c = jax.tree.map(take, ep)
         lp_c = L.LawParams(*[take(v) if a == 0 else v for v, a in zip(lp, axes)])

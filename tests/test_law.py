@@ -1,0 +1,118 @@
+"""The hard estimator law (eqs. 25-30) on hand-made |u| sequences, in plain numpy."""
+import numpy as np
+import pytest
+
+from diffscale import law as L
+from diffscale.config import LawConfig
+
+DT = 0.01
+
+
+def make(control="thrust", mass=2.0, **kw):
+    cfg = LawConfig(**{"window_samples": 10, "n_windows": 3, "n_windows_stable": 2, "p_gain": 0.5,
+                       "d_thr": 1.5, "alpha": 4.0, "k0": 2.0, "decrease_rate_per_s": 0.5, **kw})
+    p = L.params_from_config(cfg)
+    st = L.static_from_config(cfg, control=control, dt_s=DT, mass_kg=mass, max_thrust_n=8 * mass * 9.81,
+                              max_tilt_rad=0.3)
+    return p, st, L.init(p, st, np)
+
+
+def feed(p, st, s, values):
+    for v in values:
+        s = L.detector_update(p, st, s, np.float64(v), np)
+    return s
+
+
+def test_eq29_update_at_end_of_main_window():
+    p, st, s = make(mass=2.0)
+    c = 1.0                                   # |u| = 1 N, m = 2 kg -> D = 0.5 m/s^2 (eq. 25)
+    s = feed(p, st, s, [c] * 29)
+    assert s.k == 2.0 and s.count == 29 and s.d == pytest.approx(0.5)
+    s = feed(p, st, s, [c])
+    d = 0.5
+    assert s.k == pytest.approx(2.0 + 0.5 * 2.0 * (1.5 - d) / d)      # eq. 29
+    assert s.count == 0 and s.d == 0.0 and s.n_adapt == 1 and s.phase == L.RISING
+    assert s.scale_est == pytest.approx(s.k / 4.0)                      # eq. 30
+
+
+def test_step_is_limited_when_d_is_tiny():
+    p, st, s = make()
+    s = feed(p, st, s, [1e-9] * 30)
+    assert s.k == pytest.approx(2.0 * (1 + 1.0))
+
+
+def test_window_max_only_counts_samples_of_the_current_window():
+    p, st, s = make(mass=1.0)
+    s = feed(p, st, s, [0.0] * 5 + [1.0] * 4)
+    assert s.d == 0.0                        # fewer than W samples in the window: no D yet
+    s = feed(p, st, s, [1.0])
+    assert s.d == pytest.approx(0.5)         # 5 ones in the last 10 samples
+    s = feed(p, st, s, [0.0] * 10)
+    assert s.d == pytest.approx(0.5)         # D is the running maximum (eq. 25)
+
+
+def test_detection_then_slow_decrease_then_stable_gives_mean_of_end_gains():
+    p, st, s = make(mass=1.0)
+    s = feed(p, st, s, [2.0] * 10)           # D = 2 > 1.5 at the 10th sample
+    assert s.phase == L.FALLING and s.k_up == 2.0 and s.count == 0
+    k = s.k
+    s = feed(p, st, s, [2.0] * 20)           # still oscillating: window restarts, K keeps decaying
+    assert s.phase == L.FALLING
+    assert s.k == pytest.approx(k * np.exp(-0.5 * DT * 20))
+    s = feed(p, st, s, [0.1] * 19)
+    assert s.phase == L.FALLING
+    s2 = feed(p, st, s, [0.1])
+    assert s2.phase == L.DONE
+    assert s2.k_down == pytest.approx(s.k)   # gain at which stability returned
+    assert s2.scale_est == pytest.approx(0.5 * (2.0 + s.k) / 4.0)
+    assert np.isfinite(s2.t_est_s) and s2.t_est_s == pytest.approx(DT * 50)
+    s3 = feed(p, st, s2, [5.0] * 50)         # after the estimate nothing changes any more
+    assert s3.phase == L.DONE and s3.k == s2.k and s3.scale_est == s2.scale_est
+
+
+def test_velocity_mode_has_no_mass():
+    p, st, s = make(control="velocity", mass=3.0)
+    s = feed(p, st, s, [1.0] * 10)
+    assert s.d == pytest.approx(1.0)         # eq. 28
+
+
+def test_timeout_fails_and_keeps_last_pseudo_scale():
+    p, st, s = make(timeout_s=0.2)
+    s = feed(p, st, s, [0.01] * 25)
+    assert s.phase == L.FAILED
+    assert s.scale_est == pytest.approx(s.k / 4.0)
+
+
+def _meas(z=0.0, vz=0.0, valid=True, xy=(0.0, 0.0), vxy=(0.0, 0.0)):
+    return L.Measurement(pos=np.array([xy[0], xy[1], z]), vel=np.array([vxy[0], vxy[1], vz]),
+                         valid=np.bool_(valid))
+
+
+def test_commands_adaptive_and_clamped():
+    p, st, s = make(mass=1.0)
+    u, a = L.command(p, st, s, _meas(vz=0.3, xy=(0.1, 0.0)), np)
+    assert u == pytest.approx(-2.0 * 0.3)                              # eq. 5 on unscaled velocity
+    lam = 2.0 / 4.0
+    assert a[0] == pytest.approx(lam * (-st.xy_kp * 0.1))              # PID output scaled by λ' (eq. 30)
+    u, a = L.command(p, st, s, _meas(vz=1e6, xy=(-1e6, 1e6)), np)
+    assert abs(u) == pytest.approx(st.u_max) and np.all(np.abs(a) <= st.a_xy_max + 1e-12)
+    pv, stv, sv = make(control="velocity")
+    u, _ = L.command(pv, stv, sv, _meas(z=0.05), np)
+    assert u == pytest.approx(2.0 * (0.0 - 0.05))                      # eq. 37
+
+
+def test_lost_vo_skips_the_detector_and_entering_rtf_holds_position():
+    p, st, s = make(mass=1.0)
+    s1, _ = L.estimator_step(p, st, s, _meas(vz=1.0, valid=False), np)
+    assert s1.count == 0 and s1.d == 0.0 and s1.t_s == pytest.approx(DT)
+    # drive to DONE, then check the RTF hold point is the measured position in λ̂-scaled units
+    for _ in range(10):
+        s, _ = L.estimator_step(p, st, s, _meas(vz=1.0), np)            # |u| = 2 -> detection
+    assert s.phase == L.FALLING
+    while s.phase == L.FALLING:
+        s, _ = L.estimator_step(p, st, s, _meas(z=0.25, vz=0.0, xy=(0.1, -0.2)), np)
+    assert s.phase == L.DONE
+    assert s.z_hold == pytest.approx(s.scale_est * 0.25)
+    np.testing.assert_allclose(s.xy_ref, [0.1, -0.2])
+    u, _ = L.command(p, st, s, _meas(z=0.25, xy=(0.1, -0.2)), np)
+    assert u == pytest.approx(0.0, abs=1e-12)                          # at the hold point: no correction
