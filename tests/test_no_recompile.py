@@ -1,0 +1,22 @@
+"""The batched rollout compiles once: later calls with the same shapes (other episodes, other law
+parameters, a batch that pads to the same chunk shape) reuse the executable."""
+import jax
+
+from diffscale import rollout, scenarios
+from diffscale.config import LawConfig, ScenarioConfig
+
+
+def test_second_call_does_not_recompile():
+    sc = ScenarioConfig(duration_s=1.0)
+    law = LawConfig(alpha=10.0)
+    env = rollout.make_env(sc, law)
+    lp = rollout.law_params(law)
+    fn = rollout._batched_fn(env, tuple(rollout._law_axes(lp)), False, tuple(jax.local_devices()))
+    before = fn._cache_size()
+    rollout.run_batch(env, scenarios.sample(sc, 0, 10), law)
+    after_first = fn._cache_size()
+    assert after_first == before + 1
+    rollout.run_batch(env, scenarios.sample(sc, 1, 10), LawConfig(alpha=12.0, d_thr=2.0))   # new values
+    rollout.run_batch(env, scenarios.sample(sc, 2, 13), law)                                # same padded shape
+    rollout.run_batch(env, scenarios.sample(sc, 3, 40), law, chunk_size=16)                 # chunks of 16
+    assert fn._cache_size() == after_first
