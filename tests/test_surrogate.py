@@ -15,8 +15,9 @@ LP = rollout.law_params(LAW)
 
 
 def _sequences():
-    """Vertical VO velocities that exercise: noise only (timeout), one burst (detect, recover),
-    a growing oscillation, and a burst that straddles window boundaries."""
+    """Vertical VO velocities that exercise: silence (K climbs to k_max, timeout), noise only (the rising
+    gain makes noise alone cross D_thr), one burst (detect, recover), a growing oscillation, and a short
+    burst that straddles window boundaries."""
     rng = np.random.default_rng(0)
     T = 3000
     t = np.arange(T) * 0.01
@@ -24,7 +25,7 @@ def _sequences():
     burst = noise + 0.3 * np.sin(2 * np.pi * 3 * t) * ((t > 8) & (t < 14))
     growing = noise + 0.02 * np.exp(0.25 * t).clip(0, 40) * np.sin(2 * np.pi * 2.5 * t) * (t < 16)
     late = noise + 0.5 * np.sin(2 * np.pi * 4 * t) * ((t > 12.1) & (t < 12.9))
-    return {"noise": noise, "burst": burst, "growing": growing, "late": late}
+    return {"silent": 0.0 * t, "noise": noise, "burst": burst, "growing": growing, "late": late}
 
 
 def _run(impl, v, temp=None):
@@ -52,8 +53,8 @@ def test_limit_reproduces_hard_law_open_loop(name, mode, temp, rtol):
 def test_sequences_cover_both_outcomes():
     """The sequences above hit detection + recovery and also a timeout (so the test means something)."""
     phases = {name: int(_run(None, v)[0].phase) for name, v in _sequences().items()}
-    assert phases["noise"] == L.FAILED
-    assert phases["burst"] == L.DONE
+    assert phases["silent"] == L.FAILED
+    assert phases["burst"] == L.DONE and phases["noise"] == L.DONE
 
 
 def test_soft_weights_are_a_partition_and_smooth():

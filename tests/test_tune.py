@@ -18,8 +18,8 @@ SC = config.ScenarioConfig(duration_s=3.0)
 TC = tune.TuneConfig(episodes=4, iterations=4, train_duration_s=3.0, eval_duration_s=3.0, val_episodes=4,
                      test_episodes=8, calibration_episodes=16, eval_chunk=8, baseline_episodes=2, cma_popsize=4,
                      val_every=2, checkpoint_every=1, remat_ticks=100, compare_episodes=8,
-                     compare_delay_steps=(0, 6), baselines=(), compare_alpha_models=False, temp_start=0.3,
-                     temp_end=0.2)
+                     compare_delay_steps=(0, 6), baselines=(), compare_alpha_models=False, temp_start=0.1,
+                     temp_end=0.05, alpha_model="constant")
 
 
 @pytest.fixture(scope="module")

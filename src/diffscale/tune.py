@@ -68,20 +68,20 @@ class ObjectiveWeights:
 class TuneConfig:
     """Everything that defines a tuning run (saved in ``config.json``)."""
     seed: int = 0
-    episodes: int = 48                 # training episodes per gradient iteration
-    iterations: int = 16
+    episodes: int = 32                 # training episodes per gradient iteration
+    iterations: int = 12
     train_duration_s: float = 25.0     # training episodes (the law's timeout there = this)
-    eval_duration_s: float = 45.0      # validation/test episodes (hard law, LawConfig.timeout_s)
-    val_episodes: int = 128
+    eval_duration_s: float = 35.0      # validation/test episodes (hard law); no estimate by then = failure
+    val_episodes: int = 96
     test_episodes: int = 1024
     calibration_episodes: int = 256    # the paper's α regression batch
     eval_chunk: int = 128              # episodes per compiled hard-evaluation call
     tuned: tuple = TUNABLE
-    alpha_model: str = "constant"      # or "delay"
+    alpha_model: str = "delay"         # α(N) = c α_theory(N + N_lag), or "constant" (the paper's)
     surrogate_mode: str = "soft"       # or "st"
-    temp_start: float = 0.3
-    temp_end: float = 0.05
-    lr: float = 0.06                   # adam, in log-parameter units
+    temp_start: float = 0.1
+    temp_end: float = 0.02
+    lr: float = 0.08                   # adam, in log-parameter units
     warmup_iterations: int = 2
     clip_norm: float = 1.0
     val_every: int = 4
@@ -95,7 +95,7 @@ class TuneConfig:
     baselines: tuple = ("paper", "random", "cma")
     compare_alpha_models: bool = True  # α(N) vs constant α on a wide-delay distribution
     compare_delay_steps: tuple = (0, 12)
-    compare_episodes: int = 256
+    compare_episodes: int = 128
     weights: ObjectiveWeights = field(default_factory=ObjectiveWeights)
 
     def __post_init__(self):
@@ -123,7 +123,7 @@ PRESETS = {
     # fits <= 15 min on a 2-core CPU (measured; see README)
     "cpu": TuneConfig(),
     # one H100: thousands of episodes
-    "gpu": TuneConfig(episodes=1024, iterations=30, train_duration_s=30.0, val_episodes=1024,
+    "gpu": TuneConfig(episodes=1024, iterations=30, train_duration_s=30.0, eval_duration_s=45.0, val_episodes=1024,
                       test_episodes=4096, calibration_episodes=1024, eval_chunk=1024, baseline_episodes=128,
                       cma_popsize=8, val_every=5, patience=3, checkpoint_every=5, compare_episodes=1024,
                       remat_ticks=300),
@@ -156,6 +156,7 @@ class Space:
     names: tuple
     alpha_model: str
     table: tuple          # α_theory(N + N_lag) per delay N (delay model)
+    n_nominal: int = 0    # the delay whose α goes into LawConfig.alpha (delay model)
 
     @property
     def lo(self) -> np.ndarray:
@@ -177,7 +178,7 @@ class Space:
         nat = self.natural(theta)
         if self.alpha_model == "delay" and "alpha" in nat:
             c = nat.pop("alpha")
-            nat["alpha"] = c * float(np.median(self.table))
+            nat["alpha"] = c * float(self.table[self.n_nominal])
         return dataclasses.replace(self.base, **nat)
 
     def theta0(self, law: LawConfig, c: float = 1.0) -> np.ndarray:
@@ -204,7 +205,8 @@ class Space:
 def make_space(scenario: ScenarioConfig, base: LawConfig, tc: TuneConfig, *, n_max: int | None = None) -> Space:
     n_max = int(scenario.delay_steps[1]) if n_max is None else n_max
     table = tuple(alpha_table(scenario, n_max + 64).tolist()) if tc.alpha_model == "delay" else ()
-    return Space(base=base, names=tuple(tc.tuned), alpha_model=tc.alpha_model, table=table)
+    n_nom = int(round(0.5 * (scenario.delay_steps[0] + scenario.delay_steps[1])))
+    return Space(base=base, names=tuple(tc.tuned), alpha_model=tc.alpha_model, table=table, n_nominal=n_nom)
 
 
 # =========================================================================== objective
@@ -404,7 +406,7 @@ def gradient_stage(r: Runner, stages: Stages, theta0, *, progress=True, stop_aft
     done = stages.get("gradient")
     if done is not None:
         return done
-    sched = optax.warmup_cosine_decay_schedule(0.0, tc.lr, max(tc.warmup_iterations, 1), max(tc.iterations, 2),
+    sched = optax.warmup_cosine_decay_schedule(0.25 * tc.lr, tc.lr, max(tc.warmup_iterations, 1), max(tc.iterations, 2),
                                                tc.lr * 0.1)
     opt = optax.chain(optax.clip_by_global_norm(tc.clip_norm), optax.adam(sched))
     lo, hi = jnp.asarray(r.space.lo, jnp.float32), jnp.asarray(r.space.hi, jnp.float32)
@@ -607,8 +609,10 @@ def tuned_params_doc(scenario: ScenarioConfig, space: Space, theta, metrics: dic
         nat = space.natural(theta)
         doc["alpha_model"] = {"mode": "delay", "c": nat.get("alpha", 1.0),
                               "alpha_by_delay_steps": [nat.get("alpha", 1.0) * a for a in space.table[:65]],
-                              "note": "alpha(N) = c * alpha_theory(N + N_lag); law.alpha is alpha at the "
-                                      "median table delay"}
+                              "nominal_delay_steps": space.n_nominal,
+                              "note": "alpha(N) = c * alpha_theory(N + N_lag) for a measured delay of N samples "
+                                      "(alpha_by_delay_steps[N]); law.alpha is alpha(nominal_delay_steps), for "
+                                      "a runtime with one constant alpha"}
     if extra:
         doc.update(extra)
     return doc
@@ -669,17 +673,20 @@ def run(scenario: ScenarioConfig, tc: TuneConfig, out, *, base: LawConfig | None
     log(f"[5/6] hard-law test on {tc.test_episodes} held-out episodes")
     paper_space = Space(base=paper["law"], names=("d_thr",), alpha_model="constant", table=())
     tests = {"paper": test_stage(r, stages, "paper", paper_space.theta0(paper["law"]), paper_space)}
+    if r.space.alpha_model == "delay":   # separates the α model's share of the gain from the tuning's
+        tests["paper_delay"] = test_stage(r, stages, "paper_delay", paper["theta"])
+        res["paper_delay"] = {"theta": paper["theta"], "val": float("nan"), "budget_episodes": tc.calibration_episodes}
     for name in ("random", "cma", "gradient"):
         if name in res:
             tests[name] = test_stage(r, stages, name, res[name]["theta"])
     summaries = {k: method_summary(r, m) for k, m in tests.items()}
     for k, s in summaries.items():
         s["distance_bands"] = distance_bands(tests[k])
-        s["budget_episodes"] = res[k].get("budget_episodes", tc.calibration_episodes) if k != "paper" else \
+        s["budget_episodes"] = res[k]["budget_episodes"] if k not in ("paper", "paper_delay") else \
             tc.calibration_episodes
         s["params"] = (paper_space.natural(paper_space.theta0(paper["law"])) | {"alpha": paper["alpha_fit"]}
                        if k == "paper" else r.space.natural(res[k]["theta"]))
-        if k != "paper":
+        if k not in ("paper", "paper_delay"):
             s["val_objective"] = res[k]["val"]
     alpha_cmp = None
     if tc.compare_alpha_models:

@@ -15,7 +15,8 @@ import numpy as np
 
 from . import io as dio
 
-METHOD_LABEL = {"paper": "paper defaults (D_thr 1.5, α regression)", "random": "random search",
+METHOD_LABEL = {"paper": "paper defaults (D_thr 1.5, α regression)",
+                "paper_delay": "paper defaults + α(N) (c by regression)", "random": "random search",
                 "cma": "CMA-ES", "gradient": "gradient (surrogate, optax)"}
 
 
@@ -143,7 +144,7 @@ def baseline_table(summaries: dict) -> str:
     rows = ["<tr><th>method</th><th>training episodes</th><th>median |err|</th><th>mean |err|</th>"
             "<th>p90 |err|</th><th>failure</th><th>median t_est (s)</th><th>J (test)</th><th>J (val)</th>"
             "<th>parameters</th></tr>"]
-    for k in ("paper", "random", "cma", "gradient"):
+    for k in ("paper", "paper_delay", "random", "cma", "gradient"):
         if k not in summaries:
             continue
         s = summaries[k]
@@ -160,7 +161,7 @@ def markdown_table(summaries: dict) -> str:
     """The baseline table as Markdown (for the README)."""
     lines = ["| method | training episodes | median abs err | p90 abs err | failure | median t_est (s) | J (test) |",
              "|---|---|---|---|---|---|---|"]
-    for k in ("paper", "random", "cma", "gradient"):
+    for k in ("paper", "paper_delay", "random", "cma", "gradient"):
         if k in summaries:
             s = summaries[k]
             lines.append(f"| {METHOD_LABEL[k]} | {s['budget_episodes']} | {_fmt(s['median_abs_scale_error'], True)} | "
