@@ -21,13 +21,13 @@ def git_rev(path: str | Path | None = None) -> str:
     try:
         sha = subprocess.run(["git", "rev-parse", "HEAD"], cwd=where, capture_output=True, text=True,
                              timeout=10).stdout.strip()
-        if not sha:
-            return "unknown"
+        if len(sha) != 40 or any(c not in "0123456789abcdef" for c in sha):
+            return os.environ.get("DIFFSCALE_GIT_REV", "unknown")   # e.g. a copied tree without .git
         dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=where,
                                capture_output=True, text=True, timeout=10).stdout.strip()
         return sha + ("-dirty" if dirty else "")
     except (OSError, subprocess.SubprocessError):
-        return "unknown"
+        return os.environ.get("DIFFSCALE_GIT_REV", "unknown")
 
 
 def _default(o):
