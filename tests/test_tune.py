@@ -114,3 +114,19 @@ def test_resume_after_interrupt_gives_the_same_run(tmp_path):
     assert {"git_rev", "config_hash", "created"} <= set(doc["provenance"])
     assert doc["metrics"]["episodes"] == TC.test_episodes
     assert (tmp_path / "cut" / "config.json").exists()
+
+
+def test_tuned_params_doc_carries_the_delay_model(tmp_path):
+    sc = config.ScenarioConfig()
+    sp = tune.make_space(sc, LAW, dataclasses.replace(TC, alpha_model="delay"))
+    th = np.log([2.0, 0.25, 1.1, 1.5, 0.07])
+    doc = tune.tuned_params_doc(sc, sp, th, {"median_abs_scale_error": 0.05},
+                                {"git_rev": "abc", "config_hash": "def", "created": "now"})
+    p = tmp_path / "tuned_params.json"
+    p.write_text(json.dumps(doc))
+    law = config.load_law(p)                 # a constant-α runtime gets α at the nominal delay
+    tab = tune.alpha_table(sc, 12)
+    assert math.isclose(law.alpha, 1.1 * tab[4], rel_tol=1e-9) and math.isclose(law.d_thr, 2.0, rel_tol=1e-9)
+    lp = tune.law_params_for(json.loads(p.read_text()), [3, 5])
+    np.testing.assert_allclose(lp.alpha, 1.1 * tab[[3, 5]], rtol=1e-9)
+    np.testing.assert_allclose(lp.d_thr, [2.0, 2.0], rtol=1e-9)

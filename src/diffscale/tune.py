@@ -68,11 +68,11 @@ class ObjectiveWeights:
 class TuneConfig:
     """Everything that defines a tuning run (saved in ``config.json``)."""
     seed: int = 0
-    episodes: int = 32                 # training episodes per gradient iteration
-    iterations: int = 12
+    episodes: int = 48                 # training episodes per gradient iteration
+    iterations: int = 16
     train_duration_s: float = 25.0     # training episodes (the law's timeout there = this)
     eval_duration_s: float = 35.0      # validation/test episodes (hard law); no estimate by then = failure
-    val_episodes: int = 96
+    val_episodes: int = 128            # = eval_chunk: validation and test share one compiled shape
     test_episodes: int = 1024
     calibration_episodes: int = 256    # the paper's α regression batch
     eval_chunk: int = 128              # episodes per compiled hard-evaluation call
@@ -81,7 +81,7 @@ class TuneConfig:
     surrogate_mode: str = "soft"       # or "st"
     temp_start: float = 0.1
     temp_end: float = 0.02
-    lr: float = 0.08                   # adam, in log-parameter units
+    lr: float = 0.1                    # adam, in log-parameter units
     warmup_iterations: int = 2
     clip_norm: float = 1.0
     val_every: int = 4
@@ -698,7 +698,11 @@ def run(scenario: ScenarioConfig, tc: TuneConfig, out, *, base: LawConfig | None
                "gradient_wall_s": grad["wall_s"],
                "episodes_simulated_this_process": dict(n_ep),
                "episodes_per_s": (n_ep["train"] + n_ep["eval"]) / wall if wall > 0 else float("nan"),
-               "resumed": bool(resume), "devices": _devices()}
+               "resumed": bool(resume), "devices": _devices(), "peak_device_bytes": _peak_bytes()}
+    prev = stages.get("timings")
+    if prev is not None:        # a resumed run that had already finished: keep the original timings
+        timings = prev
+    stages.put("timings", timings)
     # outputs
     metrics = {k: v for k, v in summaries["gradient"].items()}
     paper_med = summaries["paper"]["median_abs_scale_error"]
@@ -739,6 +743,31 @@ def _alpha_cmp_summary(a: dict) -> dict:
             "constant": summarize(a["constant"]), "delay": summarize(a["delay"])}
 
 
+def _peak_bytes():
+    """Peak bytes in use on device 0 (GPU backends report it; None on CPU)."""
+    import jax
+    try:
+        return (jax.local_devices()[0].memory_stats() or {}).get("peak_bytes_in_use")
+    except Exception:  # noqa: BLE001 - backends without memory stats
+        return None
+
+
 def _devices() -> list[str]:
     import jax
     return [str(d.device_kind) for d in jax.local_devices()]
+
+
+def law_params_for(doc: dict, delay_steps, xp=np) -> L.LawParams:
+    """Per-episode LawParams of a ``tuned_params.json`` document for episodes with these delays:
+    ``alpha = alpha_by_delay_steps[N]`` when the document has a delay-aware ``alpha_model``, else the
+    constant ``law.alpha``. For ``rollout.run_batch`` (the Monte-Carlo harness) and runtimes."""
+    law = LawConfig(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in doc["law"].items()})
+    d = np.asarray(delay_steps, int)
+    vals = {k: np.full(d.shape, float(getattr(law, k))) for k in TUNABLE}
+    am = doc.get("alpha_model")
+    if am and am.get("mode") == "delay":
+        tab = np.asarray(am["alpha_by_delay_steps"], float)
+        if d.size and d.max() >= len(tab):
+            raise ValueError(f"delay_steps up to {int(d.max())}: the alpha(N) table covers 0..{len(tab) - 1}")
+        vals["alpha"] = tab[d]
+    return L.LawParams(**{k: xp.asarray(v) for k, v in vals.items()})
