@@ -41,8 +41,14 @@ def git_rev(cwd: Path | None = None) -> str:
 
 
 def freeze(tuned_path: str | Path, out: str | Path, *, hover_thrust_norm: float | None = None,
-           limits: dict | None = None):
-    """Read ``tuned_path``, validate, write the artifact to ``out``; returns the :class:`Artifact`."""
+           limits: dict | None = None, delay_steps: int | None = None):
+    """Read ``tuned_path``, validate, write the artifact to ``out``; returns the :class:`Artifact`.
+
+    A tuning output with a delay-aware calibration (``alpha_model.mode == "delay"``: α(N) per link delay
+    N in control ticks) is frozen for ONE delay: ``delay_steps`` (the vehicle's measured camera-to-command
+    delay; default the tuning's ``nominal_delay_steps``); the artifact's α is ``alpha_by_delay_steps[N]``
+    and its provenance records the table and the N used.
+    """
     tuned_path = Path(tuned_path)
     try:
         tuned = json.loads(tuned_path.read_text())
@@ -52,7 +58,8 @@ def freeze(tuned_path: str | Path, out: str | Path, *, hover_thrust_norm: float 
         raise ArtifactError(f"{tuned_path}: not valid JSON ({e})") from None
     if not isinstance(tuned, dict):
         raise ArtifactError(f"{tuned_path}: expected a JSON object")
-    known = {"law", "control", "rate_hz", "vehicle", "metrics", "provenance", "limits", "hover_thrust_norm"}
+    known = {"law", "control", "rate_hz", "vehicle", "metrics", "provenance", "limits", "hover_thrust_norm",
+             "alpha_model", "method", "objective"}
     unknown = sorted(set(tuned) - known)
     if unknown:
         raise ArtifactError(f"{tuned_path}: key {unknown[0]!r} is unknown (known: {', '.join(sorted(known))})")
@@ -63,12 +70,27 @@ def freeze(tuned_path: str | Path, out: str | Path, *, hover_thrust_norm: float 
         law = law_from_dict(tuned["law"])
     except ConfigError as e:
         raise ArtifactError(f"{tuned_path}: {e}") from None
+    am = tuned.get("alpha_model")
+    alpha_info = None
+    if isinstance(am, dict) and am.get("mode") == "delay":
+        table = [float(a) for a in am.get("alpha_by_delay_steps", [])]
+        n = int(am.get("nominal_delay_steps", 0)) if delay_steps is None else int(delay_steps)
+        if not 0 <= n < len(table):
+            raise ArtifactError(f"{tuned_path}: delay_steps = {n}: the alpha(N) table covers 0..{len(table) - 1}")
+        law = law_from_dict({"alpha": table[n]}, base=law)
+        alpha_info = {"mode": "delay", "c": am.get("c"), "delay_steps": n, "alpha_by_delay_steps": table}
+    elif delay_steps is not None:
+        raise ArtifactError(f"{tuned_path}: --delay-steps {delay_steps} given but the tuning used one constant alpha")
     hover = hover_thrust_norm if hover_thrust_norm is not None else tuned.get("hover_thrust_norm", 0.5)
     veh = vehicle_block(tuned["vehicle"], hover_thrust_norm=hover)
     prov = dict(tuned.get("provenance") or {})
     prov.setdefault("config_hash", hashlib.sha256(canonical_json(tuned["law"])).hexdigest()[:16])
     prov.setdefault("git_rev", "unknown")
     prov["frozen_from"] = str(tuned_path)
+    if alpha_info is not None:
+        prov["alpha_model"] = alpha_info
+    if tuned.get("method"):
+        prov["tuning_method"] = tuned["method"]
     prov["frozen_git_rev"] = git_rev()
     prov["frozen_at"] = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
     lim = dict(tuned.get("limits") or {})
@@ -118,7 +140,9 @@ def main(argv=None) -> int:
     ap.add_argument("--control", default="thrust", choices=("thrust", "velocity"))
     ap.add_argument("--rate-hz", type=float, default=100.0)
     ap.add_argument("--vehicle", default="ardrone")
-    ap.add_argument("--delay-steps", type=int, default=4, help="provisional α: VO delay in control ticks")
+    ap.add_argument("--delay-steps", type=int, default=None,
+                    help="the vehicle's VO-to-command delay in control ticks: picks α(N) of a delay-aware "
+                         "tuning (default: its nominal delay); provisional: theory α at this delay (default 4)")
     ap.add_argument("--alpha", type=float, default=None, help="provisional: use this α instead of theory")
     ap.add_argument("--alpha-note", default="", help="provisional: where --alpha came from")
     ap.add_argument("--metrics", default=None, help="provisional: JSON file of metrics to embed")
@@ -127,7 +151,8 @@ def main(argv=None) -> int:
     try:
         if args.write_provisional:
             obj = provisional_tuned(control=args.control, rate_hz=args.rate_hz, vehicle=args.vehicle,
-                                    delay_steps=args.delay_steps, alpha=args.alpha, note=args.alpha_note)
+                                    delay_steps=4 if args.delay_steps is None else args.delay_steps,
+                                    alpha=args.alpha, note=args.alpha_note)
             if args.metrics:
                 obj["metrics"] = json.loads(Path(args.metrics).read_text())
             p = Path(args.write_provisional)
@@ -138,7 +163,7 @@ def main(argv=None) -> int:
         if not args.tuned or not args.out:
             ap.error("give TUNED_JSON and --out (or --write-provisional)")
         freeze(args.tuned, args.out, hover_thrust_norm=args.hover_thrust_norm,
-               limits=json.loads(args.limits) if args.limits else None)
+               limits=json.loads(args.limits) if args.limits else None, delay_steps=args.delay_steps)
     except (ArtifactError, json.JSONDecodeError) as e:
         log.error("%s", e)
         return 2

@@ -39,14 +39,27 @@ def fit_alpha(k_cr, scale) -> tuple[float, float]:
 
 def evaluate(scenario: ScenarioConfig, law: LawConfig, episodes: int, seed: int, *, start: int = 0,
              chunk_size: int | None = None, progress: Callable[[int], None] | None = None,
-             vehicle=None, overrides: dict | None = None) -> dict[str, np.ndarray]:
-    """Per-episode metrics of the hard law (numpy arrays, one entry per episode)."""
+             vehicle=None, overrides: dict | None = None, alpha_by_delay=None) -> dict[str, np.ndarray]:
+    """Per-episode metrics of the hard law (numpy arrays, one entry per episode).
+
+    ``alpha_by_delay``: a delay-aware calibration α(N) (table indexed by the episode's delay in ticks,
+    from a tuned_params.json ``alpha_model``); each episode then uses its own α.
+    """
+    from . import law as L
     from . import rollout, scenarios
     env = rollout.make_env(scenario, law, vehicle=vehicle)
     ep = scenarios.sample(scenario, seed, episodes, start=start)
     if overrides:
         ep = scenarios.with_overrides(ep, **overrides)
-    return rollout.run_batch(env, ep, law, chunk_size=chunk_size, progress=progress)
+    lp = law
+    if alpha_by_delay is not None:
+        tab = np.asarray(alpha_by_delay, float)
+        d = np.asarray(ep.delay_steps, int)
+        if d.max() >= len(tab):
+            raise ValueError(f"delay_steps up to {int(d.max())}: the alpha(N) table covers 0..{len(tab) - 1}")
+        base = L.params_from_config(law)
+        lp = L.LawParams(*[np.full(d.shape, float(v)) for v in base])._replace(alpha=tab[d])
+    return rollout.run_batch(env, ep, lp, chunk_size=chunk_size, progress=progress)
 
 
 def paper_law(scenario: ScenarioConfig, seed: int, *, calibration_episodes: int = 256, base: LawConfig | None = None,
@@ -94,11 +107,18 @@ def summarize(ep: dict[str, np.ndarray]) -> dict:
 def resolve_law(spec: str | None, scenario: ScenarioConfig, seed: int, *, calibration_episodes: int = 256,
                 chunk_size: int | None = None, progress=None) -> tuple[LawConfig, dict]:
     """``spec`` = ``"paper"`` (or None), or a path to ``tuned_params.json`` / a law TOML."""
+    import json
+    from pathlib import Path
     from .config import load_law
     if spec in (None, "paper"):
         return paper_law(scenario, seed, calibration_episodes=calibration_episodes, chunk_size=chunk_size,
                          progress=progress)
-    return load_law(spec), {"params_file": str(spec)}
+    info = {"params_file": str(spec)}
+    if str(spec).endswith(".json"):
+        am = json.loads(Path(spec).read_text()).get("alpha_model")
+        if isinstance(am, dict) and am.get("mode") == "delay":
+            info["alpha_by_delay"] = [float(a) for a in am["alpha_by_delay_steps"]]
+    return load_law(spec), info
 
 
 def run_to_dir(out, scenario: ScenarioConfig, law: LawConfig, *, episodes: int, seed: int, chunk_size: int = 512,
@@ -128,7 +148,7 @@ def run_to_dir(out, scenario: ScenarioConfig, law: LawConfig, *, episodes: int, 
             with np.load(f) as z:
                 parts.append({k: z[k] for k in z.files})
         else:
-            res = evaluate(scenario, law, n, seed, start=lo)
+            res = evaluate(scenario, law, n, seed, start=lo, alpha_by_delay=(law_info or {}).get("alpha_by_delay"))
             buf = __import__("io").BytesIO()
             np.savez(buf, **res)
             dio.write_bytes_atomic(f, buf.getvalue())
@@ -142,7 +162,8 @@ def run_to_dir(out, scenario: ScenarioConfig, law: LawConfig, *, episodes: int, 
     ep = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
     summary = summarize(ep)
     summary.update({"episodes_per_s": done_new / elapsed if done_new else None, "wall_s": elapsed,
-                    "alpha_used": law.alpha, **{k: v for k, v in (law_info or {}).items() if k != "params_file"}})
+                    "alpha_used": law.alpha, "alpha_model": "delay" if (law_info or {}).get("alpha_by_delay") else "constant",
+                    **{k: v for k, v in (law_info or {}).items() if k not in ("params_file", "alpha_by_delay")}})
     # one episode's time evolution for Fig. 6 (the first episode of the stream)
     from . import rollout, scenarios as scn
     env = rollout.make_env(scenario, law)
