@@ -18,26 +18,15 @@ import datetime as _dt
 import hashlib
 import json
 import logging
-import subprocess
 import sys
 from pathlib import Path
 
 from diffscale.config import ConfigError, LawConfig, law_from_dict, to_dict
+from diffscale.io import git_rev
 
 from deploy.artifact import ArtifactError, build_artifact, canonical_json, vehicle_block, write_artifact
 
 log = logging.getLogger(__name__)
-
-
-def git_rev(cwd: Path | None = None) -> str:
-    """Current git revision (with ``-dirty`` when the tree has changes), or ``"unknown"``."""
-    try:
-        cwd = cwd or Path(__file__).resolve().parent
-        rev = subprocess.run(["git", "rev-parse", "HEAD"], cwd=cwd, capture_output=True, text=True,
-                             timeout=5).stdout.strip()
-        return rev or "unknown"
-    except (OSError, subprocess.SubprocessError):
-        return "unknown"
 
 
 def freeze(tuned_path: str | Path, out: str | Path, *, hover_thrust_norm: float | None = None,

@@ -203,15 +203,23 @@ def detector_update(params: LawParams, static: LawStatic, state: LawState, u_abs
 
 
 def estimator_step(params: LawParams, static: LawStatic, state: LawState, meas: Measurement,
-                   xp=np) -> tuple[LawState, Command]:
-    """One control tick: command from the current state, then detector/law update. Pure."""
+                   xp=np, *, update=None) -> tuple[LawState, Command]:
+    """One control tick: command from the current state, then detector/law update. Pure.
+
+    ``update(params, static, state, u_z, xp) -> state`` replaces the hard detector/law update (the
+    differentiable surrogate passes its smooth one); the state may be any NamedTuple with this
+    module's fields. Default: :func:`detector_update` on ``|u_z|``.
+    """
     u_z, a_xy = command(params, static, state, meas, xp)
     was_active = state.phase < DONE
-    new = detector_update(params, static, state, xp.abs(u_z), xp)
+    if update is None:
+        new = detector_update(params, static, state, xp.abs(u_z), xp)
+    else:
+        new = update(params, static, state, u_z, xp)
     # VO not tracking: the detector skips the tick (only the clock runs on)
     skipped = state._replace(t_s=new.t_s, phase=xp.where(new.phase == FAILED, FAILED, state.phase),
                              scale_est=new.scale_est)
-    new = LawState(*[xp.where(meas.valid, a, b) for a, b in zip(new, skipped)])
+    new = type(new)(*[xp.where(meas.valid, a, b) for a, b in zip(new, skipped)])
     # entering RTF: hold the current height, now in metric (λ̂-scaled) units, and the current XY
     entered = was_active & (new.phase >= DONE)
     z_hold = xp.where(entered, new.scale_est * meas.pos[2], state.z_hold)

@@ -220,20 +220,12 @@ class SurrogateLaw:
 
     def estimator_step(self, params: LawParams, static: LawStatic, state: SurrogateState, meas: Measurement,
                        xp=np) -> tuple[SurrogateState, Command]:
-        """One control tick, the twin of :func:`diffscale.law.estimator_step`."""
-        u_z, a_xy = L.command(params, static, state, meas, xp)
-        was_active = state.phase < DONE
-        m = static.mass_kg if static.control == THRUST else 1.0
-        eps = state.temp * ABS_FRAC * m * params.d_thr
-        new = self.detector_update(params, static, state, self.soft_abs(u_z, eps, xp), xp)
-        skipped = state._replace(t_s=new.t_s, phase=xp.where(new.phase == FAILED, FAILED, state.phase),
-                                 scale_est=new.scale_est)
-        new = SurrogateState(*[xp.where(meas.valid, a, b) for a, b in zip(new, skipped)])
-        entered = was_active & (new.phase >= DONE)
-        z_hold = xp.where(entered, new.scale_est * meas.pos[2], state.z_hold)
-        xy_ref = xp.where(entered, meas.pos[:2], state.xy_ref)
-        new = new._replace(z_hold=z_hold, xy_ref=xy_ref)
-        return new, Command(u_z=u_z, a_xy=a_xy, d=state.d, k=state.k, phase=state.phase)
+        """One control tick: :func:`diffscale.law.estimator_step` with the smooth detector/law update."""
+        def update(params, static, state, u_z, xp):
+            m = static.mass_kg if static.control == THRUST else 1.0
+            eps = state.temp * ABS_FRAC * m * params.d_thr
+            return self.detector_update(params, static, state, self.soft_abs(u_z, eps, xp), xp)
+        return L.estimator_step(params, static, state, meas, xp, update=update)
 
 
 def run_law_sequence(law_impl, params: LawParams, static: LawStatic, u_seq, *, temp=None):
