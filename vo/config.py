@@ -27,6 +27,10 @@ class VOConfig:
         init_good_flow_px: displacement at which init is tried at once.
         init_patience_s: after this long, init is tried on the largest displacement seen so far.
         init_min_parallax_deg: median triangulation angle required to accept an init.
+        init_min_parallax_px: the same angle times the focal length (pixels of *translational*
+            flow): a low-resolution camera needs a larger angle for the same depth accuracy, and
+            a too-small first baseline gives a map whose depth disagrees with that baseline (so
+            the scale set from it does not hold; see tests/vo/test_vo_sitl_scale.py).
         homography_ratio: model selection; homography chosen when S_H / (S_H + S_E) > this.
         init_depth_units: median scene depth of the initial map in VO units (defines the scale).
     Tracking / mapping
@@ -59,6 +63,7 @@ class VOConfig:
     init_good_flow_px: float = 10.0
     init_patience_s: float = 0.4
     init_min_parallax_deg: float = 0.2
+    init_min_parallax_px: float = 3.0
     homography_ratio: float = 0.45
     init_depth_units: float = 1.0
     pnp_reproj_px: float = 2.0
@@ -82,7 +87,7 @@ class VOConfig:
             v = getattr(self, key)
             if not isinstance(v, (int, float)) or not np.isfinite(v) or v <= 0:
                 raise ValueError(f"VOConfig.{key}={v!r}: expected a positive number")
-        nonneg = ["klt_fb_max_px", "init_patience_s", "init_min_parallax_deg", "ba_window_keyframes", "klt_levels"]
+        nonneg = ["klt_fb_max_px", "init_patience_s", "init_min_parallax_deg", "init_min_parallax_px", "ba_window_keyframes", "klt_levels"]
         for key in nonneg:
             v = getattr(self, key)
             if not isinstance(v, (int, float)) or not np.isfinite(v) or v < 0:

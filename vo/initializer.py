@@ -77,9 +77,31 @@ def _evaluate_pose(R, t, K, x1, x2, idx, reproj_px):
     return good, X
 
 
+def _translation_given_rotation(R, K, x1, x2, idx, reproj_px, iters=5):
+    """Unit translation ``t`` of ``X_2 = R X_1 + t`` for a known rotation ``R`` (epipolar constraint
+    ``n_2 . (t x R n_1) = 0`` is linear in t), by iteratively reweighted least squares on the
+    point-to-epipolar-line distance (pixels). Sign is left to the caller (cheirality)."""
+    Kinv = np.linalg.inv(K)
+    n1 = np.hstack([x1[idx], np.ones((len(idx), 1))]) @ Kinv.T
+    n2 = np.hstack([x2[idx], np.ones((len(idx), 1))]) @ Kinv.T
+    r1 = n1 @ R.T
+    A = np.cross(r1, n2)                       # t . (R n1 x n2) = 0
+    w = np.ones(len(idx))
+    t = None
+    for _ in range(iters):
+        _, _, Vt = np.linalg.svd(A * w[:, None], full_matrices=False)
+        t = Vt[-1]
+        line = np.cross(t, r1)                 # epipolar line of each point in image 2
+        d = np.abs(np.sum(n2 * line, 1)) / (np.hypot(line[:, 0], line[:, 1]) + 1e-12) * K[0, 0]
+        sig = max(0.5, 1.4826 * float(np.median(d)))
+        w = np.where(d < 3 * sig, 1.0, 0.0) / np.maximum(d, 0.1 * sig) ** 0.5
+    return t / np.linalg.norm(t)
+
+
 def initialize_two_view(px1: np.ndarray, px2: np.ndarray, K: np.ndarray, *, homography_ratio: float = 0.45,
                         reproj_px: float = 2.0, min_parallax_deg: float = 0.2, min_points: int = 40,
-                        R_prior: np.ndarray | None = None, sigma_px: float = 1.0) -> InitResult | None:
+                        R_prior: np.ndarray | None = None, sigma_px: float = 1.0,
+                        min_parallax_px: float = 0.0) -> InitResult | None:
     """Relative pose and structure from Nx2 pixel correspondences (undistorted), or None.
 
     Args:
@@ -88,6 +110,7 @@ def initialize_two_view(px1: np.ndarray, px2: np.ndarray, K: np.ndarray, *, homo
         homography_ratio: model selection threshold on ``S_H / (S_H + S_E)``.
         reproj_px: inlier threshold for triangulated points, pixels.
         min_parallax_deg: required median triangulation angle.
+        min_parallax_px: required median triangulation angle times the focal length (pixels).
         min_points: required triangulated inliers.
         R_prior: expected rotation camera1->camera2 (``X_2 = R X_1 + t``), e.g. from attitude.
     Returns:
@@ -143,11 +166,26 @@ def initialize_two_view(px1: np.ndarray, px2: np.ndarray, K: np.ndarray, *, homo
         Rp = np.eye(3) if R_prior is None else R_prior
         tied.sort(key=lambda c: np.linalg.norm(rotvec(c[1] @ Rp.T)))
     _, R, t, good, X = tied[0]
+    if R_prior is not None:
+        # A known rotation (autopilot attitude) resolves the rotation/translation ambiguity of a
+        # low-parallax pair: over a distant plane a small sideways translation and a small rotation
+        # produce almost the same flow, and the homography/essential split of the two sets the
+        # ratio baseline/depth -- i.e. the scale the map will carry versus its first baseline.
+        Rp = np.asarray(R_prior, float)
+        tp = _translation_given_rotation(Rp, K, x1, x2, idx, reproj_px)
+        best_p = None
+        for sgn in (1.0, -1.0):
+            g, Xp = _evaluate_pose(Rp, sgn * tp, K, x1, x2, idx, reproj_px)
+            if best_p is None or g.sum() > best_p[0].sum():
+                best_p = (g, Xp, sgn * tp)
+        if best_p[0].sum() >= max(min_points, 0.8 * good.sum()):
+            good, X, t = best_p
+            R = Rp
     sel = idx[good]
     X = X[good]
     par = parallax_deg(np.zeros(3), -R.T @ t, X)
     med_par = float(np.median(par))
-    if med_par < min_parallax_deg:
+    if med_par < min_parallax_deg or np.radians(med_par) * K[0, 0] < min_parallax_px:
         log.debug("init rejected: median parallax %.3f deg (< %.3f)", med_par, min_parallax_deg)
         return None
     return InitResult(R, t, X, sel, model, med_par, ratio)

@@ -237,7 +237,17 @@ class MonocularVO:
         if len(self._trk_px) < max(40, c.min_tracked_points):
             self._set_reference(gray, pyr, t_s, R_att)
             return
-        flow = float(np.median(np.linalg.norm(self._trk_px - self._trk_anchor, axis=1)))
+        R_prior = None
+        if R_att is not None and self._ref["R_att"] is not None:
+            # X_c2 = R_c2c1 X_c1 with R_c2c1 = R_cb R_b2w R_wb1 R_bc
+            R_prior = self.R_body_cam.T @ R_att.T @ self._ref["R_att"] @ self.R_body_cam
+        anchor = self._trk_anchor
+        if R_prior is not None:
+            # translational flow only: attitude changes (the roll of a sideways sway) move every
+            # pixel but give no parallax, and an init attempted on them has a tiny baseline
+            h = np.hstack([anchor, np.ones((len(anchor), 1))]) @ (self.K @ R_prior @ np.linalg.inv(self.K)).T
+            anchor = h[:, :2] / h[:, 2:3]
+        flow = float(np.median(np.linalg.norm(self._trk_px - anchor, axis=1)))
         elapsed = t_s - self._ref["t_s"]
         self._ref["max_flow"] = max(self._ref["max_flow"], flow)
         attempt = flow >= c.init_min_flow_px and (
@@ -246,13 +256,10 @@ class MonocularVO:
             if elapsed > 10 * max(c.init_patience_s, 0.5) and flow < c.init_min_flow_px:
                 self._set_reference(gray, pyr, t_s, R_att)
             return
-        R_prior = None
-        if R_att is not None and self._ref["R_att"] is not None:
-            # X_c2 = R_c2c1 X_c1 with R_c2c1 = R_cb R_b2w R_wb1 R_bc
-            R_prior = self.R_body_cam.T @ R_att.T @ self._ref["R_att"] @ self.R_body_cam
         res = initialize_two_view(self._trk_anchor, self._trk_px, self.K, homography_ratio=c.homography_ratio,
                                   reproj_px=c.pnp_reproj_px, min_parallax_deg=c.init_min_parallax_deg,
-                                  min_points=max(40, c.min_tracked_points), R_prior=R_prior)
+                                  min_points=max(40, c.min_tracked_points), R_prior=R_prior,
+                                  min_parallax_px=c.init_min_parallax_px)
         if res is None:
             if elapsed > 10 * max(c.init_patience_s, 0.5):
                 self._set_reference(gray, pyr, t_s, R_att)
