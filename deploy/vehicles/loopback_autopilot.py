@@ -50,12 +50,17 @@ M = mavutil.mavlink
 class LoopbackAutopilot:
     def __init__(self, port: int, *, autopilot: str = "px4", vehicle: str = "ardrone", control: str = "thrust",
                  rate_hz: float = 100.0, seed: int = 0, hover_thrust_norm: float = 0.5, offboard_loss_s: float = 0.5,
-                 drop_link_after_s: float | None = None, state_out: str | None = None, max_wall_s: float = 600.0):
+                 drop_link_after_s: float | None = None, state_out: str | None = None, max_wall_s: float = 600.0,
+                 lockstep_stall_s: float = 0.0):
         self.conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=1, source_component=1)
         self.autopilot, self.control = autopilot, control
         self.quad = SimQuad(vehicle, control=control, rate_hz=rate_hz, seed=seed)
         self.hover = float(hover_thrust_norm)
         self.offboard_loss_s = float(offboard_loss_s)
+        # lockstep: a companion that stalls (a busy CPU, a bundle adjustment) for less than this long
+        # neither advances the physics in real time nor counts as setpoint loss, so a lockstep flight
+        # is the same flight whatever the machine's load; a dropped link still fails over at once
+        self.lockstep_stall_s = max(float(lockstep_stall_s), self.offboard_loss_s)
         self.drop_link_after_s = drop_link_after_s
         self.state_out = Path(state_out) if state_out else None
         self.max_wall_s = float(max_wall_s)
@@ -228,7 +233,8 @@ class LoopbackAutopilot:
                     self._rt_next = None
                     continue
             now = time.monotonic()
-            if now - self.last_sp_wall > self.offboard_loss_s:
+            gap_limit = self.offboard_loss_s if not self.link_up else self.lockstep_stall_s
+            if now - self.last_sp_wall > gap_limit:
                 if self.mode == "offboard":
                     self.counters["offboard_losses"] += 1
                     self._set_mode("land", reason="offboard_loss")
@@ -258,12 +264,16 @@ def main(argv=None) -> int:
     ap.add_argument("--drop-link-after-s", type=float, default=None)
     ap.add_argument("--state-out", default=None)
     ap.add_argument("--max-wall-s", type=float, default=600.0)
+    ap.add_argument("--lockstep-stall-s", type=float, default=0.0,
+                    help="for lockstep companions: gaps in the setpoint stream shorter than this pause the "
+                         "simulation instead of running it in real time (default: --offboard-loss-s)")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     ap_ = LoopbackAutopilot(args.port, autopilot=args.autopilot, vehicle=args.vehicle, control=args.control,
                             rate_hz=args.rate_hz, seed=args.seed, hover_thrust_norm=args.hover_thrust_norm,
                             offboard_loss_s=args.offboard_loss_s, drop_link_after_s=args.drop_link_after_s,
-                            state_out=args.state_out, max_wall_s=args.max_wall_s)
+                            state_out=args.state_out, max_wall_s=args.max_wall_s,
+                            lockstep_stall_s=args.lockstep_stall_s)
     ap_.write_state()
     ap_.serve()
     return 0

@@ -6,7 +6,7 @@ from vo.geometry import rotvec
 from vo.metrics import align, ate_rmse, scale_drift
 from vo.odometry import TrackingState
 
-from conftest import run_hover
+from vo_testlib import run_hover
 
 
 @pytest.mark.parametrize("distance_m", [2.0, 4.0, 6.0])

@@ -7,7 +7,7 @@ from vo.config import VOConfig
 from vo.geometry import rodrigues, rotvec
 from vo.initializer import initialize_two_view
 
-from conftest import run_hover
+from vo_testlib import run_hover
 
 CAM = PinholeCamera.default()
 
