@@ -91,7 +91,10 @@ class MavlinkVehicle(Vehicle):
         self.url, self.control, self.rate_hz, self.autopilot = url, control, float(rate_hz), autopilot
         self.mass_kg, self.hover = float(mass_kg), float(hover_thrust_norm)
         self.lockstep, self.max_tilt = bool(lockstep), float(max_tilt_rad)
-        self.reply_timeout_s = float(reply_timeout_s)
+        # lockstep: wait for the autopilot's reply to each setpoint long enough that a loaded CPU never
+        # makes the companion go on with a stale state (that made lockstep flights load-dependent);
+        # a dead link still shows as heartbeat age and triggers the link-lost failsafe
+        self.reply_timeout_s = max(float(reply_timeout_s), 2.0) if lockstep else float(reply_timeout_s)
         self.conn = None
         self._t0 = time.monotonic()
         self._last_rx = -math.inf
