@@ -11,7 +11,6 @@ mujoco.rollout, and writes DIR/benchmark.json with device name, versions and git
 that per-episode results agree across device counts.
 """
 import argparse
-import json
 import sys
 from pathlib import Path
 

@@ -9,7 +9,6 @@ otherwise it runs the hover benchmark first. Fit method: :mod:`vo.noise_fit`.
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import sys
 from pathlib import Path

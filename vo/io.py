@@ -4,13 +4,11 @@ naming the file and what was expected."""
 from __future__ import annotations
 
 import json
-import os
-import subprocess
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
+from diffscale.io import git_rev, write_bytes_atomic
 from vo.camera import PinholeCamera
 
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".pgm", ".ppm", ".bmp", ".tif", ".tiff")
@@ -22,18 +20,8 @@ class VOInputError(ValueError):
 
 # ---------------------------------------------------------------- atomic writes
 def atomic_write_bytes(path, data: bytes):
-    """Write ``data`` to ``path`` via a temporary file in the same folder and ``os.replace``."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    """Write ``data`` to ``path`` via a temporary file in the same folder, fsync and ``os.replace``."""
+    write_bytes_atomic(path, data)
 
 
 def atomic_write_text(path, text: str):
@@ -63,14 +51,8 @@ def _json_default(o):
 
 
 def git_revision(start: str | Path | None = None) -> str:
-    """``git rev-parse HEAD`` of the repository containing ``start`` (default: this package), or 'unknown'."""
-    cwd = Path(start) if start else Path(__file__).resolve().parent
-    try:
-        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=cwd, capture_output=True, text=True, timeout=10)
-        rev = out.stdout.strip()
-        return rev if out.returncode == 0 and rev else "unknown"
-    except (OSError, subprocess.SubprocessError):
-        return "unknown"
+    """The code's git revision (``<sha>[-dirty]``), or 'unknown' outside a checkout."""
+    return git_rev(start)
 
 
 # ---------------------------------------------------------------- inputs

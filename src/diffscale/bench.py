@@ -55,12 +55,7 @@ def mjx_forward(scenario, law, batch: int, *, devices=None, repeats: int = 2, ve
     axes = tuple(rollout._law_axes(lp))
     fn = rollout._batched_fn(env, axes, False, tuple(devices))
     nd = len(devices)
-    pad = -batch % (nd * rollout.LANE)
-    ep = jax.tree.map(lambda x: rollout._pad(x, pad), ep)
-    if nd > 1:
-        shard = jax.sharding.NamedSharding(jax.sharding.Mesh(np.array(devices), ("batch",)),
-                                           jax.sharding.PartitionSpec("batch"))
-        ep = jax.device_put(ep, shard)
+    ep, lp = rollout.place_chunk(ep, lp, axes, devices, 0, batch, batch + (-batch % (nd * rollout.LANE)))
     t0 = time.perf_counter()
     compiled = fn.lower(ep, lp).compile()
     t_compile = time.perf_counter() - t0
@@ -81,7 +76,6 @@ def mjx_forward(scenario, law, batch: int, *, devices=None, repeats: int = 2, ve
 
 def mjx_gradient(scenario, law, batch: int, *, remat_ticks: int = 300, temp: float = 0.1, vehicle=None) -> dict:
     """Forward + backward of the tuning objective (surrogate law) over ``batch`` episodes."""
-    import jax
     import jax.numpy as jnp
     from . import rollout, scenarios, tune
     from .surrogate import SurrogateLaw

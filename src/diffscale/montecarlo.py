@@ -130,6 +130,7 @@ def run_to_dir(out, scenario: ScenarioConfig, law: LawConfig, *, episodes: int, 
     config hash, so an interrupted run picks up where it stopped; same seed, same numbers.
     """
     import time
+    from io import BytesIO
     from pathlib import Path
     from . import io as dio
     from .config import to_dict
@@ -149,7 +150,7 @@ def run_to_dir(out, scenario: ScenarioConfig, law: LawConfig, *, episodes: int, 
                 parts.append({k: z[k] for k in z.files})
         else:
             res = evaluate(scenario, law, n, seed, start=lo, alpha_by_delay=(law_info or {}).get("alpha_by_delay"))
-            buf = __import__("io").BytesIO()
+            buf = BytesIO()
             np.savez(buf, **res)
             dio.write_bytes_atomic(f, buf.getvalue())
             parts.append(res)

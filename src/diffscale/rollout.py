@@ -268,24 +268,30 @@ def run_batch(env: Env, ep: EpisodeParams, lp, *, record: bool = False, devices=
     chunk = n if chunk_size is None else int(chunk_size)
     chunk = max(1, min(chunk, n))
     full = -(-chunk // unit) * unit          # every chunk, the last one too, has this shape: one compile
-    mesh = jax.sharding.Mesh(np.array(devices), ("batch",))
-    shard = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("batch"))
     outs = []
     for lo in range(0, n, chunk):
         hi = min(n, lo + chunk)
-        pad = full - (hi - lo)
-        take = lambda x: _pad(x[lo:hi], pad)
-        ep_c = jax.tree.map(take, ep)
-        lp_c = L.LawParams(*[take(v) if a == 0 else v for v, a in zip(lp, axes)])
-        if nd > 1:
-            ep_c = jax.device_put(ep_c, shard)
-            lp_c = L.LawParams(*[jax.device_put(v, shard) if a == 0 else v for v, a in zip(lp_c, axes)])
+        ep_c, lp_c = place_chunk(ep, lp, axes, devices, lo, hi, full)
         res = fn(ep_c, lp_c)
         res = jax.tree.map(lambda x: np.asarray(x)[: hi - lo], res)
         outs.append(res)
         if progress is not None:
             progress(hi - lo)
     return jax.tree.map(lambda *xs: np.concatenate(xs, axis=0), *outs)
+
+
+def place_chunk(ep: EpisodeParams, lp: L.LawParams, axes: tuple, devices: list, lo: int, hi: int, size: int):
+    """Episodes ``lo:hi`` padded (copies of the last one) to ``size`` and, over several devices, sharded
+    along the episode axis; law-parameter leaves with an episode axis (``axes``) likewise."""
+    take = lambda x: _pad(x[lo:hi], size - (hi - lo))
+    ep_c = jax.tree.map(take, ep)
+    lp_c = L.LawParams(*[take(v) if a == 0 else v for v, a in zip(lp, axes)])
+    if len(devices) > 1:
+        shard = jax.sharding.NamedSharding(jax.sharding.Mesh(np.array(devices), ("batch",)),
+                                           jax.sharding.PartitionSpec("batch"))
+        ep_c = jax.device_put(ep_c, shard)
+        lp_c = L.LawParams(*[jax.device_put(v, shard) if a == 0 else v for v, a in zip(lp_c, axes)])
+    return ep_c, lp_c
 
 
 def _pad(x, pad: int):

@@ -187,7 +187,7 @@ def write_report(out, result: dict) -> Path:
     s = result["summaries"]
     tc = result["config"]["tune"]
     t = result["timings"]
-    parts = [f"<html><head><meta charset='utf-8'><title>diffscale tuning</title></head><body>",
+    parts = ["<html><head><meta charset='utf-8'><title>diffscale tuning</title></head><body>",
              "<h1>Tuning D_thr, P, α (diffscale)</h1>",
              f"<p>git {html.escape(result['provenance']['git_rev'])}, config {result['provenance']['config_hash']}, "
              f"created {result['provenance']['created']}. Devices: {html.escape(', '.join(t['devices']))}. "
