@@ -25,6 +25,9 @@ from diffscale.vehicle import G, autopilot, drag_force, euler_from_quat, mjcf, v
 
 log = logging.getLogger(__name__)
 
+#: The SITL physics step (s): 2 MuJoCo steps per 100 Hz tick, independent of ``VehicleConfig.sim_dt_s``.
+SITL_PHYSICS_DT_S = 0.005
+
 
 def quat_to_rot(q) -> np.ndarray:
     """Body-to-world rotation from a unit quaternion ``(w, x, y, z)``."""
@@ -44,18 +47,27 @@ class SimQuad:
         seed: seeds the initial velocity disturbance and the gusts.
         wind_mps: constant wind (3,), m/s; gust_mps: 1-sigma of a 1-s first-order gust per axis.
         initial_velocity_mps: 1-sigma initial velocity per axis.
+        physics_dt_s: the MuJoCo step, s (default :data:`SITL_PHYSICS_DT_S`). Pinned here, not taken
+            from the preset's ``sim_dt_s``: the SITL stands in for the real world, so changing the
+            study's physics step must not silently change the SITL (and its calibrated α).
+            ``1 / rate_hz`` must be a whole multiple of it.
     """
 
     def __init__(self, vehicle: str | VehicleConfig = "ardrone", *, control: str = "thrust", rate_hz: float = 100.0,
                  seed: int = 0, wind_mps=(0.0, 0.0, 0.0), gust_mps: float = 0.0, initial_velocity_mps: float = 0.02,
-                 ground_z_m: float = 0.0, land_speed_mps: float = 0.5, start_on_ground: bool = True):
+                 ground_z_m: float = 0.0, land_speed_mps: float = 0.5, start_on_ground: bool = True,
+                 physics_dt_s: float = None):
         import dataclasses
 
         import mujoco
         self._mujoco = mujoco
         cfg = VEHICLE_PRESETS[vehicle] if isinstance(vehicle, str) else vehicle
         ctrl = 1.0 / float(rate_hz)
-        n = max(1, int(round(ctrl / cfg.sim_dt_s)))
+        phys = SITL_PHYSICS_DT_S if physics_dt_s is None else float(physics_dt_s)
+        n = int(round(ctrl / phys))
+        if n < 1 or abs(n * phys - ctrl) > 1e-9 * ctrl:
+            raise ValueError(f"physics_dt_s = {physics_dt_s!r}: the control period {ctrl} s must be a whole "
+                             "multiple of it")
         self.cfg = dataclasses.replace(cfg, ctrl_dt_s=ctrl, sim_dt_s=ctrl / n)
         self.control = control
         self.vs = vehicle_static(self.cfg, control)
