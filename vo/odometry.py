@@ -10,6 +10,10 @@ Pipeline per frame (:meth:`MonocularVO.process`):
    the initial map is scaled to a median depth of ``init_depth_units`` — this fixes the VO scale
    ``λ`` (``V_vision = V_world / λ``) for the life of the map; nothing reads ground truth;
 4. tracking: PnP (Levenberg-Marquardt from the prediction, PnP-RANSAC fallback) against the map;
+   with attitude given, the rotation is then taken from the attitude (relative to the map's
+   reference frame) and only the translation is solved (linear, over the PnP inliers), when that
+   keeps >= 90 % of the inliers: over a distant plane PnP splits image motion between rotation and
+   translation with a bias that made the vertical scale 5-15 % off the sideways one;
 5. candidate tracks are triangulated into map points once their parallax exceeds
    ``tri_min_parallax_deg``; keyframes are inserted on track loss or baseline, new corners are
    detected there and a windowed bundle adjustment (:mod:`vo.refine`) runs;
@@ -212,7 +216,7 @@ class MonocularVO:
         if self.state == TrackingState.INITIALIZING:
             self._initializing(gray, pyr, t_s, R_att, events)
         else:
-            rms = self._track(gray, pyr, t_s, events)
+            rms = self._track(gray, pyr, t_s, events, R_att)
         self._prev_pyr = pyr
         self.frame_index += 1
         return self._estimate(t_s, events, rms)
@@ -359,7 +363,26 @@ class MonocularVO:
                     rvec, tvec, inl = rvec2, tvec2, inl2
         return cv2.Rodrigues(rvec)[0], tvec.ravel(), inl
 
-    def _track(self, gray, pyr, t_s, events):
+    def _translation_given_rotation(self, R, X, px, t0):
+        """Camera translation for a known rotation: the projection equations are linear in t
+        (weighted by 1/depth so the residuals are pixels). Used with the autopilot attitude: over a
+        distant plane PnP cannot split the image motion between rotation and translation well, and
+        a biased split scales the vertical and the horizontal motion differently (anisotropy)."""
+        Xr = X @ R.T
+        x = (px[:, 0] - self.K[0, 2]) / self.K[0, 0]
+        y = (px[:, 1] - self.K[1, 2]) / self.K[1, 1]
+        t = np.asarray(t0, float).copy()
+        for _ in range(2):
+            w = 1.0 / np.maximum(Xr[:, 2] + t[2], 1e-6)
+            n = len(X)
+            A = np.zeros((2 * n, 3))
+            b = np.zeros(2 * n)
+            A[:n, 0], A[:n, 2], b[:n] = w, -x * w, (x * Xr[:, 2] - Xr[:, 0]) * w
+            A[n:, 1], A[n:, 2], b[n:] = w, -y * w, (y * Xr[:, 2] - Xr[:, 1]) * w
+            t = np.linalg.lstsq(A, b, rcond=None)[0]
+        return t
+
+    def _track(self, gray, pyr, t_s, events, R_att=None):
         c = self.cfg
         R_pred, t_pred = self._predict_pose()
         is_map = self._trk_pid >= 0
@@ -385,6 +408,12 @@ class MonocularVO:
         R, t, inl = self._solve_pnp(X, px, R_pred, t_pred)
         if inl.sum() < c.min_tracked_points:
             return self._lose(events, "too few PnP inliers (%d)" % inl.sum())
+        if R_att is not None and self._ref is not None and self._ref.get("R_att") is not None:
+            R_a = self.R_body_cam.T @ R_att.T @ self._ref["R_att"] @ self.R_body_cam
+            t_a = self._translation_given_rotation(R_a, X[inl], px[inl], t)
+            inl_a = self._reproj_err(R_a, t_a, X, px) < c.pnp_reproj_px
+            if inl_a.sum() >= 0.9 * inl.sum():
+                R, t, inl = R_a, t_a, inl_a
         err = self._reproj_err(R, t, X[inl], px[inl])
         rms = float(np.sqrt(np.mean(err ** 2)))
         keep = np.ones(len(self._trk_px), bool)
