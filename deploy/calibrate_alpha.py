@@ -9,7 +9,8 @@ Usage::
 
 Each flight is ``deploy/fly.py --vehicle sim`` (a subprocess) with the base artifact; α only enters
 the flight through λ' (horizontal gains) and λ̂, not through ``K_cr``, so any base α works. The fit:
-``α̂ = Σ K λ / Σ λ²`` with λ the realized vertical VO scale (``deploy.metrics``), and the centered ``R² = 1 − Σ(K − α̂λ)² / Σ(K − K̄)²``. Writes
+``α̂ = Σ K λ / Σ λ²`` with λ the realized VO map scale against ground truth (``summary.scale_true``:
+robust 3-axis fit, ``deploy.metrics``), and the centered ``R² = 1 − Σ(K − α̂λ)² / Σ(K − K̄)²``. Writes
 ``calibration.json`` (every flight + the fit) and ``tuned_params.json`` (the base law with α̂,
 provenance naming this calibration, the calibration numbers as metrics).
 """
@@ -89,10 +90,11 @@ def main(argv=None) -> int:
             lam, d, seed = futs[f]
             s = f.result()
             flights.append(dict(scale_requested=lam, scene_distance_m=d, seed=seed, k_cr=s.get("k_cr"),
-                                scale_true=s.get("scale_true"), scale_true_xyz=s.get("scale_true_xyz"),
-                                t_est_s=s.get("t_est_s"),
+                                scale_true=s.get("scale_true"), scale_fit_rms_m=s.get("scale_fit_rms_m"),
+                                scale_vertical_osc=s.get("scale_vertical_osc"),
+                                k_up=s.get("k_up"), k_down=s.get("k_down"), t_est_s=s.get("t_est_s"),
                                 estimated=s.get("estimated"), failsafes=[e["name"] for e in s.get("failsafes", [])]))
-            log.info("flight λ=%g d=%g seed=%d: k_cr %s, realized λ %s", lam, d, seed, s.get("k_cr"), s.get("scale_true"))
+            log.info("flight λ=%g d=%g seed=%d: k_cr %s, realized (map) λ %s", lam, d, seed, s.get("k_cr"), s.get("scale_true"))
     good = [f for f in flights if f["estimated"] and f["k_cr"] and f["scale_true"]]
     if len(good) < 2:
         log.error("only %d usable calibration flights", len(good))
@@ -120,7 +122,8 @@ def main(argv=None) -> int:
                                        + "); alpha from SITL calibration flights "
                                        f"(python -m deploy.calibrate_alpha {' '.join(argv or sys.argv[1:])}) "
                                        "with the real VO, zero-intercept regression of k_cr on the realized "
-                                       "vertical VO scale; the tuning job re-freezes the other parameters"),
+                                       "VO map scale vs ground truth (robust 3-axis fit, deploy.metrics); "
+                                       "the tuning job re-freezes the other parameters"),
                             "base_artifact_sha256": base.sha256}}
     (out / "tuned_params.json").write_text(json.dumps(tuned, indent=2, sort_keys=True) + "\n")
     log.info("alpha = %.4g (R² %.3f, %d flights) -> %s", alpha, r2, len(good), out / "tuned_params.json")

@@ -1,12 +1,18 @@
 """Ground-truth flight metrics for SITL summaries: realized scale λ and RTF hover RMSE.
 
-* Realized λ, ``scale_true``: the scale of the channel the law observes — the vertical VO position
-  over the last 3 s of the adaptation (the self-induced oscillation around K_cr), as the amplitude
-  ratio true/VO at the oscillation frequency (:func:`spectral_scale`: Welch cross-spectrum, so VO
-  noise does not bias it and the VO's lag does not matter; slow VO drift is outside the band). This is what the VO actually delivered to the estimator,
-  not the λ that was requested. ``scale_true_xyz``: the 3-axis fit ``C_t = c + λ p_t`` from VO
-  initialization to the end of the RTF hover (dominated by the sideways initialization sway); the
-  two differ when the VO's scale is anisotropic or drifts, and both are reported.
+* Realized λ, ``scale_true``: the VO's map scale measured against ground truth — a robust 3-axis
+  similarity fit ``C_t = c + λ p_t`` (true camera centres ``C``, VO positions ``p``; one λ, per-axis
+  offset ``c``; iteratively trimmed, :func:`fit_scale_robust`) over the final VO map from VO
+  initialization to the end of the RTF hover. This is the λ the VO actually delivered (after
+  ``--sim-scale`` it is the requested λ up to the VO's own error and drift), not the λ that was asked
+  for, and it is what ``λ̂`` must match: RTF flight scales all VO positions by ``λ̂``.
+  ``scale_error = λ̂ / scale_true − 1``.
+* Diagnostic only, ``scale_vertical_osc``: the true/VO amplitude ratio of the vertical position at the
+  self-induced oscillation over the last 3 s of the adaptation (:func:`spectral_scale`, Welch cross-
+  spectrum). It is *not* the VO's scale: in closed loop the VO noise drives the oscillation, so the
+  true motion is correlated with the VO error and the ratio is biased (by −10…−30 % with the old VO,
+  where the law provoked 0.3–1.5 mm of motion); it shows what the law saw. ``scale_error_vertical_osc``
+  is ``λ̂`` against it.
 * RTF hover RMSE: the RTF hold point ``h`` (VO units) maps to the world point ``c + λ h``; the RMSE
   of the true position about it over the RTF hover after ``law.rtf_settle_s``, before waypoints.
 """
@@ -27,6 +33,31 @@ def fit_scale(true_pos: np.ndarray, vo_pos: np.ndarray) -> tuple:
     c = C.mean(0) - lam * P.mean(0)
     rms = float(np.sqrt(np.mean(np.sum((C - c - lam * P) ** 2, 1))))
     return lam, c, rms
+
+
+def fit_scale_robust(true_pos: np.ndarray, vo_pos: np.ndarray, *, n_iter: int = 4, k_mad: float = 5.0,
+                     floor_m: float = 2e-3) -> tuple:
+    """:func:`fit_scale` with outlier trimming: refit on samples whose residual is within
+    ``max(k_mad · 1.4826 · MAD, floor_m)`` of the median residual (VO glitches, a bad frame, the last
+    ticks before a loss). Returns ``(λ, c, rms_m, inlier_fraction)``."""
+    P = np.asarray(vo_pos, float)
+    C = np.asarray(true_pos, float)
+    keep = np.all(np.isfinite(P), 1) & np.all(np.isfinite(C), 1)
+    n = int(keep.sum())
+    lam, c, rms = fit_scale(C[keep], P[keep])
+    for _ in range(n_iter):
+        if not np.isfinite(lam):
+            break
+        r = np.linalg.norm(C - c - lam * P, axis=1)
+        rk = r[keep]
+        med = float(np.median(rk))
+        thr = max(k_mad * 1.4826 * float(np.median(np.abs(rk - med))), floor_m) + med
+        new = np.all(np.isfinite(P), 1) & np.all(np.isfinite(C), 1) & (r <= thr)
+        if new.sum() < 10 or np.array_equal(new, keep):
+            break
+        keep = new
+        lam, c, rms = fit_scale(C[keep], P[keep])
+    return lam, c, rms, (float(keep.sum()) / n if n else float("nan"))
 
 
 def spectral_scale(true_x, vo_x, *, fs_hz: float, min_hz: float = 2.0, nperseg: int = 128) -> float:
@@ -71,10 +102,14 @@ def flight_metrics(tr, *, art, scale_est, t_rtf, rtf_hover_end) -> dict:
     final_map = mid[flying][-1]
     end = rtf_hover_end if rtf_hover_end is not None else np.inf
     sel = ok & (mid == final_map) & have_truth & (t <= end) & np.isin(mode, ["vo_init", "adapt", "rtf", "level_hold"])
-    lam, c, rms = fit_scale(C[sel], P[sel])
-    out["scale_true_xyz"] = lam if np.isfinite(lam) else None
+    lam, c, rms, inl = fit_scale_robust(C[sel], P[sel])
+    ok_lam = bool(np.isfinite(lam))
+    out["scale_true"] = lam if ok_lam else None
+    out["scale_error"] = (scale_est / lam - 1.0) if (scale_est is not None and ok_lam) else None
     out["scale_fit_rms_m"] = rms if np.isfinite(rms) else None
-    # the last 3 s of the adaptation (the self-induced oscillation around K_cr), VO tracking
+    out["scale_fit_samples"] = int(sel.sum())
+    out["scale_fit_inlier_fraction"] = inl if np.isfinite(inl) else None
+    # diagnostic: the vertical true/VO amplitude ratio at the oscillation, last 3 s of the adaptation
     adapt = np.flatnonzero(mode == "adapt")
     lam_z = float("nan")
     if len(adapt):
@@ -83,9 +118,9 @@ def flight_metrics(tr, *, art, scale_est, t_rtf, rtf_hover_end) -> dict:
         if len(w) > 150:
             fs = 1.0 / float(np.median(np.diff(t[w])))
             lam_z = spectral_scale(C[w, 2], P[w, 2], fs_hz=fs)
-    out["scale_true"] = lam_z if np.isfinite(lam_z) else None
-    out["scale_error"] = (scale_est / lam_z - 1.0) if (scale_est is not None and np.isfinite(lam_z)) else None
-    out["scale_error_xyz"] = (scale_est / lam - 1.0) if (scale_est is not None and np.isfinite(lam)) else None
+    out["scale_vertical_osc"] = lam_z if np.isfinite(lam_z) else None
+    out["scale_error_vertical_osc"] = ((scale_est / lam_z - 1.0) if (scale_est is not None and np.isfinite(lam_z))
+                                       else None)
     out["rtf_hover_rmse_m"] = None
     if t_rtf is not None and np.isfinite(lam):
         h = (t >= t_rtf + art.law.rtf_settle_s) & (t <= end) & (mode == "rtf") & have_truth & np.all(np.isfinite(H), 1)
@@ -113,7 +148,7 @@ class _LogTrace:
 
 
 def realized_scale_from_log(log_dir) -> dict:
-    """``scale_true`` (vertical, adaptation) and ``scale_true_xyz`` recomputed from a flight log."""
+    """``scale_true`` (the VO map scale) and the ``scale_vertical_osc`` diagnostic recomputed from a flight log."""
     from deploy.log import read_log
 
     class _Art:
@@ -121,4 +156,4 @@ def realized_scale_from_log(log_dir) -> dict:
             rtf_settle_s = 3.0
     tr = _LogTrace(read_log(log_dir))
     m = flight_metrics(tr, art=_Art, scale_est=None, t_rtf=None, rtf_hover_end=None)
-    return {k: m.get(k) for k in ("scale_true", "scale_true_xyz")}
+    return {k: m.get(k) for k in ("scale_true", "scale_fit_rms_m", "scale_fit_inlier_fraction", "scale_vertical_osc")}
