@@ -44,11 +44,12 @@ def peak_memory_bytes() -> int | None:
     return stats.get("peak_bytes_in_use")
 
 
-def mjx_forward(scenario, law, batch: int, *, devices=None, repeats: int = 2, vehicle=None) -> dict:
+def mjx_forward(scenario, law, batch: int, *, devices=None, repeats: int = 2, vehicle=None,
+                scan_unroll: int = 1) -> dict:
     """Closed-loop MJX rollouts of ``batch`` episodes: compile time and steady-state throughput."""
     import jax
     from . import rollout, scenarios
-    env = rollout.materialize(rollout.make_env(scenario, law, vehicle=vehicle))
+    env = rollout.materialize(rollout.make_env(scenario, law, vehicle=vehicle, scan_unroll=scan_unroll))
     devices = list(devices) if devices is not None else jax.local_devices()
     ep = scenarios.sample(scenario, 0, batch)
     lp = rollout.law_params(law)
@@ -69,7 +70,7 @@ def mjx_forward(scenario, law, batch: int, *, devices=None, repeats: int = 2, ve
     t = min(times)
     steps = batch * env.n_steps
     return {"row": "mjx_forward", "batch": batch, "devices": nd, "horizon_steps": env.n_steps,
-            "n_substeps": env.vehicle.n_substeps, "compile_s": t_compile, "run_s": t,
+            "n_substeps": env.vehicle.n_substeps, "scan_unroll": env.scan_unroll, "compile_s": t_compile, "run_s": t,
             "env_steps_per_s": steps / t, "episodes_per_s": batch / t,
             "out": {k: np.asarray(v)[:batch] for k, v in out.items()}}
 

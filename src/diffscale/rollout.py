@@ -60,6 +60,9 @@ class Env:
     # signatures and a state with LawState's fields (e.g. diffscale.surrogate.SurrogateLaw);
     # None = the hard law. Must be hashable.
     law_impl: object = None
+    # ticks per iteration of the time loop (lax.scan's ``unroll``): fewer loop iterations on GPU, at
+    # the price of compile time; results are the same (sweeps/profile_step.py measures it)
+    scan_unroll: int = 1
 
     @property
     def law(self):
@@ -97,14 +100,14 @@ class Env:
 
 
 def make_env(scenario: ScenarioConfig, law_cfg: LawConfig | None = None, *, vehicle: VehicleConfig | None = None,
-             duration_s: float | None = None, law_impl=None) -> Env:
+             duration_s: float | None = None, law_impl=None, scan_unroll: int = 1) -> Env:
     vehicle = vehicle if vehicle is not None else scenario.vehicle_config()
     if abs(vehicle.ctrl_dt_s - scenario.ctrl_dt_s) > 1e-12:
         raise ValueError(f"vehicle.ctrl_dt_s = {vehicle.ctrl_dt_s}: must equal 1 / scenarios.rate_hz "
                          f"({scenario.ctrl_dt_s})")
     dur = scenario.duration_s if duration_s is None else duration_s
     return Env(scenario=scenario, vehicle=vehicle, law_cfg=law_cfg or LawConfig(),
-               n_steps=int(round(dur * scenario.rate_hz)), law_impl=law_impl)
+               n_steps=int(round(dur * scenario.rate_hz)), law_impl=law_impl, scan_unroll=int(scan_unroll))
 
 
 def env_init(env: Env, ep: EpisodeParams, lp: L.LawParams) -> EnvState:
@@ -207,7 +210,7 @@ def run_episode(env: Env, ep: EpisodeParams, lp: L.LawParams, record: bool = Fal
     """One episode: ``lax.scan`` of :func:`env_step`; returns metrics (and the per-tick trace)."""
     s0 = env_init(env, ep, lp)
     body = lambda s, _: env_step(env, ep, lp, s, record)
-    s, trace = jax.lax.scan(body, s0, None, length=env.n_steps)
+    s, trace = jax.lax.scan(body, s0, None, length=env.n_steps, unroll=env.scan_unroll)
     out = episode_metrics(env, ep, lp, s)
     return (out, trace) if record else out
 

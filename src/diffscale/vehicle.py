@@ -3,8 +3,13 @@
 The MJCF (:func:`mjcf`) is one free body with four rotors. Each rotor is a ``general`` actuator on a
 site with gear ``(0 0 1 0 0 ±c)``: thrust along the body z axis and a reaction yaw torque; motor lag
 is MuJoCo's ``filter`` actuator dynamics (first order, ``motor_tau_s``). Contacts are disabled, so
-MJX runs no constraint solver. Quadratic aerodynamic drag with wind (eq. 9, per axis) is applied
-through ``xfrc_applied``.
+MJX runs no constraint solver. ``jacobian="sparse"`` makes MJX factor the 6×6 mass matrix with its
+own elementwise LDL instead of a batched dense Cholesky + two triangular solves (cuSOLVER/cuBLAS
+calls that were 44 % of the GPU time of a tick: 58.5 → 112.6 M env-steps/s on an H100, see
+``sweeps/profile_step.py`` and the README). Euler's implicit damping is disabled: the model has no
+joint damping, and MJX would refactor the mass matrix a second time for nothing (XLA removes the
+duplicate in the forward pass, so it measured no speed-up; MuJoCo's C code skips it by itself).
+Quadratic aerodynamic drag with wind (eq. 9, per axis) is applied through ``xfrc_applied``.
 
 The autopilot (:func:`autopilot`) is array-generic (``xp`` = numpy or jax.numpy) so that the same
 code flies the MJX study and the CPU-MuJoCo software-in-the-loop simulator in ``deploy``:
@@ -76,8 +81,8 @@ def mjcf(cfg: VehicleConfig) -> str:
                     f'{dyn} ctrllimited="true" ctrlrange="0 {cfg.max_thrust_per_rotor_n:.6g}"/>')
     nl = "\n      "
     return f"""<mujoco model="{cfg.name}">
-  <option timestep="{cfg.sim_dt_s:.9g}" gravity="0 0 -{G}" integrator="Euler">
-    <flag contact="disable"/>
+  <option timestep="{cfg.sim_dt_s:.9g}" gravity="0 0 -{G}" integrator="Euler" jacobian="sparse">
+    <flag contact="disable" eulerdamp="disable"/>
   </option>
   <worldbody>
     <body name="quad" pos="0 0 {cfg.hover_height_m:.6g}">
