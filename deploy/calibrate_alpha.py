@@ -104,7 +104,14 @@ def main(argv=None) -> int:
     law = json.loads(json.dumps(base.to_json_obj()["law"]))
     law["alpha"] = alpha
     flights.sort(key=lambda f: (f["scale_requested"], f["scene_distance_m"], f["seed"]))
-    cal = dict(alpha_fit=alpha, r2_zero_intercept=r2, n_flights=len(flights), n_used=len(good), flights=flights)
+    for f in flights:
+        f["k_cr_over_scale"] = f["k_cr"] / f["scale_true"] if f in good else None
+        f["in_sample_error"] = f["k_cr"] / alpha / f["scale_true"] - 1.0 if f in good else None
+    cal = dict(alpha_fit=alpha, r2_zero_intercept=r2, n_flights=len(flights), n_used=len(good),
+               command="python -m deploy.calibrate_alpha " + " ".join(a for a in (argv or sys.argv[1:]) if a != "--reuse"),
+               scale_true=("the VO map scale against ground truth (summary.scale_true: robust 3-axis fit of VO vs true "
+                           "positions, deploy.metrics.fit_scale_robust)"),
+               base_artifact=str(args.artifact), base_artifact_sha256=base.sha256, git_rev=git_rev(), flights=flights)
     out.mkdir(parents=True, exist_ok=True)
     (out / "calibration.json").write_text(json.dumps(cal, indent=2) + "\n")
     tuned = {"law": law, "control": base.control, "rate_hz": base.rate_hz, "vehicle": base.vehicle["name"],
