@@ -26,12 +26,15 @@ def free_udp_port() -> int:
         return s.getsockname()[1]
 
 
-# name -> (fly.py arguments, loopback autopilot arguments or None)
+# name -> (fly.py arguments, loopback autopilot arguments or None). The estimate flights use seeds,
+# scales and walls that are NOT in the α calibration set (deploy/calibration/sitl_alpha_calibration.json:
+# λ 0.7/1.4/3.0, walls 2/4/6 m, seeds 101/102); they were picked before they were first flown.
 FLIGHTS = {
-    "sitl_lam0.5_d2.5": (["--vehicle", "sim", "--sim-scale", "0.5", "--sim-scene-distance-m", "2.5", "--seed", "11"], None),
-    "sitl_lam2_d5.5": (["--vehicle", "sim", "--sim-scale", "2", "--sim-scene-distance-m", "5.5", "--seed", "12"], None),
+    "sitl_lam0.5_d2.5": (["--vehicle", "sim", "--sim-scale", "0.5", "--sim-scene-distance-m", "2.5", "--seed", "21"], None),
+    "sitl_lam1.1_d4.5": (["--vehicle", "sim", "--sim-scale", "1.1", "--sim-scene-distance-m", "4.5", "--seed", "23"], None),
+    "sitl_lam2_d5.5": (["--vehicle", "sim", "--sim-scale", "2", "--sim-scene-distance-m", "5.5", "--seed", "22"], None),
     "mav_lam2_d5.5": (["--vehicle", "mavlink", "--lockstep", "--camera", "sim", "--sim-scale", "2",
-                       "--sim-scene-distance-m", "5.5", "--seed", "12", "--send-vision"], []),
+                       "--sim-scene-distance-m", "5.5", "--seed", "22", "--send-vision"], []),
     "vo_lost": (["--vehicle", "sim", "--sim-scale", "1", "--sim-scene-distance-m", "4", "--seed", "13",
                  "--sim-vo-blackout", "14,100"], None),
     "link_lost": (["--vehicle", "mavlink", "--lockstep", "--camera", "sim", "--sim-scale", "1",
@@ -63,7 +66,7 @@ class FlightRunner:
                     port = free_udp_port()
                     state = self.base / f"{name}_autopilot.json"
                     ap = subprocess.Popen([sys.executable, "-m", "deploy.vehicles.loopback_autopilot", "--port", str(port),
-                                           "--state-out", str(state), "--seed", "12" if "lam2" in name else "14",
+                                           "--state-out", str(state), "--seed", args[args.index("--seed") + 1],
                                            "--max-wall-s", "400", "--lockstep-stall-s", "10", *ap_args], cwd=ROOT,
                                           stdout=subprocess.DEVNULL, stderr=open(self.base / f"{name}_autopilot.err", "w"))
                     cmd += ["--connect", f"udpout:127.0.0.1:{port}"]

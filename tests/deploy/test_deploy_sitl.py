@@ -2,8 +2,9 @@
 
 Targets (issue 5): estimate within 10 % of the true scale in <= 40 s, then RTF hover RMSE <= 5 cm;
 the same flight through the MAVLink loopback autopilot; VO loss and link loss land the vehicle.
-The true scale is the one the VO actually realized (``summary.scale_true``, measured against
-ground truth on the vertical channel the law observes; see deploy/metrics.py).
+The true scale is the VO's map scale measured against ground truth (``summary.scale_true``: robust
+3-axis fit of VO vs true positions, deploy/metrics.py) — what RTF flight multiplies by λ̂. The
+flights' seeds and scales are not in the α calibration set (see conftest.FLIGHTS).
 """
 import numpy as np
 import pytest
@@ -21,13 +22,15 @@ def _ok(res):
 def _check_estimate(s):
     assert s["estimated"], s
     assert s["failsafes"] == [], s["failsafes"]
-    assert abs(s["scale_error"]) <= 0.10, (s["scale_est"], s["scale_true"], s["scale_error"])
+    # the VO really carries the requested scale (the SITL works), then λ̂ against it
+    assert abs(s["scale_true"] / s["scale_requested"] - 1.0) <= 0.02, (s["scale_true"], s["scale_requested"])
+    assert abs(s["scale_est"] / s["scale_true"] - 1.0) <= 0.10, (s["scale_est"], s["scale_true"], s["scale_error"])
     assert s["t_est_s"] <= 40.0
     assert s["rtf_hover_rmse_m"] <= 0.05
     assert s["landed"] and s["ended_by"] == "plan_complete"
 
 
-@pytest.mark.parametrize("name", ["sitl_lam0.5_d2.5", "sitl_lam2_d5.5"])
+@pytest.mark.parametrize("name", ["sitl_lam0.5_d2.5", "sitl_lam1.1_d4.5", "sitl_lam2_d5.5"])
 def test_sitl_estimates_scale_then_hovers(flights, name):
     _check_estimate(_ok(flights.get(name)))
 
@@ -39,10 +42,6 @@ def test_same_flight_through_mavlink_loopback(flights):
     ap = res["autopilot"]
     assert ap["landed"] and ap["flown"] and ap["land_reason"] == "commanded" and ap["offboard_losses"] == 0
     assert ap["setpoints"] > 2000 and ap["vision"] > 100          # attitude/thrust stream + scaled VO after RTF
-    # NOTE: the lockstep MAVLink flight is not yet load-independent: against the in-process flight
-    # (λ̂ 1.745, deterministic) it gave 1.761 on an idle machine and 1.93-1.97 with the CPU loaded
-    # (each time within 10 % of its own ground truth, asserted above). Comparing the two paths here made
-    # CI depend on machine load; the cause is open (see the closing note of issue 5).
 
 
 def test_vo_lost_mid_adaptation_holds_level_then_lands(flights):
