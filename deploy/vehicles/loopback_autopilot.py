@@ -12,11 +12,17 @@ It listens on ``udpin:127.0.0.1:PORT`` and behaves like PX4 (or ArduPilot) as fa
   the same hover-thrust mapping as the companion, :mod:`deploy.vehicles.frames`) or
   ``SET_POSITION_TARGET_LOCAL_NED`` (vz + horizontal acceleration, velocity mode) fly the
   :class:`~deploy.vehicles.simquad.SimQuad` in OFFBOARD.
-* Lockstep: each received setpoint advances the simulation one control tick and is answered with
-  ``ATTITUDE_QUATERNION`` (sim time in ``time_boot_ms``), ``LOCAL_POSITION_NED`` (ground truth, for the
-  SITL camera and metrics only) and ``EXTENDED_SYS_STATE``. Without setpoints for ``--offboard-loss-s``
+* Each received setpoint advances the simulation one control tick and is answered with
+  ``LOCAL_POSITION_NED`` (ground truth, for the SITL camera and metrics only), ``EXTENDED_SYS_STATE``
+  and, last, ``ATTITUDE_QUATERNION`` (sim time in ``time_boot_ms``), which closes the reply. Without setpoints for ``--offboard-loss-s``
   (wall clock) it runs in real time, and in OFFBOARD it declares offboard loss and LANDs (PX4
   ``COM_OF_LOSS_T`` / ArduPilot's guided timeout).
+* ``--lockstep`` (for ``fly.py --lockstep``): the simulation advances only on setpoints, so a flight is
+  the same flight whatever the machine's load. Before the first setpoint the clock stands still at 0
+  (telemetry of that state is repeated every 20 ms wall so the companion can connect; arming and
+  take-off are commands, the climb starts with the first setpoint, as in ``--vehicle sim``); gaps in
+  the stream shorter than ``--lockstep-stall-s`` (default 10 s) pause it; a longer gap, or a dropped
+  link, is setpoint loss (real time, LAND).
 * Fault injection: ``--drop-link-after-s T`` cuts the link at sim time T (nothing sent or received).
 
 ``--state-out`` gets a JSON status (mode, armed, landed, land reason, position, counters) at every
@@ -51,7 +57,7 @@ class LoopbackAutopilot:
     def __init__(self, port: int, *, autopilot: str = "px4", vehicle: str = "ardrone", control: str = "thrust",
                  rate_hz: float = 100.0, seed: int = 0, hover_thrust_norm: float = 0.5, offboard_loss_s: float = 0.5,
                  drop_link_after_s: float | None = None, state_out: str | None = None, max_wall_s: float = 600.0,
-                 lockstep_stall_s: float = 0.0):
+                 lockstep_stall_s: float | None = None, lockstep: bool = False):
         self.conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=1, source_component=1)
         self.autopilot, self.control = autopilot, control
         self.quad = SimQuad(vehicle, control=control, rate_hz=rate_hz, seed=seed)
@@ -60,7 +66,10 @@ class LoopbackAutopilot:
         # lockstep: a companion that stalls (a busy CPU, a bundle adjustment) for less than this long
         # neither advances the physics in real time nor counts as setpoint loss, so a lockstep flight
         # is the same flight whatever the machine's load; a dropped link still fails over at once
-        self.lockstep_stall_s = max(float(lockstep_stall_s), self.offboard_loss_s)
+        self.lockstep = bool(lockstep)
+        stall = (10.0 if lockstep else 0.0) if lockstep_stall_s is None else float(lockstep_stall_s)
+        self.lockstep_stall_s = max(stall, self.offboard_loss_s)
+        self.streaming_s = self.lockstep_stall_s if lockstep else self.offboard_loss_s
         self.drop_link_after_s = drop_link_after_s
         self.state_out = Path(state_out) if state_out else None
         self.max_wall_s = float(max_wall_s)
@@ -69,6 +78,7 @@ class LoopbackAutopilot:
         self.setpoint = (0.0, np.zeros(2))
         self.last_sp_wall = -math.inf
         self.last_hb_sim = -math.inf
+        self.last_hb_wall = -math.inf
         self.last_tx_wall = -math.inf
         self.sway = None
         self.land_reason = None
@@ -88,19 +98,28 @@ class LoopbackAutopilot:
         q = self.quad
         t_ms = int(round(q.t_s * 1000))
         qn = R_to_quat(R_flu_enu_to_frd_ned(q.R_wb))
+        now = time.monotonic()
+        # heartbeat every 0.5 s of sim time; without lockstep also after 0.5 s of wall time without one
+        # (lockstep: what the companion receives must not depend on the machine's speed), and while a
+        # lockstep autopilot waits for the stream (the clock stands still then)
+        waiting = self.lockstep and self.counters["setpoints"] == 0
+        hb_wall = (not self.lockstep or waiting) and now - self.last_hb_wall > 0.5
         try:
-            if q.t_s - self.last_hb_sim >= 0.5 or time.monotonic() - self.last_tx_wall > 0.5:
+            if q.t_s - self.last_hb_sim >= 0.5 or hb_wall:
                 base = M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (M.MAV_MODE_FLAG_SAFETY_ARMED if q.armed else 0)
                 ap = M.MAV_AUTOPILOT_PX4 if self.autopilot == "px4" else M.MAV_AUTOPILOT_ARDUPILOTMEGA
                 self.conn.mav.heartbeat_send(M.MAV_TYPE_QUADROTOR, ap, base, self.custom_mode,
                                              M.MAV_STATE_ACTIVE if q.armed else M.MAV_STATE_STANDBY)
                 self.last_hb_sim = q.t_s
-            self.conn.mav.attitude_quaternion_send(t_ms, *[float(x) for x in qn], 0.0, 0.0, 0.0)
+                self.last_hb_wall = now
+            # ATTITUDE_QUATERNION goes last: it closes a lockstep reply (the companion takes the state when
+            # it arrives, so everything of this step must be there already)
             p, v = enu_to_ned(q.pos), enu_to_ned(q.vel)
             self.conn.mav.local_position_ned_send(t_ms, *[float(x) for x in p], *[float(x) for x in v])
             ls = (M.MAV_LANDED_STATE_ON_GROUND if q.on_ground else
                   M.MAV_LANDED_STATE_LANDING if self.mode == "land" else M.MAV_LANDED_STATE_IN_AIR)
             self.conn.mav.extended_sys_state_send(M.MAV_VTOL_STATE_UNDEFINED, ls)
+            self.conn.mav.attitude_quaternion_send(t_ms, *[float(x) for x in qn], 0.0, 0.0, 0.0)
             self.last_tx_wall = time.monotonic()
         except OSError:          # no peer address yet
             pass
@@ -144,7 +163,7 @@ class LoopbackAutopilot:
             elif c == M.MAV_CMD_DO_SET_MODE:
                 mode = decode_mode(self.autopilot, px4_custom_mode(int(msg.param2), int(msg.param3))
                                    if self.autopilot == "px4" else int(msg.param2))
-                streaming = time.monotonic() - self.last_sp_wall < self.offboard_loss_s
+                streaming = time.monotonic() - self.last_sp_wall < self.streaming_s
                 if mode == "offboard" and (not streaming or not q.armed):
                     self._ack(c, False)
                 else:
@@ -234,7 +253,10 @@ class LoopbackAutopilot:
                     continue
             now = time.monotonic()
             gap_limit = self.offboard_loss_s if not self.link_up else self.lockstep_stall_s
-            if now - self.last_sp_wall > gap_limit:
+            if self.lockstep and self.link_up and self.counters["setpoints"] == 0:
+                if now - self.last_tx_wall > 0.02:          # waiting for the stream: the clock stands still
+                    self._send_telemetry()
+            elif now - self.last_sp_wall > gap_limit:
                 if self.mode == "offboard":
                     self.counters["offboard_losses"] += 1
                     self._set_mode("land", reason="offboard_loss")
@@ -264,16 +286,19 @@ def main(argv=None) -> int:
     ap.add_argument("--drop-link-after-s", type=float, default=None)
     ap.add_argument("--state-out", default=None)
     ap.add_argument("--max-wall-s", type=float, default=600.0)
-    ap.add_argument("--lockstep-stall-s", type=float, default=0.0,
-                    help="for lockstep companions: gaps in the setpoint stream shorter than this pause the "
-                         "simulation instead of running it in real time (default: --offboard-loss-s)")
+    ap.add_argument("--lockstep", action="store_true",
+                    help="the companion is lockstep (fly.py --lockstep): the simulation advances only on setpoints, "
+                         "from t = 0 at the first one")
+    ap.add_argument("--lockstep-stall-s", type=float, default=None,
+                    help="gaps in the setpoint stream shorter than this pause the simulation instead of running it in "
+                         "real time (default 10 s with --lockstep, else --offboard-loss-s)")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     ap_ = LoopbackAutopilot(args.port, autopilot=args.autopilot, vehicle=args.vehicle, control=args.control,
                             rate_hz=args.rate_hz, seed=args.seed, hover_thrust_norm=args.hover_thrust_norm,
                             offboard_loss_s=args.offboard_loss_s, drop_link_after_s=args.drop_link_after_s,
                             state_out=args.state_out, max_wall_s=args.max_wall_s,
-                            lockstep_stall_s=args.lockstep_stall_s)
+                            lockstep_stall_s=args.lockstep_stall_s, lockstep=args.lockstep)
     ap_.write_state()
     ap_.serve()
     return 0

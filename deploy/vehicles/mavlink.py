@@ -15,6 +15,11 @@ message from the autopilot (heartbeats and telemetry). ``lockstep=True`` (loopba
 each setpoint advances the simulation one tick and the tick ends when its telemetry arrives;
 otherwise the loop is paced by the wall clock at ``rate_hz``.
 
+Lockstep replies are matched by sim time: a tick waits for an ``ATTITUDE_QUATERNION`` newer than the
+last one and, where ``LOCAL_POSITION_NED`` streams, for the position of the same step (taking the
+attitude alone let the SITL camera render, at random ticks, from the previous step's position, which
+made lockstep flights depend on the machine's load).
+
 Loopback-only extras (ignored by real autopilots): ``LOCAL_POSITION_NED`` is the simulator's ground
 truth (used only for the simulated camera and the summary, never for control) and
 ``MAV_CMD_USER_1`` asks the simulated pilot for the VO-initialization sway.
@@ -99,6 +104,7 @@ class MavlinkVehicle(Vehicle):
         self._t0 = time.monotonic()
         self._last_rx = -math.inf
         self._att_t_ms = -1
+        self._pos_t_ms = -1
         self._R_wb = None
         self._true_pos = None
         self._true_vel = None
@@ -138,8 +144,10 @@ class MavlinkVehicle(Vehicle):
                     return
                 continue
             self._handle(msg)
-            if until_att_after is not None and self._att_t_ms > until_att_after:
-                # also take what arrived with it
+            if until_att_after is not None and self._att_t_ms > until_att_after and (
+                    self._pos_t_ms < 0 or self._pos_t_ms >= self._att_t_ms):
+                # the reply to this setpoint (attitude, and the position of the same step where the
+                # autopilot streams it: a loopback reply is closed by its attitude); take what came with it
                 until_att_after, wait_s = None, 0.0
 
     def _handle(self, msg) -> None:
@@ -158,6 +166,7 @@ class MavlinkVehicle(Vehicle):
             R = euler_zyx_to_R(msg.roll, msg.pitch, msg.yaw)
             self._R_wb = R_frd_ned_to_flu_enu(R)
         elif t == "LOCAL_POSITION_NED":
+            self._pos_t_ms = msg.time_boot_ms
             self._true_pos = ned_to_enu([msg.x, msg.y, msg.z])
             self._true_vel = ned_to_enu([msg.vx, msg.vy, msg.vz])
         elif t == "EXTENDED_SYS_STATE":

@@ -50,7 +50,10 @@ class SimVehicle(Vehicle):
         q = self.quad
         age = 0.0 if self._link_up() else q.t_s - self.link_loss_at_s
         R = q.R_wb
-        return VehicleState(t_s=q.t_s, heartbeat_age_s=age, R_wb=R if self._link_up() else None, armed=q.armed,
+        # the clock in whole milliseconds, as MAVLink's time_boot_ms carries it to a lockstep companion:
+        # the same flight through the loopback autopilot then crosses every time threshold on the same tick
+        t = round(q.t_s * 1000) / 1000.0
+        return VehicleState(t_s=t, heartbeat_age_s=age, R_wb=R if self._link_up() else None, armed=q.armed,
                             landed=q.landed, mode=self.mode, true_pos_m=q.pos, true_vel_mps=q.vel, true_R_wb=R)
 
     # ------------------------------------------------------------------ commands

@@ -67,7 +67,7 @@ class FlightRunner:
                     state = self.base / f"{name}_autopilot.json"
                     ap = subprocess.Popen([sys.executable, "-m", "deploy.vehicles.loopback_autopilot", "--port", str(port),
                                            "--state-out", str(state), "--seed", args[args.index("--seed") + 1],
-                                           "--max-wall-s", "400", "--lockstep-stall-s", "10", *ap_args], cwd=ROOT,
+                                           "--max-wall-s", "400", "--lockstep", *ap_args], cwd=ROOT,
                                           stdout=subprocess.DEVNULL, stderr=open(self.base / f"{name}_autopilot.err", "w"))
                     cmd += ["--connect", f"udpout:127.0.0.1:{port}"]
                     res["autopilot_state"] = state

@@ -44,6 +44,20 @@ def test_same_flight_through_mavlink_loopback(flights):
     assert ap["setpoints"] > 2000 and ap["vision"] > 100          # attitude/thrust stream + scaled VO after RTF
 
 
+def test_mavlink_lockstep_flight_matches_in_process_flight(flights):
+    """Lockstep makes the MAVLink flight the in-process flight (same seed, same clock in whole ms), up to
+    MAVLink's float32 fields; it used to depend on machine load (λ̂ 1.76 idle vs 1.93-1.97 loaded against
+    1.745 in-process): the loopback autopilot ran in real time until the first setpoint, and the companion
+    took a reply's attitude without waiting for its LOCAL_POSITION_NED, so at random ticks the SITL camera
+    rendered the previous step. Measured now: identical k_cr, t_est one tick apart. The bound allows one
+    k_down quantum (~2.5 %), far below what the load effect was."""
+    a = _ok(flights.get("sitl_lam2_d5.5"))
+    b = _ok(flights.get("mav_lam2_d5.5"))
+    assert a["estimated"] and b["estimated"]
+    assert b["scale_est"] == pytest.approx(a["scale_est"], rel=0.03)
+    assert b["t_est_s"] == pytest.approx(a["t_est_s"], abs=1.0)
+
+
 def test_vo_lost_mid_adaptation_holds_level_then_lands(flights):
     res = flights.get("vo_lost")
     s = _ok(res)
