@@ -117,3 +117,19 @@ def test_sharded_over_4_cpu_devices_gives_the_same_numbers():
     assert r.returncode == 0, r.stderr[-3000:]
     res = json.loads(r.stdout.strip().splitlines()[-1])
     assert res == {"bad": [], "n": 10}
+
+
+def test_bootstrap_median_interval_and_pairing():
+    from diffscale.montecarlo import abs_errors_with_failures, bootstrap_median
+    rng = np.random.default_rng(3)
+    a = np.abs(rng.normal(0.0, 0.05, 2000))            # median of |N(0, s)| = 0.6745 s
+    lo, hi = bootstrap_median(a, seed=1)
+    assert lo < 0.6745 * 0.05 < hi and hi - lo < 0.006
+    assert bootstrap_median(a, seed=1) == (lo, hi)     # same seed, same interval
+    assert bootstrap_median(a, a) == (0.0, 0.0)        # paired: identical methods differ by exactly 0
+    lo, hi = bootstrap_median(a + 0.01, a)             # a uniform shift is recovered
+    assert lo == pytest.approx(0.01, abs=1e-9) and hi == pytest.approx(0.01, abs=1e-9)
+    with pytest.raises(ValueError, match="differ in length"):
+        bootstrap_median(a, a[:10])
+    ep = {"estimated": np.array([1, 1, 0]), "crashed": np.array([0, 1, 0]), "scale_error": np.array([-0.1, 0.2, np.nan])}
+    np.testing.assert_array_equal(abs_errors_with_failures(ep), [0.1, np.inf, np.inf])

@@ -114,6 +114,12 @@ def test_resume_after_interrupt_gives_the_same_run(tmp_path):
     assert {"git_rev", "config_hash", "created"} <= set(doc["provenance"])
     assert doc["metrics"]["episodes"] == TC.test_episodes
     assert (tmp_path / "cut" / "config.json").exists()
+    # the baseline comparison carries paired bootstrap intervals (the same test episodes for all methods)
+    summ = json.loads((tmp_path / "cut" / "summary.json").read_text())["methods"]
+    g = summ["gradient"]
+    lo, hi = [math.inf if v is None else v for v in g["median_abs_scale_error_ci95"]]   # JSON: inf -> null
+    assert lo <= hi           # (failures count as infinite errors in the interval, so it may be open above)
+    assert "gradient_minus_this_median_ci95" in summ["paper"] and "gradient_minus_this_median_ci95" not in g
 
 
 def test_tuned_params_doc_carries_the_delay_model(tmp_path):

@@ -104,6 +104,30 @@ def summarize(ep: dict[str, np.ndarray]) -> dict:
     }
 
 
+def abs_errors_with_failures(ep: dict[str, np.ndarray]) -> np.ndarray:
+    """Per-episode ``|scale error|``, with ``inf`` for a failure (no estimate, crash, NaN), so that
+    medians over the same episodes compare methods fairly (a failure counts as the worst error)."""
+    ok = ep["estimated"].astype(bool) & ~ep["crashed"].astype(bool) & np.isfinite(ep["scale_error"])
+    return np.where(ok, np.abs(np.nan_to_num(ep["scale_error"], nan=0.0)), np.inf)
+
+
+def bootstrap_median(a: np.ndarray, b: np.ndarray | None = None, *, n_boot: int = 2000, seed: int = 0) -> tuple:
+    """95 % percentile-bootstrap interval of ``median(a)``, or of ``median(a) − median(b)`` resampling
+    the same episodes for both (paired: ``a``, ``b`` per episode). Fixed seed: same data, same interval."""
+    a = np.asarray(a, float)
+    if b is not None and len(b) != len(a):
+        raise ValueError(f"bootstrap_median: paired samples differ in length ({len(a)} vs {len(b)})")
+    rng = np.random.default_rng(seed)
+    idx = rng.integers(0, len(a), (n_boot, len(a)))
+    stat = np.median(a[idx], axis=1)
+    if b is not None:
+        with np.errstate(invalid="ignore"):
+            stat = stat - np.median(np.asarray(b, float)[idx], axis=1)
+        stat = np.where(np.isnan(stat), 0.0, stat)       # both medians failures (inf − inf): tied
+    lo, hi = np.percentile(stat, [2.5, 97.5], method="nearest")   # sample values: no inf − inf interpolation
+    return float(lo), float(hi)
+
+
 def resolve_law(spec: str | None, scenario: ScenarioConfig, seed: int, *, calibration_episodes: int = 256,
                 chunk_size: int | None = None, progress=None) -> tuple[LawConfig, dict]:
     """``spec`` = ``"paper"`` (or None), or a path to ``tuned_params.json`` / a law TOML."""

@@ -69,7 +69,7 @@ class TuneConfig:
     """Everything that defines a tuning run (saved in ``config.json``)."""
     seed: int = 0
     episodes: int = 48                 # training episodes per gradient iteration
-    iterations: int = 16
+    iterations: int = 24                # 24 x 48: ~6 min on 2 CPU cores (README); 16 left the median at 5.2 %
     train_duration_s: float = 25.0     # training episodes (the law's timeout there = this)
     eval_duration_s: float = 35.0      # validation/test episodes (hard law); no estimate by then = failure
     val_episodes: int = 128            # = eval_chunk: validation and test share one compiled shape
@@ -680,6 +680,13 @@ def run(scenario: ScenarioConfig, tc: TuneConfig, out, *, base: LawConfig | None
         if name in res:
             tests[name] = test_stage(r, stages, name, res[name]["theta"])
     summaries = {k: method_summary(r, m) for k, m in tests.items()}
+    # paired bootstrap over the same test episodes: is a method's median |error| really different?
+    from .montecarlo import abs_errors_with_failures, bootstrap_median
+    errs = {k: abs_errors_with_failures(m) for k, m in tests.items()}
+    for k, s in summaries.items():
+        s["median_abs_scale_error_ci95"] = bootstrap_median(errs[k], seed=tc.seed)
+        if k != "gradient" and "gradient" in errs:
+            s["gradient_minus_this_median_ci95"] = bootstrap_median(errs["gradient"], errs[k], seed=tc.seed)
     for k, s in summaries.items():
         s["distance_bands"] = distance_bands(tests[k])
         s["budget_episodes"] = res[k]["budget_episodes"] if k not in ("paper", "paper_delay") else \

@@ -141,7 +141,8 @@ def _fmt(v, pct=False):
 
 
 def baseline_table(summaries: dict) -> str:
-    rows = ["<tr><th>method</th><th>training episodes</th><th>median |err|</th><th>mean |err|</th>"
+    rows = ["<tr><th>method</th><th>training episodes</th><th>median |err|</th><th>95 % CI (bootstrap)</th>"
+            "<th>gradient − this (paired, 95 % CI)</th><th>mean |err|</th>"
             "<th>p90 |err|</th><th>failure</th><th>median t_est (s)</th><th>J (test)</th><th>J (val)</th>"
             "<th>parameters</th></tr>"]
     for k in ("paper", "paper_delay", "random", "cma", "gradient"):
@@ -150,23 +151,36 @@ def baseline_table(summaries: dict) -> str:
         s = summaries[k]
         ps = ", ".join(f"{n}={v:.4g}" for n, v in s["params"].items())
         rows.append(f"<tr><td>{METHOD_LABEL[k]}</td><td>{s['budget_episodes']}</td>"
-                    f"<td>{_fmt(s['median_abs_scale_error'], True)}</td><td>{_fmt(s['mean_abs_scale_error'], True)}</td>"
+                    f"<td>{_fmt(s['median_abs_scale_error'], True)}</td><td>{_ci(s.get('median_abs_scale_error_ci95'))}</td>"
+                    f"<td>{_ci(s.get('gradient_minus_this_median_ci95'), 'pp')}</td>"
+                    f"<td>{_fmt(s['mean_abs_scale_error'], True)}</td>"
                     f"<td>{_fmt(s['p90_abs_scale_error'], True)}</td><td>{_fmt(s['failure_rate'], True)}</td>"
                     f"<td>{_fmt(s['median_t_est_s'])}</td><td>{_fmt(s['objective'])}</td>"
                     f"<td>{_fmt(s.get('val_objective'))}</td><td><code>{html.escape(ps)}</code></td></tr>")
     return "<table border=1 cellspacing=0 cellpadding=3>" + "".join(rows) + "</table>"
 
 
+def _ci(v, pct=True) -> str:
+    """A (lo, hi) interval as text; percentage points for differences."""
+    if not v:
+        return "–"
+    lo, hi = v
+    return f"[{100 * lo:+.2f}, {100 * hi:+.2f}] pp" if pct == "pp" else f"{100 * lo:.2f}–{100 * hi:.2f} %"
+
+
 def markdown_table(summaries: dict) -> str:
     """The baseline table as Markdown (for the README)."""
-    lines = ["| method | training episodes | median abs err | p90 abs err | failure | median t_est (s) | J (test) |",
-             "|---|---|---|---|---|---|---|"]
+    lines = ["| method | training episodes | median abs err (95 % CI) | p90 abs err | failure | median t_est (s) "
+             "| J (test) | gradient − this, median (95 % CI) |",
+             "|---|---|---|---|---|---|---|---|"]
     for k in ("paper", "paper_delay", "random", "cma", "gradient"):
         if k in summaries:
             s = summaries[k]
-            lines.append(f"| {METHOD_LABEL[k]} | {s['budget_episodes']} | {_fmt(s['median_abs_scale_error'], True)} | "
+            lines.append(f"| {METHOD_LABEL[k]} | {s['budget_episodes']} | {_fmt(s['median_abs_scale_error'], True)} "
+                         f"({_ci(s.get('median_abs_scale_error_ci95'))}) | "
                          f"{_fmt(s['p90_abs_scale_error'], True)} | {_fmt(s['failure_rate'], True)} | "
-                         f"{_fmt(s['median_t_est_s'])} | {_fmt(s['objective'])} |")
+                         f"{_fmt(s['median_t_est_s'])} | {_fmt(s['objective'])} | "
+                         f"{_ci(s.get('gradient_minus_this_median_ci95'), 'pp')} |")
     return "\n".join(lines)
 
 
