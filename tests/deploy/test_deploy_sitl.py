@@ -46,16 +46,19 @@ def test_same_flight_through_mavlink_loopback(flights):
 
 def test_mavlink_lockstep_flight_matches_in_process_flight(flights):
     """Lockstep makes the MAVLink flight the in-process flight (same seed, same clock in whole ms), up to
-    MAVLink's float32 fields; it used to depend on machine load (λ̂ 1.76 idle vs 1.93-1.97 loaded against
-    1.745 in-process): the loopback autopilot ran in real time until the first setpoint, and the companion
-    took a reply's attitude without waiting for its LOCAL_POSITION_NED, so at random ticks the SITL camera
-    rendered the previous step. Measured now: identical k_cr, t_est one tick apart. The bound allows one
-    k_down quantum (~2.5 %), far below what the load effect was."""
+    MAVLink's float32 fields (camera pose and attitude for the VO, thrust and attitude setpoints), which the
+    VO amplifies. It used to depend on machine load (λ̂ 1.76 idle vs 1.93-1.97 loaded against 1.745
+    in-process): the loopback autopilot ran in real time until the first setpoint, and the companion took
+    a reply's attitude without waiting for its LOCAL_POSITION_NED, so at random ticks the SITL camera
+    rendered the previous step. Measured now (idle and with the CPU loaded, bit-identical MAVLink logs):
+    λ̂ identical for λ 0.5 @ 2.5 m and 1.1 @ 4.5 m; for this flight identical or one k_down quantum apart
+    depending on α (k_cr 88.85 vs 86.90, t_est 26.52 vs 27.52 s: one 1-s stability window at 5 %/s decay).
+    The bounds allow that one quantum, far below what the load effect was."""
     a = _ok(flights.get("sitl_lam2_d5.5"))
     b = _ok(flights.get("mav_lam2_d5.5"))
     assert a["estimated"] and b["estimated"]
     assert b["scale_est"] == pytest.approx(a["scale_est"], rel=0.03)
-    assert b["t_est_s"] == pytest.approx(a["t_est_s"], abs=1.0)
+    assert b["t_est_s"] == pytest.approx(a["t_est_s"], abs=1.05)
 
 
 def test_vo_lost_mid_adaptation_holds_level_then_lands(flights):
