@@ -3,12 +3,14 @@ detected critical gain ``K_cr`` on the realized scale λ over a set of calibrati
 
 Usage::
 
-    python -m deploy.calibrate_alpha --scales 0.7,1.4,3.0 --distances 3,5 --seeds 101 --jobs 2 \\
-        --out runs/alpha_cal
+    python -m deploy.freeze deploy/calibration/sitl_base_tuned_params.json --out runs/sitl_base.json
+    python -m deploy.calibrate_alpha --artifact runs/sitl_base.json --scales 0.7,1.4,3.0 --distances 2,4,6 \\
+        --seeds 101,102 --jobs 2 --out runs/alpha_cal
     python -m deploy.freeze runs/alpha_cal/tuned_params.json --out deploy/estimator_sitl.json
 
 Each flight is ``deploy/fly.py --vehicle sim`` (a subprocess) with the base artifact; α only enters
-the flight through λ' (horizontal gains) and λ̂, not through ``K_cr``, so any base α works. The fit:
+the flight through λ' (horizontal gains) and λ̂, not through ``K_cr``, so any base α works (up to one
+k quantum in a single flight: the horizontal motion changes what the VO sees). The fit:
 ``α̂ = Σ K λ / Σ λ²`` with λ the realized VO map scale against ground truth (``summary.scale_true``:
 robust 3-axis fit, ``deploy.metrics``), and the centered ``R² = 1 − Σ(K − α̂λ)² / Σ(K − K̄)²``. Writes
 ``calibration.json`` (every flight + the fit) and ``tuned_params.json`` (the base law with α̂,

@@ -5,7 +5,7 @@ Examples::
     # software in the loop (CPU MuJoCo + rendered wall + the real VO), scale λ = 2, wall at 4 m
     python deploy/fly.py --vehicle sim --sim-scale 2 --sim-scene-distance-m 4 --seed 1 --log runs/sitl
     # the same through MAVLink against the loopback test autopilot
-    python -m deploy.vehicles.loopback_autopilot --port 14560 &
+    python -m deploy.vehicles.loopback_autopilot --port 14560 --lockstep &
     python deploy/fly.py --vehicle mavlink --connect udpout:127.0.0.1:14560 --lockstep --camera sim \\
         --sim-scale 2 --log runs/mav
     # a real vehicle (PX4 OFFBOARD attitude setpoints), USB camera 0
