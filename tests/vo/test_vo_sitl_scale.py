@@ -14,15 +14,12 @@ to 1.717, and the SITL estimate error from +5.6 % to +1.6 %.
 
 Asserted here (measured): one map, tracked from 0.5 s on; the init baseline is 3.4 px of
 translational parallax (was 2.3 px: init at 0.4 s); the sideways-sway windows hold the scale to
-0.3-0.4 %; the whole-run 3-axis scale is within 4 % (measured 3.5 %).
+0.3-0.4 %; the whole-run 3-axis scale is within 4 % (measured 0.06 %; 3.5 % with PnP tracking).
 
-Known limitation, NOT asserted: tracking still uses PnP (the rotation is not taken from the
-attitude there), and over a distant plane PnP splits the image motion between rotation and
-translation with a bias, so the vertical scale is off: 2-s vertical windows give lambda/2 = 1.077-
-1.087 (7.7-8.7 % off) and the whole-run vertical fit 1.080, against 1.031 sideways. Before this
-change the same sequence gave 1.011-1.016 vertically and 1.008 over the whole run (the map
-initialized on the smaller baseline happened to carry a better vertical scale here), so on this
-sequence the vertical scale is worse than before; the gain is in the SITL flight above.
+The vertical scale during the oscillation (2-s windows, z only) is asserted within 2 %: measured
+1.0018-1.0023 of the imposed scale (whole run 1.0020). Before the tracker took the rotation from the
+attitude (PnP split the image motion between rotation and translation over the distant plane) it
+read 1.077-1.087 here.
 """
 import numpy as np
 
@@ -90,3 +87,9 @@ def test_scale_holds_through_sway_and_vertical_oscillation():
     assert len(side) >= 2
     assert np.max(np.abs(side / LAM - 1)) < 0.03, side
     assert abs(_scale(C[ok], P[ok]) / LAM - 1) < 0.04                      # 3-axis, whole sequence
+    vert = []                                                              # vertical, during the oscillation
+    for t0 in np.arange(SWAY_S, t[-1] - 2.0 + 1e-9, 1.0):
+        m = ok & (t >= t0) & (t < t0 + 2.0)
+        c, p = C[m, 2] - C[m, 2].mean(), P[m, 2] - P[m, 2].mean()
+        vert.append(float(np.sum(c * c) / np.sum(p * c)))
+    assert len(vert) >= 10 and np.max(np.abs(np.array(vert) / LAM - 1)) < 0.02, vert
