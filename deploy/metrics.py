@@ -42,7 +42,8 @@ def fit_scale_robust(true_pos: np.ndarray, vo_pos: np.ndarray, *, n_iter: int = 
     ticks before a loss). Returns ``(λ, c, rms_m, inlier_fraction)``."""
     P = np.asarray(vo_pos, float)
     C = np.asarray(true_pos, float)
-    keep = np.all(np.isfinite(P), 1) & np.all(np.isfinite(C), 1)
+    finite = np.all(np.isfinite(P), 1) & np.all(np.isfinite(C), 1)
+    keep = finite
     n = int(keep.sum())
     lam, c, rms = fit_scale(C[keep], P[keep])
     for _ in range(n_iter):
@@ -52,7 +53,7 @@ def fit_scale_robust(true_pos: np.ndarray, vo_pos: np.ndarray, *, n_iter: int = 
         rk = r[keep]
         med = float(np.median(rk))
         thr = max(k_mad * 1.4826 * float(np.median(np.abs(rk - med))), floor_m) + med
-        new = np.all(np.isfinite(P), 1) & np.all(np.isfinite(C), 1) & (r <= thr)
+        new = finite & (r <= thr)
         if new.sum() < 10 or np.array_equal(new, keep):
             break
         keep = new

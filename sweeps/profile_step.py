@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Where the closed-loop tick spends its time: timing of variants, and a device profile by name scope.
+"""Where the closed-loop tick spends its time: timing of variants, and a device profile by kernel.
 
     python sweeps/profile_step.py [--batch 65536] [--duration-s 10] [--variants default,substeps=1,...]
         [--trace] [--out DIR]
@@ -7,38 +7,43 @@
 Each variant is ``name`` or ``key=value[+key=value...]`` over: ``substeps`` (physics substeps per
 tick), ``unroll`` (ticks per time-loop iteration), ``eulerdamp=on`` (MuJoCo's implicit-damping
 refactorization back on, as before it was disabled), ``jacobian=dense|sparse`` (MJX's mass-matrix
-factorization: dense = cuSOLVER/LAPACK Cholesky and triangular solves, sparse = MJX's own LDL). Every variant runs the same episodes at the
-same batch; the table gives M env-steps/s, the ratio to the first variant and compile time, and
-checks the per-episode results against the first variant with the same substeps.
+factorization: dense = cuSOLVER/LAPACK Cholesky and triangular solves, sparse = MJX's own LDL).
+Every variant runs the same episodes at the same batch (``bench.mjx_forward``); the table gives
+M env-steps/s, the ratio to the first variant and compile time, and checks the per-episode results
+against the first variant with the same substeps.
 
-``--trace`` records a ``jax.profiler`` trace of one forward call of the first variant and sums the
-device time by kernel (XLA fusions, cuSOLVER/cuBLAS calls, copies), so a change can be aimed at what
-costs (this is how the batched dense Cholesky was found: 44 % of an H100's time per tick). Writes
+``--trace`` records a ``jax.profiler`` trace of the first variant (run again: its warm-up and one
+timed call) and sums the device time by kernel (XLA fusions, cuSOLVER/cuBLAS calls, copies), so a
+change can be aimed at what costs (this is how the batched dense Cholesky was found: 44 % of an
+H100's time per tick). Writes
 ``DIR/profile.json`` (and the raw trace under ``DIR/trace/``).
 """
 import argparse
 import collections
-import dataclasses
 import gzip
 import json
 import re
 import sys
-import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
 
 
+_CHOICES = {"eulerdamp": ("on", "off"), "jacobian": ("dense", "sparse")}
+
+
 def parse_variant(text: str) -> dict:
+    """``default`` or ``key=value[+key=value...]``; a bad part raises SystemExit naming it."""
     v = {"substeps": 0, "unroll": 1, "eulerdamp": "off", "jacobian": "model"}
     if text == "default":
         return v
     for part in text.split("+"):
         k, _, val = part.partition("=")
-        if k not in v or not val:
-            raise SystemExit(f"--variants: {part!r}: expected substeps=N, unroll=N, eulerdamp=on|off or "
-                             "jacobian=dense|sparse")
-        v[k] = val if k in ("eulerdamp", "jacobian") else int(val)
+        ok = k in v and (val in _CHOICES[k] if k in _CHOICES else val.isdigit() and int(val) >= 1)
+        if not ok:
+            raise SystemExit(f"--variants: {part!r}: expected substeps=N, unroll=N (N >= 1), eulerdamp=on|off "
+                             "or jacobian=dense|sparse")
+        v[k] = val if k in _CHOICES else int(val)
     return v
 
 
@@ -65,29 +70,16 @@ def build(v: dict, duration_s: float):
 
 
 def time_variant(v: dict, batch: int, duration_s: float, repeats: int = 2):
+    """``bench.mjx_forward`` of the variant on one device; returns ``(row, per-episode outputs)``."""
     import jax
-    import numpy as np
-    from diffscale import rollout, scenarios
+    from diffscale import bench, rollout
     sc, env = build(v, duration_s)
-    ep = scenarios.sample(sc, 0, batch)
-    lp = rollout.law_params(env.law_cfg)
-    axes = tuple(rollout._law_axes(lp))
-    rollout._batched_fn.cache_clear()          # variants may compare equal as Env (eulerdamp)
-    fn = rollout._batched_fn(env, axes, False, ())
-    t0 = time.perf_counter()
-    c = fn.lower(ep, lp).compile()
-    tc = time.perf_counter() - t0
-    jax.block_until_ready(c(ep, lp))
-    ts = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        out = jax.block_until_ready(c(ep, lp))
-        ts.append(time.perf_counter() - t0)
-    t = min(ts)
-    return {"n_substeps": env.vehicle.n_substeps, "unroll": env.scan_unroll, "eulerdamp": v["eulerdamp"],
-            "jacobian": v["jacobian"],
-            "batch": batch, "ticks": env.n_steps, "compile_s": tc, "run_s": t,
-            "env_steps_per_s": batch * env.n_steps / t}, {k: np.asarray(x) for k, x in out.items()}, (c, ep, lp)
+    rollout._batched_fn.cache_clear()          # variants may compare equal as Env (eulerdamp, jacobian)
+    r = bench.mjx_forward(sc, env.law_cfg, batch, devices=jax.devices()[:1], repeats=repeats, env=env)
+    out = r.pop("out")
+    return {"n_substeps": r["n_substeps"], "unroll": r["scan_unroll"], "eulerdamp": v["eulerdamp"],
+            "jacobian": v["jacobian"], "batch": batch, "ticks": r["horizon_steps"], "compile_s": r["compile_s"],
+            "run_s": r["run_s"], "env_steps_per_s": r["env_steps_per_s"]}, out
 
 
 def summarize_trace(trace_dir: Path, top: int = 30) -> list:
@@ -122,13 +114,13 @@ def main(argv=None) -> int:
     import jax
     import numpy as np
     from diffscale import bench, io as dio
-    variants = [parse_variant(t) for t in args.variants.split(",") if t]
+    texts = [t for t in args.variants.split(",") if t]
     info = bench.device_info()
     print(f"device: {info['device_kind']} ({info['platform']}), jax {info['jax']}, batch {args.batch}, "
           f"{args.duration_s:g} s episodes", flush=True)
-    rows, ref_out, first = [], {}, None
-    for text, v in zip([t for t in args.variants.split(",") if t], variants):
-        r, out, handle = time_variant(v, args.batch, args.duration_s)
+    rows, ref_out = [], {}
+    for text in texts:
+        r, out = time_variant(parse_variant(text), args.batch, args.duration_s)
         r["variant"] = text
         key = r["n_substeps"]
         if key in ref_out:
@@ -138,8 +130,6 @@ def main(argv=None) -> int:
         else:
             ref_out[key] = out
             r["same_results"] = None
-        if first is None:
-            first = handle
         rows.append(r)
         print(f"  {text:<28} {r['env_steps_per_s'] / 1e6:8.2f} M env-steps/s  compile {r['compile_s']:5.1f} s",
               flush=True)
@@ -151,11 +141,10 @@ def main(argv=None) -> int:
               f"{r['env_steps_per_s'] / ref:>9.2f}{r['compile_s']:>11.1f}{str(r['same_results']):>14}")
     kernels = []
     out_dir = Path(args.out)
-    if args.trace:
-        c, ep, lp = first
+    if args.trace:        # the first variant again, recorded (warm-up and one timed call: kernel shares)
         tdir = out_dir / "trace"
         with jax.profiler.trace(str(tdir), create_perfetto_trace=True):
-            jax.block_until_ready(c(ep, lp))
+            time_variant(parse_variant(texts[0]), args.batch, args.duration_s, repeats=1)
         kernels = summarize_trace(tdir)
         print(f"\ndevice time by kernel ({rows[0]['variant']}):")
         for k in kernels:

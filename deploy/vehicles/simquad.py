@@ -56,7 +56,7 @@ class SimQuad:
     def __init__(self, vehicle: str | VehicleConfig = "ardrone", *, control: str = "thrust", rate_hz: float = 100.0,
                  seed: int = 0, wind_mps=(0.0, 0.0, 0.0), gust_mps: float = 0.0, initial_velocity_mps: float = 0.02,
                  ground_z_m: float = 0.0, land_speed_mps: float = 0.5, start_on_ground: bool = True,
-                 physics_dt_s: float = None):
+                 physics_dt_s: float | None = None):
         import dataclasses
 
         import mujoco

@@ -45,11 +45,15 @@ def peak_memory_bytes() -> int | None:
 
 
 def mjx_forward(scenario, law, batch: int, *, devices=None, repeats: int = 2, vehicle=None,
-                scan_unroll: int = 1) -> dict:
-    """Closed-loop MJX rollouts of ``batch`` episodes: compile time and steady-state throughput."""
+                scan_unroll: int = 1, env=None) -> dict:
+    """Closed-loop MJX rollouts of ``batch`` episodes: compile time and steady-state throughput.
+    ``env``: a prepared :class:`~diffscale.rollout.Env` (e.g. a model variant) instead of building one
+    from ``scenario``, ``law``, ``vehicle`` and ``scan_unroll``; episodes are sampled from ``scenario``."""
     import jax
     from . import rollout, scenarios
-    env = rollout.materialize(rollout.make_env(scenario, law, vehicle=vehicle, scan_unroll=scan_unroll))
+    if env is None:
+        env = rollout.make_env(scenario, law, vehicle=vehicle, scan_unroll=scan_unroll)
+    env = rollout.materialize(env)
     devices = list(devices) if devices is not None else jax.local_devices()
     ep = scenarios.sample(scenario, 0, batch)
     lp = rollout.law_params(law)

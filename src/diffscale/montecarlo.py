@@ -79,10 +79,15 @@ def paper_law(scenario: ScenarioConfig, seed: int, *, calibration_episodes: int 
                                                    "calibration_seed": seed + CALIBRATION_SEED_OFFSET}
 
 
+def valid_estimates(ep: dict[str, np.ndarray]) -> np.ndarray:
+    """Per episode: an estimate was made, without a crash, and it is finite (else: a failure)."""
+    return ep["estimated"].astype(bool) & ~ep["crashed"].astype(bool) & np.isfinite(ep["scale_error"])
+
+
 def summarize(ep: dict[str, np.ndarray]) -> dict:
     """Headline statistics of an :func:`evaluate` result."""
     n = len(ep["scale"])
-    ok = ep["estimated"].astype(bool) & ~ep["crashed"].astype(bool) & np.isfinite(ep["scale_error"])
+    ok = valid_estimates(ep)
     err = np.abs(ep["scale_error"][ok])
     alpha, r2 = fit_alpha(ep["k_cr_est"][ok], ep["scale"][ok])
     q = lambda a, p: float(np.percentile(a, p)) if len(a) else float("nan")
@@ -107,7 +112,7 @@ def summarize(ep: dict[str, np.ndarray]) -> dict:
 def abs_errors_with_failures(ep: dict[str, np.ndarray]) -> np.ndarray:
     """Per-episode ``|scale error|``, with ``inf`` for a failure (no estimate, crash, NaN), so that
     medians over the same episodes compare methods fairly (a failure counts as the worst error)."""
-    ok = ep["estimated"].astype(bool) & ~ep["crashed"].astype(bool) & np.isfinite(ep["scale_error"])
+    ok = valid_estimates(ep)
     return np.where(ok, np.abs(np.nan_to_num(ep["scale_error"], nan=0.0)), np.inf)
 
 

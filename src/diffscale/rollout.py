@@ -61,7 +61,9 @@ class Env:
     # None = the hard law. Must be hashable.
     law_impl: object = None
     # ticks per iteration of the time loop (lax.scan's ``unroll``): fewer loop iterations on GPU, at
-    # the price of compile time; results are the same (sweeps/profile_step.py measures it)
+    # the price of compile time. XLA may fuse the unrolled ticks differently, so float32 results can
+    # differ in rounding (and a trajectory on a detection threshold can flip); sweeps/profile_step.py
+    # measures speed and agreement
     scan_unroll: int = 1
 
     @property

@@ -46,7 +46,8 @@ import numpy as np
 from . import io as dio
 from . import law as L
 from .config import TUNABLE, LawConfig, ScenarioConfig, to_dict
-from .montecarlo import CALIBRATION_SEED_OFFSET, PAPER_D_THR, fit_alpha
+from .montecarlo import (CALIBRATION_SEED_OFFSET, PAPER_D_THR, abs_errors_with_failures, bootstrap_median,
+                         fit_alpha, valid_estimates)
 
 # box of each parameter (natural units; thrust-mode D_thr in m/s²); alpha's box is for "constant"
 BOUNDS = {"d_thr": (0.1, 20.0), "p_gain": (0.02, 3.0), "alpha": (0.3, 1000.0), "k0": (0.05, 100.0),
@@ -212,7 +213,7 @@ def make_space(scenario: ScenarioConfig, base: LawConfig, tc: TuneConfig, *, n_m
 # =========================================================================== objective
 def hard_objective(m: dict, w: ObjectiveWeights, t_max_s: float) -> tuple[float, dict]:
     """The objective on hard-law metrics (``rollout.run_batch`` output). Returns (J, parts)."""
-    est = m["estimated"].astype(bool) & ~m["crashed"].astype(bool) & np.isfinite(m["scale_error"])
+    est = valid_estimates(m)
     le2 = np.where(est, np.minimum(np.log(np.where(est, m["scale_error"] + 1.0, 1.0)) ** 2, w.err_cap), 0.0)
     t = np.where(est, np.nan_to_num(m["t_est_s"], nan=t_max_s), t_max_s)
     amp = np.nan_to_num(m["peak_amp_m"], nan=1.0)
@@ -680,14 +681,12 @@ def run(scenario: ScenarioConfig, tc: TuneConfig, out, *, base: LawConfig | None
         if name in res:
             tests[name] = test_stage(r, stages, name, res[name]["theta"])
     summaries = {k: method_summary(r, m) for k, m in tests.items()}
-    # paired bootstrap over the same test episodes: is a method's median |error| really different?
-    from .montecarlo import abs_errors_with_failures, bootstrap_median
     errs = {k: abs_errors_with_failures(m) for k, m in tests.items()}
     for k, s in summaries.items():
+        # paired bootstrap over the same test episodes: is a method's median |error| really different?
         s["median_abs_scale_error_ci95"] = bootstrap_median(errs[k], seed=tc.seed)
         if k != "gradient" and "gradient" in errs:
             s["gradient_minus_this_median_ci95"] = bootstrap_median(errs["gradient"], errs[k], seed=tc.seed)
-    for k, s in summaries.items():
         s["distance_bands"] = distance_bands(tests[k])
         s["budget_episodes"] = res[k]["budget_episodes"] if k not in ("paper", "paper_delay") else \
             tc.calibration_episodes

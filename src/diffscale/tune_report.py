@@ -152,7 +152,7 @@ def baseline_table(summaries: dict) -> str:
         ps = ", ".join(f"{n}={v:.4g}" for n, v in s["params"].items())
         rows.append(f"<tr><td>{METHOD_LABEL[k]}</td><td>{s['budget_episodes']}</td>"
                     f"<td>{_fmt(s['median_abs_scale_error'], True)}</td><td>{_ci(s.get('median_abs_scale_error_ci95'))}</td>"
-                    f"<td>{_ci(s.get('gradient_minus_this_median_ci95'), 'pp')}</td>"
+                    f"<td>{_ci(s.get('gradient_minus_this_median_ci95'), diff=True)}</td>"
                     f"<td>{_fmt(s['mean_abs_scale_error'], True)}</td>"
                     f"<td>{_fmt(s['p90_abs_scale_error'], True)}</td><td>{_fmt(s['failure_rate'], True)}</td>"
                     f"<td>{_fmt(s['median_t_est_s'])}</td><td>{_fmt(s['objective'])}</td>"
@@ -160,12 +160,12 @@ def baseline_table(summaries: dict) -> str:
     return "<table border=1 cellspacing=0 cellpadding=3>" + "".join(rows) + "</table>"
 
 
-def _ci(v, pct=True) -> str:
-    """A (lo, hi) interval as text; percentage points for differences."""
+def _ci(v, diff: bool = False) -> str:
+    """A (lo, hi) interval as text: percent, or signed percentage points for a difference."""
     if not v:
         return "–"
     lo, hi = v
-    return f"[{100 * lo:+.2f}, {100 * hi:+.2f}] pp" if pct == "pp" else f"{100 * lo:.2f}–{100 * hi:.2f} %"
+    return f"[{100 * lo:+.2f}, {100 * hi:+.2f}] pp" if diff else f"{100 * lo:.2f}–{100 * hi:.2f} %"
 
 
 def markdown_table(summaries: dict) -> str:
@@ -180,7 +180,7 @@ def markdown_table(summaries: dict) -> str:
                          f"({_ci(s.get('median_abs_scale_error_ci95'))}) | "
                          f"{_fmt(s['p90_abs_scale_error'], True)} | {_fmt(s['failure_rate'], True)} | "
                          f"{_fmt(s['median_t_est_s'])} | {_fmt(s['objective'])} | "
-                         f"{_ci(s.get('gradient_minus_this_median_ci95'), 'pp')} |")
+                         f"{_ci(s.get('gradient_minus_this_median_ci95'), diff=True)} |")
     return "\n".join(lines)
 
 
