@@ -24,6 +24,8 @@ def main(argv=None) -> int:
     ap.add_argument("--grad-batch", type=int, default=4096, help="0 skips the gradient row")
     ap.add_argument("--grad-duration-s", type=float, default=None, help="default: --duration-s")
     ap.add_argument("--remat-ticks", type=int, default=300)
+    ap.add_argument("--grad-physics", default="analytic,mjx",
+                    help="backward pass of the physics step, one gradient row each: analytic (diffscale.freebody), mjx")
     ap.add_argument("--rollout-batch", type=int, default=4096, help="0 skips mujoco.rollout")
     ap.add_argument("--rollout-threads", type=int, default=0, help="0 = all CPU cores")
     ap.add_argument("--linear-batch", type=int, default=65536)
@@ -55,10 +57,13 @@ def main(argv=None) -> int:
               flush=True)
     if args.grad_batch:
         gsc = bench.scenario_for(args.grad_duration_s or args.duration_s)
-        r = bench.mjx_gradient(gsc, law, args.grad_batch, remat_ticks=args.remat_ticks, vehicle=veh)
-        rows.append(r)
-        print(f"  gradient batch {args.grad_batch}: {r['run_s']:.2f} s, peak "
-              f"{(r['peak_bytes'] or 0) / 2**30:.2f} GiB", flush=True)
+        for mode in [m for m in args.grad_physics.split(",") if m]:
+            r = bench.mjx_gradient(gsc, law, args.grad_batch, remat_ticks=args.remat_ticks, vehicle=veh,
+                                   physics_grad=mode)
+            rows.append(r)
+            print(f"  gradient ({mode} physics backward) batch {args.grad_batch}: {r['run_s']:.2f} s, peak "
+                  f"{(r['peak_bytes'] or 0) / 2**30:.2f} GiB (compiled {(r['compiled_bytes'] or 0) / 2**30:.2f} GiB), "
+                  f"J {r['objective']:.6g}", flush=True)
     ref = None
     if args.rollout_batch:
         r = bench.mujoco_rollout(veh, args.rollout_batch, sc.n_steps,

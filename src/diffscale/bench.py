@@ -4,8 +4,9 @@ An *env-step* is one control tick (``ctrl_dt_s``) with all its physics substeps.
 
 * ``mjx_forward``: the full closed loop of :mod:`diffscale.rollout` (physics + VO model + detector +
   law + horizontal control), ``jit(vmap(scan))``, episodes of ``duration_s``; compile time separate.
-* ``mjx_gradient``: forward + backward of the tuning objective (surrogate law, ``jax.checkpoint`` over
-  time chunks) and the device's peak memory.
+* ``grad_analytic`` / ``grad_mjx``: forward + backward of the tuning objective (surrogate law,
+  ``jax.checkpoint`` over time chunks) and the device's peak memory; the physics step's backward pass
+  by the closed-form free body (:mod:`diffscale.freebody`) or by autodiff through ``mjx.step``.
 * ``mujoco_rollout``: the same MJCF stepped open-loop by MuJoCo's multithreaded C ``rollout`` on all
   CPU cores (same horizon in physics steps, constant hover controls) — the CPU peer.
 * ``linear_jax``: the linearized vertical model of :mod:`diffscale.theory` (double integrator, delay,
@@ -79,14 +80,16 @@ def mjx_forward(scenario, law, batch: int, *, devices=None, repeats: int = 2, ve
             "out": {k: np.asarray(v)[:batch] for k, v in out.items()}}
 
 
-def mjx_gradient(scenario, law, batch: int, *, remat_ticks: int = 300, temp: float = 0.1, vehicle=None) -> dict:
-    """Forward + backward of the tuning objective (surrogate law) over ``batch`` episodes."""
+def mjx_gradient(scenario, law, batch: int, *, remat_ticks: int = 300, temp: float = 0.1, vehicle=None,
+                 physics_grad: str = "analytic") -> dict:
+    """Forward + backward of the tuning objective (surrogate law) over ``batch`` episodes.
+    ``physics_grad``: the physics step's backward pass (``rollout.Env.physics_grad``)."""
     import jax.numpy as jnp
     from . import rollout, scenarios, tune
     from .surrogate import SurrogateLaw
     tc = tune.TuneConfig(remat_ticks=remat_ticks)
     env = rollout.materialize(rollout.make_env(scenario, law, vehicle=vehicle,
-                                               law_impl=SurrogateLaw("soft", temp)))
+                                               law_impl=SurrogateLaw("soft", temp), physics_grad=physics_grad))
     space = tune.make_space(scenario, law, tc)
     g = tune._grad_fn(env, space, tc.weights, scenario.duration_s, remat_ticks)
     ep = scenarios.sample(scenario, 1, batch)
@@ -105,7 +108,8 @@ def mjx_gradient(scenario, law, batch: int, *, remat_ticks: int = 300, temp: flo
     except Exception:
         mem = None
     steps = batch * env.n_steps
-    return {"row": "mjx_gradient", "batch": batch, "devices": 1, "horizon_steps": env.n_steps,
+    return {"row": f"grad_{physics_grad}", "physics_grad": physics_grad, "batch": batch, "devices": 1,
+            "horizon_steps": env.n_steps,
             "remat_ticks": remat_ticks, "compile_s": t_compile, "run_s": t, "env_steps_per_s": steps / t,
             "episodes_per_s": batch / t, "peak_bytes": peak_memory_bytes(), "compiled_bytes": mem,
             "objective": float(val), "grad_finite": bool(np.all(np.isfinite(np.asarray(grad))))}

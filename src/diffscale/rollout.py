@@ -65,6 +65,10 @@ class Env:
     # differ in rounding (and a trajectory on a detection threshold can flip); sweeps/profile_step.py
     # measures speed and agreement
     scan_unroll: int = 1
+    # reverse-mode derivative of the physics step: "analytic" differentiates the closed-form free-body
+    # step that mjx.step computes for this MJCF (diffscale.freebody; forward is still mjx.step),
+    # "mjx" autodiffs through mjx.step itself. Same gradient to float32 rounding; only gradients change
+    physics_grad: str = "analytic"
 
     @property
     def law(self):
@@ -92,6 +96,13 @@ class Env:
         return mjx.put_model(self.mj)
 
     @functools.cached_property
+    def physics_step(self):
+        """``(qpos, qvel, act, ctrl, force_world) -> (qpos, qvel, act)``: one mjx.step (see physics_grad)."""
+        from . import freebody
+        fb = freebody.from_mjmodel(self.mj) if self.physics_grad == "analytic" else None
+        return freebody.step_fn(self.mx, self.template, fb)
+
+    @functools.cached_property
     def template(self):
         from mujoco import mjx
         return mjx.make_data(self.mx)
@@ -102,14 +113,18 @@ class Env:
 
 
 def make_env(scenario: ScenarioConfig, law_cfg: LawConfig | None = None, *, vehicle: VehicleConfig | None = None,
-             duration_s: float | None = None, law_impl=None, scan_unroll: int = 1) -> Env:
+             duration_s: float | None = None, law_impl=None, scan_unroll: int = 1,
+             physics_grad: str = "analytic") -> Env:
     vehicle = vehicle if vehicle is not None else scenario.vehicle_config()
     if abs(vehicle.ctrl_dt_s - scenario.ctrl_dt_s) > 1e-12:
         raise ValueError(f"vehicle.ctrl_dt_s = {vehicle.ctrl_dt_s}: must equal 1 / scenarios.rate_hz "
                          f"({scenario.ctrl_dt_s})")
+    if physics_grad not in ("analytic", "mjx"):
+        raise ValueError(f"physics_grad = {physics_grad!r}: must be 'analytic' or 'mjx'")
     dur = scenario.duration_s if duration_s is None else duration_s
     return Env(scenario=scenario, vehicle=vehicle, law_cfg=law_cfg or LawConfig(),
-               n_steps=int(round(dur * scenario.rate_hz)), law_impl=law_impl, scan_unroll=int(scan_unroll))
+               n_steps=int(round(dur * scenario.rate_hz)), law_impl=law_impl, scan_unroll=int(scan_unroll),
+               physics_grad=physics_grad)
 
 
 def env_init(env: Env, ep: EpisodeParams, lp: L.LawParams) -> EnvState:
@@ -130,15 +145,11 @@ def env_init(env: Env, ep: EpisodeParams, lp: L.LawParams) -> EnvState:
 
 
 def _physics(env: Env, qpos, qvel, act, u_z, a_xy, wind):
-    from mujoco import mjx
-    vs, mx, tmpl = env.vs, env.mx, env.template
+    vs, step = env.vs, env.physics_step
     for _ in range(vs.n_substeps):          # static, small: unrolled
         ctrl = autopilot(vs, qpos, qvel, u_z, a_xy, jnp)
         f = drag_force(vs, qvel[0:3], wind, jnp)
-        xfrc = jnp.zeros((mx.nbody, 6), jnp.float32).at[1, 0:3].set(f)
-        d = tmpl.replace(qpos=qpos, qvel=qvel, act=act, ctrl=ctrl, xfrc_applied=xfrc)
-        d = mjx.step(mx, d)
-        qpos, qvel, act = d.qpos, d.qvel, d.act
+        qpos, qvel, act = step(qpos, qvel, act, ctrl, f)
     return qpos, qvel, act
 
 
@@ -220,7 +231,7 @@ def run_episode(env: Env, ep: EpisodeParams, lp: L.LawParams, record: bool = Fal
 def materialize(env: Env) -> Env:
     """Build the MJX model/data template outside any trace (a cached_property first touched under
     ``jit`` would cache tracers and leak them into the next trace). Call before tracing env_step."""
-    env.mx, env.template  # noqa: B018
+    env.mx, env.template, env.physics_step  # noqa: B018
     return env
 
 
