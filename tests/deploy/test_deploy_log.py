@@ -16,8 +16,11 @@ FLY = ROOT / "deploy" / "fly.py"
 
 
 def _start(log_dir, seed):
+    # the simulated flight runs faster than real time: a long RTF hover keeps it in the air until the
+    # signal arrives (with the default 8 s it could land on its own between the log poll and the signal)
     return subprocess.Popen([sys.executable, str(FLY), "--vehicle", "sim", "--sim-scale", "1", "--seed", str(seed),
-                             "--log", str(log_dir)], cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+                             "--rtf-hover-s", "600", "--duration-s", "600", "--log", str(log_dir)],
+                            cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
 
 
 def _wait_for_adapt(log_dir, proc, t_min_s, timeout_s=240):
