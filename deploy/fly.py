@@ -164,6 +164,9 @@ def main(argv=None) -> int:
                        waypoint_hold_s=args.waypoint_hold_s, send_vision=args.send_vision)
     flight = Flight(art, veh, vo, frames, flog, cfg, meta=meta, calib_present=calib_present)
     signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt()))
+    # Ctrl-C / SIGINT lands even when the parent ignored SIGINT (a background job of a non-interactive
+    # shell, some service managers): Python then installs no KeyboardInterrupt handler of its own
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
         with flight:
             flight.run()

@@ -8,6 +8,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from deploy.log import COLUMNS, FlightLog, read_events, read_log
 
@@ -15,12 +16,12 @@ ROOT = Path(__file__).resolve().parents[2]
 FLY = ROOT / "deploy" / "fly.py"
 
 
-def _start(log_dir, seed):
-    # the simulated flight runs faster than real time: a long RTF hover keeps it in the air until the
-    # signal arrives (with the default 8 s it could land on its own between the log poll and the signal)
+def _start(log_dir, seed, sigint_ignored=False):
+    # sigint_ignored: as when started by a background job of a non-interactive shell (SIGINT inherited ignored)
+    pre = (lambda: signal.signal(signal.SIGINT, signal.SIG_IGN)) if sigint_ignored else None
     return subprocess.Popen([sys.executable, str(FLY), "--vehicle", "sim", "--sim-scale", "1", "--seed", str(seed),
-                             "--rtf-hover-s", "600", "--duration-s", "600", "--log", str(log_dir)],
-                            cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+                             "--log", str(log_dir)], cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                            preexec_fn=pre)
 
 
 def _wait_for_adapt(log_dir, proc, t_min_s, timeout_s=240):
@@ -55,9 +56,10 @@ def test_sigkill_mid_flight_leaves_readable_log(tmp_path):
     assert (log_dir / "flight.png").stat().st_size > 10_000
 
 
-def test_ctrl_c_lands(tmp_path):
+@pytest.mark.parametrize("sigint_ignored", [False, True], ids=["foreground", "background-job"])
+def test_ctrl_c_lands(tmp_path, sigint_ignored):
     log_dir = tmp_path / "ctrlc"
-    p = _start(log_dir, 22)
+    p = _start(log_dir, 22, sigint_ignored)
     _wait_for_adapt(log_dir, p, 9.0)
     p.send_signal(signal.SIGINT)
     rc = p.wait(timeout=120)
