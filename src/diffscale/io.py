@@ -16,18 +16,22 @@ import numpy as np
 
 
 def git_rev(path: str | Path | None = None) -> str:
-    """The git revision of the code (``<sha>`` or ``<sha>-dirty``), ``"unknown"`` outside a checkout."""
+    """The git revision of the code (``<sha>`` or ``<sha>-dirty``), ``"unknown"`` outside a checkout.
+    ``DIFFSCALE_GIT_REV``, when set, names it instead: a copied working tree (e.g. on a remote GPU
+    machine) may carry a ``.git`` that is not the source's."""
+    if os.environ.get("DIFFSCALE_GIT_REV"):
+        return os.environ["DIFFSCALE_GIT_REV"]
     where = Path(path) if path else Path(__file__).resolve().parent
     try:
         sha = subprocess.run(["git", "rev-parse", "HEAD"], cwd=where, capture_output=True, text=True,
                              timeout=10).stdout.strip()
         if len(sha) != 40 or any(c not in "0123456789abcdef" for c in sha):
-            return os.environ.get("DIFFSCALE_GIT_REV", "unknown")   # e.g. a copied tree without .git
+            return "unknown"                                            # e.g. a copied tree without .git
         dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=where,
                                capture_output=True, text=True, timeout=10).stdout.strip()
         return sha + ("-dirty" if dirty else "")
     except (OSError, subprocess.SubprocessError):
-        return os.environ.get("DIFFSCALE_GIT_REV", "unknown")
+        return "unknown"
 
 
 def _default(o):

@@ -1,6 +1,5 @@
 """Flight log durability: SIGKILL mid-flight leaves a readable log; Ctrl-C lands; the plot command works."""
 import json
-import os
 import signal
 import subprocess
 import sys
