@@ -16,11 +16,11 @@ FLY = ROOT / "deploy" / "fly.py"
 
 
 def _start(log_dir, seed, sigint_ignored=False):
-    # sigint_ignored: as when started by a background job of a non-interactive shell (SIGINT inherited ignored)
-    pre = (lambda: signal.signal(signal.SIGINT, signal.SIG_IGN)) if sigint_ignored else None
-    return subprocess.Popen([sys.executable, str(FLY), "--vehicle", "sim", "--sim-scale", "1", "--seed", str(seed),
-                             "--log", str(log_dir)], cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                            preexec_fn=pre)
+    args = [str(FLY), "--vehicle", "sim", "--sim-scale", "1", "--seed", str(seed), "--log", str(log_dir)]
+    if sigint_ignored:   # as a background job of a non-interactive shell starts it: SIGINT ignored across exec
+        args = ["-c", "import os, signal, sys; signal.signal(signal.SIGINT, signal.SIG_IGN); "
+                      "os.execv(sys.executable, [sys.executable] + sys.argv[1:])"] + args
+    return subprocess.Popen([sys.executable, *args], cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
 
 
 def _wait_for_adapt(log_dir, proc, t_min_s, timeout_s=240):
