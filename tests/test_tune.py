@@ -70,6 +70,7 @@ def test_gradient_matches_central_differences(runner):
     ep = runner.episodes("train", TC.episodes)
     temp = jnp.float32(0.3)
     (j0, _), g = g_fn(th, ep, temp)
+    compiled = g_fn._cache_size()
     g = np.asarray(g, float)
     assert np.all(np.isfinite(g))
     h = 0.02
@@ -84,6 +85,8 @@ def test_gradient_matches_central_differences(runner):
         assert abs(fd - g[i]) <= 0.10 * abs(fd), f"{name}: backprop {g[i]:.6g} vs central FD {fd:.6g}"
         checked += 1
     assert checked >= 3
+    g_fn(th, ep, jnp.float32(0.2))            # another temperature (annealing) is a traced value too
+    assert g_fn._cache_size() == compiled, "the gradient recompiled for new parameter or temperature values"
 
 
 def _read_history(out):
