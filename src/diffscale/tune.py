@@ -23,6 +23,11 @@ vertical oscillation amplitude while adapting (m). Weights: :class:`ObjectiveWei
 objective evaluates this on the hard law; the *soft* objective on the surrogate (:mod:`surrogate`),
 where ``λ̂``, ``t_est`` and ``A`` are smooth in θ and ``e_i`` comes from the hard skeleton (no gradient).
 
+**Gradient.** ``jax.value_and_grad`` of the soft objective through the whole closed loop, the time
+loop rematerialized in chunks of ``remat_ticks`` (``jax.checkpoint``); the physics step's reverse-mode
+derivative is the closed form of :mod:`diffscale.freebody` (the forward pass is ``mjx.step``). Measured
+for 4096 episodes × 60 s on one H100: 4.4 s, peak 1.21 GiB (README, Performance).
+
 **Protocol.** Train, validation, test and calibration episodes come from disjoint seeds
 (:func:`seeds`). Every method (paper defaults, random search, CMA-ES, gradient) gets the same budget
 of training episode-rollouts, proposes a few candidates, the one with the best *hard* objective on the
