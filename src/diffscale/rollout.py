@@ -67,7 +67,8 @@ class Env:
     scan_unroll: int = 1
     # reverse-mode derivative of the physics step: "analytic" differentiates the closed-form free-body
     # step that mjx.step computes for this MJCF (diffscale.freebody; forward is still mjx.step),
-    # "mjx" autodiffs through mjx.step itself. Same gradient to float32 rounding; only gradients change
+    # "mjx" autodiffs through mjx.step itself. Forward results are identical; gradients agree to float32
+    # rounding (tests/test_freebody.py)
     physics_grad: str = "analytic"
 
     @property
