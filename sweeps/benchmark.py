@@ -35,6 +35,10 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default="runs/benchmark")
     ap.add_argument("--quick", action="store_true", help="tiny sizes (CPU smoke test)")
     args = ap.parse_args(argv)
+    grad_modes = [m for m in args.grad_physics.split(",") if m]
+    bad = [m for m in grad_modes if m not in ("analytic", "mjx")]
+    if bad:      # before minutes of forward rows, not after
+        ap.error(f"--grad-physics: {bad[0]!r}: expected analytic and/or mjx, comma-separated")
     if args.quick:
         args.batches, args.duration_s, args.grad_batch, args.rollout_batch = "64", 2.0, 16, 64
         args.linear_batch, args.scaling_batch_per_device, args.remat_ticks = 256, 32, 50
@@ -57,7 +61,7 @@ def main(argv=None) -> int:
               flush=True)
     if args.grad_batch:
         gsc = bench.scenario_for(args.grad_duration_s or args.duration_s)
-        for mode in [m for m in args.grad_physics.split(",") if m]:
+        for mode in grad_modes:
             r = bench.mjx_gradient(gsc, law, args.grad_batch, remat_ticks=args.remat_ticks, vehicle=veh,
                                    physics_grad=mode)
             rows.append(r)

@@ -106,5 +106,8 @@ def test_models_the_closed_form_does_not_cover_are_refused(edit, what):
         return
     with pytest.raises(ValueError, match=what):
         freebody.from_mjmodel(m)
-    with pytest.raises(ValueError, match="physics_grad"):
+
+
+def test_unknown_physics_grad_is_refused_naming_it():
+    with pytest.raises(ValueError, match="physics_grad = 'finite-differences'"):
         rollout.make_env(ScenarioConfig(), physics_grad="finite-differences")

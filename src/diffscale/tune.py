@@ -75,7 +75,7 @@ class TuneConfig:
     """Everything that defines a tuning run (saved in ``config.json``)."""
     seed: int = 0
     episodes: int = 48                 # training episodes per gradient iteration
-    iterations: int = 24                # 24 x 48: ~6 min on 2 CPU cores (README); 16 left the median at 5.2 %
+    iterations: int = 24                # 24 x 48: make demo ~4 min on 2 CPU cores (README); 16 left the median at 5.2 %
     train_duration_s: float = 25.0     # training episodes (the law's timeout there = this)
     eval_duration_s: float = 35.0      # validation/test episodes (hard law); no estimate by then = failure
     val_episodes: int = 128            # = eval_chunk: validation and test share one compiled shape
