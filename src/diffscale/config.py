@@ -183,6 +183,9 @@ class VONoiseTable:
 
     Interpolated linearly in distance and clamped at the ends. The metric velocity the VO reports is
     ``v + n + sign(v) * e`` with ``n ~ N(0, velocity_sigma_mps²)`` and ``e ~ Exp(mean=overestimation_mps)``.
+    ``position_sigma_m`` (optional, written by ``deploy.identify``) is the metric VO position noise; with
+    ``vo_velocity = "filter"`` it is what drives the velocity noise, and ``velocity_sigma_mps`` is only the
+    extra velocity noise beyond what the filter makes of it.
     """
     distance_m: tuple = ()
     velocity_sigma_mps: tuple = ()
@@ -190,6 +193,7 @@ class VONoiseTable:
     dropout_rate_per_s: tuple = ()
     dropout_duration_s: tuple = ()
     latency_s: float = 0.0
+    position_sigma_m: tuple = ()
 
     def __post_init__(self):
         w = "vo_noise"
@@ -211,6 +215,16 @@ class VONoiseTable:
         if any(b <= a for a, b in zip(d, d[1:])):
             raise ConfigError(f"{w}.distance_m = {list(d)!r}: expected strictly increasing distances")
         _check_number(w, "latency_s", self.latency_s, lo=0.0)
+        if self.position_sigma_m:
+            p = self.position_sigma_m
+            if not isinstance(p, (list, tuple)) or len(p) != n:
+                raise ConfigError(f"{w}.position_sigma_m = {p!r}: expected {n} values (one per distance_m)")
+            for x in p:
+                _check_number(w, "position_sigma_m", x, lo=0.0)
+            object.__setattr__(self, "position_sigma_m", tuple(float(x) for x in p))
+
+
+VO_VELOCITY_MODELS = ("direct", "filter")
 
 
 @dataclass(frozen=True)
@@ -222,7 +236,7 @@ class ScenarioConfig:
     """
     control: str = "thrust"                    # "thrust" (companion closes the vertical loop) or "velocity"
     rate_hz: float = 100.0                     # control / VO rate
-    vo_rate_hz: float = 0.0                    # VO sample rate; 0 = rate_hz (must divide rate_hz)
+    vo_rate_hz: float = 0.0                    # VO (camera) frame rate; 0 = rate_hz; need not divide rate_hz
     duration_s: float = 60.0
     vehicle: str = "ardrone"                   # vehicle preset
     scale: tuple = (0.3, 5.0)                  # λ = world / VO units, log-uniform
@@ -242,6 +256,13 @@ class ScenarioConfig:
     initial_velocity_mps: float = 0.05         # 1-sigma initial velocity disturbance per axis
     initial_offset_m: float = 0.0              # 1-sigma initial displacement from the hover setpoint per axis
     vo_noise: VONoiseTable | None = None       # calibrated per-distance table; overrides the parametric model
+    # how the VO's velocity is made: "direct" = true velocity + noise (the paper's model); "filter" = the flight
+    # VO's constant-velocity Kalman filter (vo/velocity.py) run on the noisy sampled positions at the frame rate
+    vo_velocity: str = "direct"
+    vo_filter_accel_density: float = 10.0      # VOConfig.velocity_process_accel (VO units / s^1.5)
+    vo_filter_meas_sigma: float = 0.002        # VOConfig.velocity_meas_sigma (VO units); only the ratio matters
+    # [vehicle] table: overrides of the preset's VehicleConfig fields (an identified vehicle), as (key, value)
+    vehicle_overrides: tuple = ()
 
     def __post_init__(self):
         w = "scenarios"
@@ -251,10 +272,19 @@ class ScenarioConfig:
             raise ConfigError(f"{w}.vehicle = {self.vehicle!r}: expected one of {sorted(VEHICLE_PRESETS)}")
         _check_number(w, "rate_hz", self.rate_hz, lo=0.0, lo_open=True)
         _check_number(w, "vo_rate_hz", self.vo_rate_hz, lo=0.0, hi=self.rate_hz)
-        if self.vo_rate_hz > 0:
-            r = self.rate_hz / self.vo_rate_hz
-            if abs(r - round(r)) > 1e-9:
-                raise ConfigError(f"{w}.vo_rate_hz = {self.vo_rate_hz!r}: must divide rate_hz ({self.rate_hz})")
+        if self.vo_velocity not in VO_VELOCITY_MODELS:
+            raise ConfigError(f"{w}.vo_velocity = {self.vo_velocity!r}: expected one of {list(VO_VELOCITY_MODELS)}")
+        for k in ("vo_filter_accel_density", "vo_filter_meas_sigma"):
+            _check_number(w, k, getattr(self, k), lo=0.0, lo_open=True)
+        ov = self.vehicle_overrides
+        if isinstance(ov, Mapping):
+            ov = tuple(sorted(ov.items()))
+        if not isinstance(ov, (list, tuple)) or not all(isinstance(p, (list, tuple)) and len(p) == 2 for p in ov):
+            raise ConfigError(f"vehicle = {self.vehicle_overrides!r}: expected a table of VehicleConfig fields")
+        ov = tuple((str(k), tuple(v) if isinstance(v, list) else v) for k, v in ov)
+        object.__setattr__(self, "vehicle_overrides", ov)
+        if ov:
+            _apply(VehicleConfig, "vehicle", dict(ov), VEHICLE_PRESETS[self.vehicle])   # validates keys/values
         _check_number(w, "duration_s", self.duration_s, lo=0.0, lo_open=True)
         object.__setattr__(self, "scale", _check_range(w, "scale", self.scale, lo=0.0, lo_open=True))
         object.__setattr__(self, "delay_steps", _check_range(w, "delay_steps", self.delay_steps, lo=0,
@@ -281,7 +311,13 @@ class ScenarioConfig:
 
     @property
     def vo_period_steps(self) -> int:
+        """Control ticks per VO frame, rounded (exact only when ``vo_rate_hz`` divides ``rate_hz``)."""
         return 1 if self.vo_rate_hz <= 0 else int(round(self.rate_hz / self.vo_rate_hz))
+
+    @property
+    def frame_rate_hz(self) -> float:
+        """The VO (camera) frame rate, Hz."""
+        return self.rate_hz if self.vo_rate_hz <= 0 else float(self.vo_rate_hz)
 
     @property
     def n_steps(self) -> int:
@@ -290,6 +326,8 @@ class ScenarioConfig:
     def vehicle_config(self) -> VehicleConfig:
         """The vehicle preset at this scenario's control rate (physics step kept, or equal to it)."""
         v = VEHICLE_PRESETS[self.vehicle]
+        if self.vehicle_overrides:
+            v = _apply(VehicleConfig, "vehicle", dict(self.vehicle_overrides), v)
         ctrl = self.ctrl_dt_s
         sim = v.sim_dt_s if (ctrl / v.sim_dt_s) >= 1 - 1e-9 else ctrl
         ratio = ctrl / sim
@@ -300,6 +338,7 @@ class ScenarioConfig:
     def to_dict(self) -> dict:
         d = to_dict(self)
         d["vo_noise"] = None if self.vo_noise is None else to_dict(self.vo_noise)
+        d["vehicle_overrides"] = {k: (list(v) if isinstance(v, tuple) else v) for k, v in self.vehicle_overrides}
         return d
 
 
@@ -307,14 +346,19 @@ def scenarios_from_dict(data: Mapping[str, Any]) -> ScenarioConfig:
     """Build a :class:`ScenarioConfig` from a parsed TOML document (``[scenarios]``, ``[vo_noise]``)."""
     if not isinstance(data, Mapping):
         raise ConfigError(f"scenario file: expected a table, got {data!r}")
-    unknown = sorted(set(data) - {"scenarios", "vo_noise"})
+    unknown = sorted(set(data) - {"scenarios", "vo_noise", "vehicle"})
     if unknown:
-        raise ConfigError(f"{unknown[0]} = {data[unknown[0]]!r}: unknown table (expected [scenarios], [vo_noise])")
+        raise ConfigError(f"{unknown[0]} = {data[unknown[0]]!r}: unknown table (expected [scenarios], [vo_noise], "
+                          "[vehicle])")
     sc = dict(data.get("scenarios", {}))
     if "vo_noise" in sc:
         raise ConfigError("scenarios.vo_noise: give the calibrated table as its own [vo_noise] section")
     if "vo_noise" in data:
         sc["vo_noise"] = _apply(VONoiseTable, "vo_noise", data["vo_noise"])
+    if "vehicle" in data:
+        if not isinstance(data["vehicle"], Mapping):
+            raise ConfigError(f"vehicle = {data['vehicle']!r}: expected a table of VehicleConfig fields")
+        sc["vehicle_overrides"] = tuple(sorted(data["vehicle"].items()))
     return _apply(ScenarioConfig, "scenarios", sc)
 
 

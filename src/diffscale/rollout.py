@@ -87,6 +87,10 @@ class Env:
                                     max_tilt_rad=v.max_tilt_rad)
 
     @functools.cached_property
+    def fm(self) -> sensing.FrameModel:
+        return sensing.frame_model(self.scenario)
+
+    @functools.cached_property
     def mj(self):
         import mujoco
         return mujoco.MjModel.from_xml_string(mjcf(self.vehicle))
@@ -136,7 +140,7 @@ def env_init(env: Env, ep: EpisodeParams, lp: L.LawParams) -> EnvState:
     hover = env.vehicle.mass_kg * 9.81 / 4
     act = jnp.full((env.mj.na,), hover, jnp.float32)
     pos, vel = qpos[0:3], qvel[0:3]
-    sens = sensing.init(ep, pos, vel, env.max_delay)
+    sens = sensing.init(ep, pos, vel, env.max_delay, env.fm)
     law_state = env.law.init(lp, env.ls, jnp, pos0=setpoint / ep.scale)   # the law holds the hover setpoint
     f0 = jnp.float32(0.0)
     met = Metrics(z_ema=pos[2], peak_amp=f0, max_drift=f0, rtf_sq=f0, rtf_n=f0, crashed=jnp.asarray(False),
@@ -158,8 +162,7 @@ def env_step(env: Env, ep: EpisodeParams, lp: L.LawParams, s: EnvState, record: 
     """One control tick of one vehicle. Pure; returns ``(state, trace or None)``."""
     dt = env.vehicle.ctrl_dt_s
     pos, vel = s.qpos[0:3], s.qvel[0:3]
-    sens, (p_vo, v_vo, valid), lam_t = sensing.step(ep, s.sens, s.tick, pos, vel, dt_s=dt,
-                                                    vo_period=env.scenario.vo_period_steps)
+    sens, (p_vo, v_vo, valid), lam_t = sensing.step(ep, s.sens, s.tick, pos, vel, dt_s=dt, fm=env.fm)
     meas = L.Measurement(pos=p_vo, vel=v_vo, valid=valid)
     law_state, cmd = env.law.estimator_step(lp, env.ls, s.law, meas, jnp)
 

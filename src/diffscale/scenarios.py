@@ -57,6 +57,9 @@ def _one(cfg: ScenarioConfig, key) -> EpisodeParams:
     vel_sigma, over, drop_rate, drop_dur = noise_at_distance(cfg, dist, jnp)
     rel = dist / 2.0
     pos_sigma = cfg.vo_position_noise_m * rel ** cfg.noise_distance_exponent
+    if cfg.vo_noise is not None and cfg.vo_noise.position_sigma_m:          # identified per distance
+        pos_sigma = jnp.interp(dist, jnp.asarray(np.array(cfg.vo_noise.distance_m)),
+                               jnp.asarray(np.array(cfg.vo_noise.position_sigma_m)))
     drift = u(ks[3], cfg.scale_drift_per_min) / 60.0
     wspeed = u(ks[4], cfg.wind_mps)
     wdir = jax.random.uniform(ks[5], (), minval=0.0, maxval=2 * np.pi)

@@ -2,7 +2,11 @@
 
 ``V_vision = V_world / λ(t)`` and ``P_vision = P_world / λ(t)`` (all three axes), with
 
-* sampling at the VO rate (every ``vo_period_steps`` control ticks, held in between),
+* sampling at the camera frame rate (a frame at tick ``t`` when ``floor(t r)`` advances, ``r`` = frame
+  rate / control rate, so 30 frames/s at 100 Hz works; the sample is held in between),
+* velocity either measured directly (``vo_velocity = "direct"``: true velocity + noise, the paper's
+  model) or, as the flight VO makes it (``"filter"``), by the constant-velocity Kalman filter of
+  :mod:`vo.velocity` run on the noisy positions at the frame times (its own lag is part of the loop),
 * a delay of ``delay_steps`` control ticks (ring buffer of static length ``max_delay + 1``),
 * noise: symmetric Gaussian ``n ~ N(0, σ(d)²)`` plus a one-sided over-estimation ``sign(v)·e``,
   ``e ~ Exp(mean = μ(d))`` (the heavy right tail of the paper's Fig. 9, eq. 31), both in metric
@@ -27,16 +31,62 @@ class SensingState(NamedTuple):
     buf: jax.Array        # [max_delay + 1, 7]: pos(3), vel(3), valid — the delay line
     held: jax.Array       # [7] last VO sample (VO-rate hold, dropout hold)
     drop_left: jax.Array  # ticks of tracking loss remaining (int)
+    kf_x: jax.Array       # [3, 2] velocity filter state (metric position, velocity) per axis
+    kf_p: jax.Array       # [3, 3] its covariance per axis (P_pp, P_pv, P_vv)
+    kf_t: jax.Array       # tick of the last filter update
 
 
-def init(ep: EpisodeParams, pos, vel, max_delay: int) -> SensingState:
+class FrameModel(NamedTuple):
+    """Static description of the camera/VO timing and velocity model (hashable)."""
+    frames_per_tick: float      # camera frame rate / control rate (<= 1)
+    filter: bool                # velocity from the constant-velocity Kalman filter
+    kf_q: float                 # its white-acceleration density squared (only q/r matters)
+    kf_r: float                 # its position measurement variance
+
+
+def frame_model(scenario) -> FrameModel:
+    return FrameModel(frames_per_tick=float(scenario.frame_rate_hz / scenario.rate_hz),
+                      filter=scenario.vo_velocity == "filter", kf_q=float(scenario.vo_filter_accel_density) ** 2,
+                      kf_r=float(scenario.vo_filter_meas_sigma) ** 2)
+
+
+def new_frame(fm: FrameModel, tick):
+    """True at ticks where a camera frame is captured (tick 0 always)."""
+    r = fm.frames_per_tick
+    if r >= 1.0:
+        return tick >= 0
+    f = lambda t: jnp.floor(t * r + 1e-6)
+    return (tick == 0) | (f(tick) > f(tick - 1))
+
+
+def kf_update(x, P, z, dt, q, r):
+    """One predict/update of three independent constant-velocity Kalman filters (:mod:`vo.velocity`).
+
+    ``x`` [3, 2] (position, velocity), ``P`` [3, 3] (P_pp, P_pv, P_vv), ``z`` [3] position, ``dt`` s.
+    The same equations as ``vo.velocity.ConstantVelocityFilter.update`` (parity-tested)."""
+    p, v = x[:, 0] + dt * x[:, 1], x[:, 1]
+    ppp = P[:, 0] + 2 * dt * P[:, 1] + dt * dt * P[:, 2] + q * dt ** 3 / 3
+    ppv = P[:, 1] + dt * P[:, 2] + q * dt ** 2 / 2
+    pvv = P[:, 2] + q * dt
+    S = ppp + r
+    k0, k1 = ppp / S, ppv / S
+    innov = z - p
+    x = jnp.stack([p + k0 * innov, v + k1 * innov], axis=-1)
+    P = jnp.stack([ppp - k0 * ppp, ppv - k0 * ppv, pvv - k1 * ppv], axis=-1)
+    return x, P
+
+
+def init(ep: EpisodeParams, pos, vel, max_delay: int, fm: FrameModel | None = None) -> SensingState:
     lam = ep.scale
     sample = jnp.concatenate([pos / lam, vel / lam, jnp.ones((1,))])
+    r = 1.0 if fm is None else fm.kf_r
+    kf_p = jnp.tile(jnp.array([r, 0.0, 1.0], jnp.float32)[None], (3, 1))
     return SensingState(buf=jnp.tile(sample[None], (max_delay + 1, 1)), held=sample,
-                        drop_left=jnp.asarray(0, jnp.int32))
+                        drop_left=jnp.asarray(0, jnp.int32), kf_x=jnp.stack([pos, vel], axis=-1),
+                        kf_p=kf_p, kf_t=jnp.asarray(0, jnp.int32))
 
 
-def step(ep: EpisodeParams, state: SensingState, tick, pos, vel, *, dt_s: float, vo_period: int):
+def step(ep: EpisodeParams, state: SensingState, tick, pos, vel, *, dt_s: float, fm: FrameModel):
     """Advance one control tick; returns ``(state, (pos_vo, vel_vo, valid), lam_t)``."""
     key = jax.random.fold_in(ep.key, tick)
     kn, ke, kp, kd, kl = jax.random.split(key, 5)
@@ -44,8 +94,21 @@ def step(ep: EpisodeParams, state: SensingState, tick, pos, vel, *, dt_s: float,
     lam_t = ep.scale * jnp.exp(ep.drift_per_s * t)
     n = ep.vel_sigma_mps * jax.random.normal(kn, (3,))
     e = ep.over_mean_mps * jax.random.exponential(ke, (3,))
-    v_meas = vel + n + jnp.sign(vel) * e
     p_meas = pos + ep.pos_sigma_m * jax.random.normal(kp, (3,))
+    frame = new_frame(fm, tick)
+    kf_x, kf_p, kf_t = state.kf_x, state.kf_p, state.kf_t
+    if fm.filter:
+        # the flight VO: positions at the frame times through its constant-velocity filter (metric here:
+        # the filter is linear and only q/r matters, so filtering before the 1/λ scaling is the same)
+        x1, p1 = kf_update(kf_x, kf_p, p_meas, (tick - kf_t).astype(jnp.float32) * dt_s, fm.kf_q, fm.kf_r)
+        upd = frame & (state.drop_left == 0) & (tick > 0)
+        kf_x = jnp.where(upd, x1, kf_x)
+        kf_p = jnp.where(upd, p1, kf_p)
+        kf_t = jnp.where(upd, tick, kf_t)
+        v_base = kf_x[:, 1]
+    else:
+        v_base = vel
+    v_meas = v_base + n + jnp.sign(vel) * e
     fresh = jnp.concatenate([p_meas / lam_t, v_meas / lam_t, jnp.ones((1,))])
 
     # tracking loss: start with probability rate*dt, duration ~ Exp(mean)
@@ -53,13 +116,12 @@ def step(ep: EpisodeParams, state: SensingState, tick, pos, vel, *, dt_s: float,
     dur = jnp.ceil(ep.dropout_duration_s * jax.random.exponential(kl) / dt_s).astype(jnp.int32)
     drop_left = jnp.where(start, jnp.maximum(dur, 1), jnp.maximum(state.drop_left - 1, 0))
     lost = drop_left > 0
-    new_sample = (tick % vo_period) == 0
-    held = jnp.where(new_sample & ~lost, fresh, state.held)
+    held = jnp.where(frame & ~lost, fresh, state.held)
     out = held.at[6].set(jnp.where(lost, 0.0, 1.0))
 
     L = state.buf.shape[0]
     buf = state.buf.at[tick % L].set(out)
     delayed = buf[(tick - ep.delay_steps) % L]
     # before `delay_steps` ticks have passed the delay line still holds the initial sample
-    return SensingState(buf=buf, held=held, drop_left=drop_left), (delayed[0:3], delayed[3:6],
-                                                                   delayed[6] > 0.5), lam_t
+    return (SensingState(buf=buf, held=held, drop_left=drop_left, kf_x=kf_x, kf_p=kf_p, kf_t=kf_t),
+            (delayed[0:3], delayed[3:6], delayed[6] > 0.5), lam_t)

@@ -1,0 +1,139 @@
+"""The fixed-gain stability boundary: what the study and the SITL must agree on before a tuned law can transfer.
+
+With the adaptive law switched off (``P = 0``, an unreachable ``D_thr``) the vertical loop is closed on the
+VO velocity with one fixed gain ``K``. Its critical gain ``K_cr`` (where the oscillation neither grows nor
+decays) is a property of everything between the physics state and the command — camera rate and latency,
+the VO's velocity filter, motor lag, the thrust clamp — and not of the detector. So it is the quantity the
+two simulators (this MJX study and ``deploy``'s CPU MuJoCo + rendered camera + real VO) are compared on
+(``deploy/twin.py`` measures the SITL side), and the one the delay-aware ``α`` model is built from.
+
+One *probe* (the same protocol in both simulators): from hover, a vertical velocity kick of
+``PROBE.kick_mps``, then ``PROBE.test_s`` seconds at gain ``K``; the growth rate (1/s) is the log ratio of the
+rms true vertical velocity in a late and an early window. ``K_cr`` is where the growth rate crosses zero,
+interpolated linearly in ``log K`` between the two probes around the first sign change of a gain grid.
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import numpy as np
+
+from .config import LawConfig, ScenarioConfig, VehicleConfig
+
+
+class Probe(NamedTuple):
+    kick_mps: float = 0.03          # vertical velocity kick at the start of a probe
+    test_s: float = 2.0             # time at the probe gain after the kick
+    early_s: tuple = (0.3, 0.8)     # rms windows after the kick
+    late_s: tuple = (1.3, 1.8)
+
+
+PROBE = Probe()
+
+
+def growth_rate(t_s: np.ndarray, vz: np.ndarray, t_kick_s: float, probe: Probe = PROBE) -> float:
+    """Growth rate (1/s) of the vertical oscillation after a kick at ``t_kick_s``: ``log(rms late / rms early)``
+    divided by the time between the windows' centres. Positive = unstable."""
+    t = np.asarray(t_s, float) - t_kick_s
+    vz = np.asarray(vz, float)
+
+    def rms(w):
+        m = (t >= w[0]) & (t < w[1])
+        if m.sum() < 3:
+            raise ValueError(f"probe window {w} s after the kick holds {int(m.sum())} samples (need >= 3)")
+        return float(np.sqrt(np.mean(vz[m] ** 2)))
+    span = 0.5 * (probe.late_s[0] + probe.late_s[1] - probe.early_s[0] - probe.early_s[1])
+    return float(np.log(max(rms(probe.late_s), 1e-12) / max(rms(probe.early_s), 1e-12)) / span)
+
+
+def zero_crossing(gains: np.ndarray, growth: np.ndarray) -> float:
+    """Gain of the first negative-to-positive sign change of ``growth`` over increasing ``gains``
+    (linear in log K); NaN if the grid does not bracket it."""
+    k = np.asarray(gains, float)
+    g = np.asarray(growth, float)
+    order = np.argsort(k)
+    k, g = k[order], g[order]
+    for i in range(len(k) - 1):
+        if np.isfinite(g[i]) and np.isfinite(g[i + 1]) and g[i] <= 0 < g[i + 1]:
+            lk = np.log(k[i]) + (np.log(k[i + 1]) - np.log(k[i])) * (-g[i]) / (g[i + 1] - g[i])
+            return float(np.exp(lk))
+    return float("nan")
+
+
+def probe_scenario(scenario: ScenarioConfig, *, noise: bool) -> ScenarioConfig:
+    """The scenario of a probe episode: one vehicle, the scenario's camera and VO model; VO noise, wind and
+    dropouts kept only with ``noise=True``."""
+    kw = dict(duration_s=PROBE.test_s, initial_velocity_mps=0.0, initial_offset_m=0.0, scale_drift_per_min=(0.0, 0.0))
+    if not noise:
+        kw.update(vo_velocity_noise_mps=0.0, vo_overestimation_mps=0.0, vo_position_noise_m=0.0, vo_noise=None,
+                  dropout_rate_per_s=0.0, wind_mps=(0.0, 0.0), vertical_wind_mps=(0.0, 0.0), gust_mps=0.0)
+    return dataclasses.replace(scenario, **kw)
+
+
+def probe_growth(scenario: ScenarioConfig, gains, scales, delays, distances, *, noise: bool = False, seed: int = 0,
+                 vehicle: VehicleConfig | None = None) -> np.ndarray:
+    """Growth rates (1/s) of probes at fixed gains, batched in one MJX run (arrays broadcast together)."""
+    import jax.numpy as jnp
+
+    from . import law as L
+    from . import rollout, scenarios
+    gains, scales, delays, distances = np.broadcast_arrays(np.asarray(gains, float), np.asarray(scales, float),
+                                                           np.asarray(delays, int), np.asarray(distances, float))
+    shape = gains.shape
+    gains, scales, delays, distances = (a.ravel() for a in (gains, scales, delays, distances))
+    n = len(gains)
+    sc = probe_scenario(scenario, noise=noise)
+    sc = dataclasses.replace(sc, delay_steps=(int(delays.min()), int(delays.max())))
+    env = rollout.make_env(sc, LawConfig(timeout_s=1e3, k_max=1e7), vehicle=vehicle)
+    ep = scenarios.sample(sc, seed, n)
+    # the noise of each probe follows its own scene distance
+    vel_sigma, over, _, _ = scenarios.noise_at_distance(sc, distances)
+    rel = distances / 2.0
+    pos_sigma = sc.vo_position_noise_m * rel ** sc.noise_distance_exponent
+    if sc.vo_noise is not None and sc.vo_noise.position_sigma_m:
+        pos_sigma = np.interp(distances, sc.vo_noise.distance_m, sc.vo_noise.position_sigma_m)
+    z = np.zeros(n)
+    f32 = lambda a: jnp.asarray(a, jnp.float32)                         # noqa: E731
+    ep = ep._replace(scale=f32(scales), delay_steps=jnp.asarray(delays, jnp.int32), scene_distance_m=f32(distances),
+                     vel_sigma_mps=f32(vel_sigma if noise else z), over_mean_mps=f32(over if noise else z),
+                     pos_sigma_m=f32(pos_sigma if noise else z),
+                     v0_mps=f32(np.stack([z, z, np.full(n, PROBE.kick_mps)], -1)), p0_offset_m=f32(np.zeros((n, 3))))
+    # fixed gain: P = 0, unreachable threshold, alpha = K/λ so that λ' = λ (the horizontal loop is exact)
+    lp = L.LawParams(f32(np.full(n, 1e9)), f32(z), f32(gains / scales), f32(gains), f32(z))
+    _, tr = rollout.run_batch(env, ep, lp, record=True)
+    vz = np.asarray(tr["vz_mps"], float)                                # [n, ticks]
+    t = np.arange(vz.shape[1]) * sc.ctrl_dt_s
+    return np.array([growth_rate(t, v, 0.0) for v in vz]).reshape(shape)
+
+
+def critical_gain_ratio(scenario: ScenarioConfig, scales, delays, distances, *, noise: bool = False, seed: int = 0,
+                        vehicle: VehicleConfig | None = None, guess=None, coarse: int = 28, fine: int = 14) -> np.ndarray:
+    """Fixed-gain ``K_cr / λ`` of the MJX closed loop for each (scale, delay, distance), by a coarse log grid
+    (0.2–5× ``guess``, default the free-body theory) and a fine one (±8 % around the coarse crossing)."""
+    from .theory import critical_gain
+    scales, delays, distances = np.broadcast_arrays(np.asarray(scales, float), np.asarray(delays, int),
+                                                    np.asarray(distances, float))
+    shape = scales.shape
+    scales, delays, distances = scales.ravel(), delays.ravel(), distances.ravel()
+    veh = vehicle or scenario.vehicle_config()
+    if guess is None:
+        guess = np.array([critical_gain(s, mass_kg=veh.mass_kg, ts_s=veh.ctrl_dt_s, delay_steps=int(d),
+                                        mode=scenario.control) for s, d in zip(scales, delays)])
+    guess = np.broadcast_to(np.asarray(guess, float), scales.shape)
+    out = np.full(len(scales), np.nan)
+    grid = np.exp(np.linspace(np.log(0.2), np.log(5.0), coarse))
+    k = guess[:, None] * grid[None]
+    g = probe_growth(scenario, k, scales[:, None], delays[:, None], distances[:, None], noise=noise, seed=seed,
+                     vehicle=vehicle)
+    k1 = np.array([zero_crossing(k[i], g[i]) for i in range(len(scales))])
+    ok = np.isfinite(k1)
+    if ok.any():
+        fg = np.exp(np.linspace(np.log(0.92), np.log(1.08), fine))
+        kk = np.where(ok, k1, guess)[:, None] * fg[None]
+        gg = probe_growth(scenario, kk, scales[:, None], delays[:, None], distances[:, None], noise=noise,
+                          seed=seed + 1, vehicle=vehicle)
+        for i in np.nonzero(ok)[0]:
+            kf = zero_crossing(kk[i], gg[i])
+            out[i] = (kf if np.isfinite(kf) else k1[i]) / scales[i]
+    return out.reshape(shape)
