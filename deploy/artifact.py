@@ -7,6 +7,7 @@ An artifact is one JSON object::
      "control": "thrust" | "velocity", "rate_hz": 100.0,
      "vehicle": {"name", "mass_kg", "mass_class", "max_thrust_n", "max_tilt_rad", "hover_thrust_norm"},
      "limits": {...failsafe limits and output clamps, see LIMIT_SPECS...},
+     "camera": {"rate_hz": 30.0, "latency_s": 0.05},    (optional: the camera the law was tuned for)
      "metrics": {...held-out metrics of the tuning job...},
      "provenance": {"git_rev", "config_hash", "created", "source", ...},
      "sha256": "<hex digest of the canonical JSON of everything above>"}
@@ -15,6 +16,10 @@ The canonical JSON is ``json.dumps(obj_without_sha256, sort_keys=True, separator
 ensure_ascii=True, allow_nan=False)`` encoded as UTF-8. :func:`load_artifact` refuses (raises
 :class:`ArtifactError` naming the problem) on a wrong schema, a wrong version, a bad checksum, a
 missing/unknown key, a wrong type or an out-of-range value; it never returns a half-valid object.
+
+The ``camera`` block (frame rate and capture-to-companion latency the study tuned for: ``vo_rate_hz``
+and ``delay_steps = round(latency_s * rate_hz)``) is optional: artifacts frozen before it existed
+load with ``camera = None`` ("unknown"), and the preflight then warns instead of refusing.
 """
 from __future__ import annotations
 
@@ -93,6 +98,7 @@ class Artifact:
     provenance: dict = field(default_factory=dict)
     sha256: str = ""
     path: str = ""
+    camera: dict | None = None
 
     @property
     def dt_s(self) -> float:
@@ -100,7 +106,8 @@ class Artifact:
 
     def to_json_obj(self) -> dict:
         """The artifact as a JSON object, checksum included."""
-        obj = _body(self.law, self.control, self.rate_hz, self.vehicle, self.limits, self.metrics, self.provenance)
+        obj = _body(self.law, self.control, self.rate_hz, self.vehicle, self.limits, self.metrics, self.provenance,
+                    self.camera)
         obj["sha256"] = checksum(obj)
         return obj
 
@@ -115,10 +122,14 @@ def checksum(obj: Mapping) -> str:
     return hashlib.sha256(canonical_json({k: v for k, v in obj.items() if k != "sha256"})).hexdigest()
 
 
-def _body(law: LawConfig, control, rate_hz, vehicle, limits, metrics, provenance) -> dict:
-    return {"schema": SCHEMA, "schema_version": SCHEMA_VERSION, "law": to_dict(law), "units": law_units(control),
-            "control": control, "rate_hz": float(rate_hz), "vehicle": dict(vehicle), "limits": dict(limits),
-            "metrics": dict(metrics), "provenance": dict(provenance)}
+def _body(law: LawConfig, control, rate_hz, vehicle, limits, metrics, provenance, camera=None) -> dict:
+    obj = {"schema": SCHEMA, "schema_version": SCHEMA_VERSION, "law": to_dict(law), "units": law_units(control),
+           "control": control, "rate_hz": float(rate_hz), "vehicle": dict(vehicle), "limits": dict(limits),
+           "metrics": dict(metrics), "provenance": dict(provenance)}
+    if camera is not None:             # absent (not null) when unknown: old artifacts keep their checksum
+        obj["camera"] = ({k: float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) else v
+                          for k, v in camera.items()} if isinstance(camera, Mapping) else camera)
+    return obj
 
 
 def vehicle_block(name: str, *, hover_thrust_norm: float = 0.5, mass_kg: float | None = None) -> dict:
@@ -144,11 +155,15 @@ def default_limits(vehicle: Mapping, law: LawConfig) -> dict:
 
 
 def build_artifact(law: LawConfig, *, control: str, rate_hz: float, vehicle: Mapping, limits: Mapping | None = None,
-                   metrics: Mapping | None = None, provenance: Mapping | None = None) -> Artifact:
-    """Validate the pieces and return an :class:`Artifact` (checksum filled in)."""
+                   metrics: Mapping | None = None, provenance: Mapping | None = None,
+                   camera: Mapping | None = None) -> Artifact:
+    """Validate the pieces and return an :class:`Artifact` (checksum filled in).
+
+    ``camera``: ``{"rate_hz": frames/s, "latency_s": s}`` the law was tuned for, or None (unknown).
+    """
     lim = default_limits(vehicle, law)
     lim.update(limits or {})
-    obj = _body(law, control, rate_hz, vehicle, lim, metrics or {}, provenance or {})
+    obj = _body(law, control, rate_hz, vehicle, lim, metrics or {}, provenance or {}, camera)
     obj["sha256"] = checksum(obj)
     return validate(obj)
 
@@ -200,6 +215,7 @@ def _validate(obj: Any, path: str) -> Artifact:
     expected = {"schema", "schema_version", "law", "units", "control", "rate_hz", "vehicle", "limits", "metrics",
                 "provenance", "sha256"}
     missing = sorted(expected - set(obj))
+    expected.add("camera")              # optional
     if missing:
         raise ArtifactError(f"key {missing[0]!r} is missing")
     unknown = sorted(set(obj) - expected)
@@ -270,8 +286,25 @@ def _validate(obj: Any, path: str) -> Artifact:
     for k in ("metrics", "provenance"):
         if not isinstance(obj[k], Mapping):
             raise ArtifactError(f"{k} = {obj[k]!r}: expected a table")
+    camera = _validate_camera(obj["camera"]) if "camera" in obj else None
     return Artifact(law=law, control=control, rate_hz=float(rate), vehicle=dict(veh), limits=dict(lim),
-                    metrics=dict(obj["metrics"]), provenance=dict(obj["provenance"]), sha256=digest, path=path)
+                    metrics=dict(obj["metrics"]), provenance=dict(obj["provenance"]), sha256=digest, path=path,
+                    camera=camera)
+
+
+CAMERA_KEYS = {"rate_hz": ("frames/s", 1.0, 1000.0), "latency_s": ("s", 0.0, 1.0)}
+
+
+def _validate_camera(cam: Any) -> dict:
+    if not isinstance(cam, Mapping):
+        raise ArtifactError(f"camera = {cam!r}: expected a table {{rate_hz, latency_s}}")
+    for k in sorted(set(CAMERA_KEYS) - set(cam)):
+        raise ArtifactError(f"camera.{k} is missing")
+    for k in sorted(set(cam) - set(CAMERA_KEYS)):
+        raise ArtifactError(f"camera.{k} is unknown (known: {', '.join(sorted(CAMERA_KEYS))})")
+    for k, (unit, lo, hi) in CAMERA_KEYS.items():
+        _num(f"camera.{k} [{unit}]", cam[k], lo, hi)
+    return {k: float(cam[k]) for k in CAMERA_KEYS}
 
 
 def load_artifact(path: str | Path) -> Artifact:
@@ -286,8 +319,19 @@ def load_artifact(path: str | Path) -> Artifact:
     return validate(obj, path=str(path))
 
 
-def check_matches(art: Artifact, *, control: str, rate_hz: float, mass_kg: float | None = None) -> None:
-    """Preflight: refuse an artifact whose control mode, rate or mass class does not fit the vehicle/loop."""
+#: preflight tolerance on the camera rate (relative); the latency may differ by at most one control tick
+CAMERA_RATE_TOL = 0.05
+
+
+def check_matches(art: Artifact, *, control: str, rate_hz: float, mass_kg: float | None = None,
+                  camera_rate_hz: float | None = None, camera_latency_s: float | None = None) -> list:
+    """Preflight: refuse an artifact whose control mode, rate, mass class or camera does not fit.
+
+    The camera (frame rate, frames/s; capture-to-companion latency, s) must be within
+    :data:`CAMERA_RATE_TOL` of the artifact's ``camera.rate_hz`` and within one control tick of its
+    ``camera.latency_s``; an artifact with a camera block refuses a camera of unknown rate or latency
+    (None). Returns warnings (an artifact without a camera block: the camera it was tuned for is unknown).
+    """
     if art.control != control:
         raise ArtifactError(f"artifact control = {art.control!r} but the vehicle flies control = {control!r}")
     if abs(art.rate_hz - rate_hz) > 1e-6 * rate_hz:
@@ -296,3 +340,27 @@ def check_matches(art: Artifact, *, control: str, rate_hz: float, mass_kg: float
     if mass_kg is not None and mass_class(mass_kg) != art.vehicle["mass_class"]:
         raise ArtifactError(f"artifact vehicle.mass_class = {art.vehicle['mass_class']!r} but this vehicle "
                             f"({mass_kg} kg) is {mass_class(mass_kg)!r}")
+    return check_camera(art, camera_rate_hz=camera_rate_hz, camera_latency_s=camera_latency_s)
+
+
+def check_camera(art: Artifact, *, camera_rate_hz: float | None, camera_latency_s: float | None) -> list:
+    """The camera part of :func:`check_matches` (raises ArtifactError naming both values; returns warnings)."""
+    have = "" if camera_rate_hz is None else f"{camera_rate_hz:g} fps"
+    have += "" if camera_latency_s is None else f"{', ' if have else ''}{camera_latency_s * 1e3:g} ms latency"
+    if art.camera is None:
+        return [f"the artifact has no camera block: the camera rate and latency it was tuned for are unknown "
+                f"(this camera: {have or 'unknown'}); re-freeze it from a tuning that records them"]
+    want_r, want_l = art.camera["rate_hz"], art.camera["latency_s"]
+    if camera_rate_hz is None or camera_latency_s is None:
+        raise ArtifactError(f"the artifact was tuned for a {want_r:g} fps camera with {want_l * 1e3:g} ms latency "
+                            "but this camera's rate and latency are not given (fly.py --camera-fps F "
+                            "--camera-latency-ms L)")
+    if abs(camera_rate_hz - want_r) > CAMERA_RATE_TOL * want_r:
+        raise ArtifactError(f"camera {camera_rate_hz:g} fps but the artifact was tuned for {want_r:g} fps "
+                            f"(tolerance {CAMERA_RATE_TOL:.0%}; the detector and α depend on the VO rate)")
+    tick = 1.0 / art.rate_hz
+    if abs(camera_latency_s - want_l) > tick + 1e-9:
+        raise ArtifactError(f"camera latency {camera_latency_s * 1e3:g} ms but the artifact was tuned for "
+                            f"{want_l * 1e3:g} ms (tolerance one control tick, {tick * 1e3:g} ms; α depends on "
+                            "the delay)")
+    return []

@@ -5,9 +5,10 @@
 — also on any exception and on Ctrl-C (``KeyboardInterrupt`` is swallowed after landing, other
 exceptions propagate after landing) — and writes ``summary.json``.
 
-One control tick (:meth:`Flight._tick`): vehicle state → camera frame → VO → estimator (numpy law)
-→ safety monitor → clamps → vehicle command → log row. The loop runs at the artifact's
-``rate_hz``, one VO frame per tick (SITL: camera rate = control rate).
+One control tick (:meth:`Flight._tick`): vehicle state → camera frame (if a new one arrived) → VO →
+estimator (numpy law) → safety monitor → clamps → vehicle command → log row. The loop runs at the
+artifact's ``rate_hz``; the VO runs at the camera's rate on frames stamped with their capture time,
+and between frames the estimator runs on the held last sample (``deploy.frame_feed``).
 """
 from __future__ import annotations
 
@@ -19,6 +20,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from deploy.artifact import Artifact, ArtifactError, check_matches
+from deploy.frame_feed import FrameFeed
 from deploy.log import FlightLog
 from deploy.runtime import PHASE_NAMES, Estimator
 from deploy.safety import LAND, LEVEL_HOLD, NOMINAL, SafetyEvent, SafetyMonitor, clamp_command
@@ -50,6 +52,7 @@ class FlightConfig:
     sway_period_s: float = 3.0
     land_timeout_s: float = 20.0
     send_vision: bool = False
+    frame_timeout_s: float = 0.25      # no new camera frame this long: the held VO sample is invalid
 
 
 @dataclass
@@ -65,13 +68,20 @@ class _Trace:
 
 class Flight:
     """One flight. Args: the artifact, a vehicle (``deploy.vehicles``), a VO adapter, a frame source
-    (``callable(VehicleState) -> image``), a :class:`FlightLog` and a :class:`FlightConfig`;
-    ``meta`` is copied into the summary (seed, scene distance, ...)."""
+    (``callable(VehicleState) -> None | (image, capture_t_s, R_wb or None)``, see ``deploy.frame_feed``),
+    a :class:`FlightLog` and a :class:`FlightConfig`; ``meta`` is copied into the summary (seed, scene
+    distance, ...); ``camera`` = ``{"rate_hz", "latency_s"}`` of the camera flown (checked against the
+    artifact's camera block at preflight; None = unknown); ``truth_at`` (SITL) = ``t_s -> true camera
+    centre`` at a frame's capture time, for the ground-truth metrics."""
 
     def __init__(self, art: Artifact, vehicle, vo, frames, flog: FlightLog, cfg: FlightConfig | None = None,
-                 meta: dict | None = None, calib_present: bool = True):
+                 meta: dict | None = None, calib_present: bool = True, camera: dict | None = None,
+                 truth_at=None):
         self.art, self.vehicle, self.vo, self.frames, self.log = art, vehicle, vo, frames, flog
         self.cfg = cfg or FlightConfig()
+        self.camera = dict(camera) if camera is not None else None
+        self.truth_at = truth_at
+        self.feed = FrameFeed(frames, vo, stale_s=self.cfg.frame_timeout_s)
         self.meta = dict(meta or {})
         self.calib_present = calib_present
         self.est = Estimator(art)
@@ -122,7 +132,11 @@ class Flight:
     def preflight(self) -> None:
         """Artifact vs vehicle (mode, rate, mass class), camera calibration, heartbeat, attitude."""
         v = self.vehicle
-        check_matches(self.art, control=v.control, rate_hz=v.rate_hz, mass_kg=v.mass_kg)
+        cam = self.camera or {}
+        for w in check_matches(self.art, control=v.control, rate_hz=v.rate_hz, mass_kg=v.mass_kg,
+                               camera_rate_hz=cam.get("rate_hz"), camera_latency_s=cam.get("latency_s")):
+            log.warning("preflight: %s", w)
+            self._event("preflight_warning", w)
         if not self.calib_present:
             raise PreflightError("camera calibration missing: give --calib FILE.json (fx_px, fy_px, cx_px, cy_px, "
                                  "width_px, height_px[, dist])")
@@ -183,21 +197,23 @@ class Flight:
         st = self.st
         vo_active = self.mode in ("vo_init", "adapt", "rtf", "waypoint", "level_hold")
         s = None
+        self.feed.record_attitude(st)
         if vo_active:
-            img = self.frames(st)
-            s = self.vo.process(img, st.t_s, attitude=st.R_wb if st.R_wb is not None else None)
-            self.sample = s
+            s = self.sample = self.feed.update(st)
+        else:
+            self.feed.new = False
+        vo_ok = self.feed.ok(st.t_s)
         u_law, a_law, cmd, new_events = 0.0, np.zeros(2), None, []
         if self.mode in ("adapt", "rtf", "waypoint", "level_hold"):
             if self.safety.action == NOMINAL:
-                cmd = self.est.step(s.pos, s.vel, s.ok)
+                cmd = self.est.step(s.pos, s.vel, vo_ok)
                 u_law, a_law = cmd.u_z, cmd.a_xy
                 if self.est.in_rtf and self.t_rtf is None:
                     self._enter_rtf(st.t_s)
             new_events = self.safety.update(
-                st.t_s, vo_ok=s.ok, map_id=s.map_id, heartbeat_age_s=st.heartbeat_age_s,
+                st.t_s, vo_ok=vo_ok, map_id=s.map_id, heartbeat_age_s=st.heartbeat_age_s,
                 adapting=not self.est.in_rtf, in_rtf=self.est.in_rtf, scale=self.est.scale,
-                vo_pos=s.pos if s.ok else None, hold_vo=self.est.rtf_hold_vo() if self.est.in_rtf else None)
+                vo_pos=s.pos if vo_ok else None, hold_vo=self.est.rtf_hold_vo() if self.est.in_rtf else None)
             for ev in new_events:
                 self.log.event(ev.t_s, ev.name, ev.detail)
             if self.safety.action == LAND:
@@ -211,8 +227,8 @@ class Flight:
                 self._set_mode(self._mode_before_hold)
             if self._rtf_hover_end is not None and self.mode in ("rtf", "waypoint"):
                 self._update_waypoint(st.t_s)
-            if self.cfg.send_vision and self.est.in_rtf and s.ok:
-                self.vehicle.send_vision(st.t_s, self.est.scale * s.pos, self.est.scale * s.vel)
+            if self.cfg.send_vision and self.est.in_rtf and vo_ok and self.feed.new:     # once per frame, at capture
+                self.vehicle.send_vision(s.t_s, self.est.scale * s.pos, self.est.scale * s.vel)
         elif self.st.heartbeat_age_s > self.art.limits["link_lost_s"] and self.mode not in ("land", "landed"):
             self.safety.action = LAND
             ev = self.safety.event(st.t_s, "link_lost", f"no heartbeat for {st.heartbeat_age_s:.2f} s")
@@ -299,6 +315,7 @@ class Flight:
             t_s=st.t_s, wall_s=time.monotonic() - self._wall0, flight_mode=self.mode,
             phase=int(e.phase) if e is not None else None, vo_state=s.state if s else "",
             vo_ok=s.ok if s else None, vo_map_id=s.map_id if s else None, vo_n_tracked=s.n_tracked if s else None,
+            frame_t_s=s.t_s if s else None, frame_new=self.feed.new if s else None,
             vo_x=s.pos[0] if s else None, vo_y=s.pos[1] if s else None, vo_z=s.pos[2] if s else None,
             vo_vx=s.vel[0] if s else None, vo_vy=s.vel[1] if s else None, vo_vz=s.vel[2] if s else None,
             d=cmd.d if cmd else None, k=cmd.k if cmd else None, scale=cmd.scale if cmd else None,
@@ -314,6 +331,8 @@ class Flight:
         tr.vo_ok.append(bool(s.ok) if s else False)
         tr.map_id.append(s.map_id if s else -1)
         tr.vo_pos.append(s.pos.copy() if s else np.full(3, np.nan))
+        if s is not None and self.truth_at is not None and tp is not None:     # truth when the frame was taken
+            tp = self.truth_at(s.t_s)
         tr.true_pos.append(tp.copy() if tp is not None else np.full(3, np.nan))
         tr.hold_vo.append(self.est.rtf_hold_vo() if (self.est.state is not None and self.est.in_rtf)
                           else np.full(3, np.nan))

@@ -26,6 +26,8 @@ from pathlib import Path
 if __package__ in (None, ""):                         # `python deploy/fly.py`: make `deploy` importable
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from deploy.vehicles.realism import EFFECTS, RealismError, parse_realism_flags      # noqa: E402  (numpy only)
+
 DEFAULT_ARTIFACT = Path(__file__).resolve().parent / "estimator_default.json"
 SITL_ARTIFACT = Path(__file__).resolve().parent / "estimator_sitl.json"     # α calibrated for the SITL + real VO
 log = logging.getLogger("deploy.fly")
@@ -66,6 +68,10 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--rate-hz", type=float, default=100.0, help="control/camera loop rate (must equal the artifact's)")
     ap.add_argument("--camera", default=None, help="device index, GStreamer pipeline, video file, or 'sim'")
     ap.add_argument("--calib", default=None, help="camera calibration JSON (fx_px, fy_px, cx_px, cy_px, width_px, ...)")
+    ap.add_argument("--camera-fps", type=float, default=None,
+                    help="real camera: its frame rate, frames/s (required when the artifact has a camera block)")
+    ap.add_argument("--camera-latency-ms", type=float, default=None,
+                    help="real camera: capture-to-companion latency, ms (frames are stamped read time - this)")
     ap.add_argument("--duration-s", type=float, default=60.0, help="max adaptation + RTF time after take-over, s")
     ap.add_argument("--rtf-hover-s", type=float, default=8.0, help="RTF hover after the estimate, s")
     ap.add_argument("--waypoints", type=_waypoints, default=(), help="RTF waypoints 'x,y,z;x,y,z' metres from hold")
@@ -78,6 +84,14 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--sim-vo-blackout", type=_pair, default=None, help="SITL fault: camera dark 't0,t1' (sim s)")
     ap.add_argument("--sim-gust-mps", type=float, default=0.0, help="SITL: 1-sigma gust per axis (1-s process), m/s")
     ap.add_argument("--sim-wind-mps", type=_pair, default=(0.0, 0.0), help="SITL: constant wind 'east,north' m/s")
+    ap.add_argument("--sim-camera-fps", type=float, default=30.0, help="SITL camera frame rate, frames/s (default 30)")
+    ap.add_argument("--sim-camera-latency-ms", type=float, default=50.0,
+                    help="SITL camera capture-to-companion latency, ms (default 50)")
+    ap.add_argument("--sim-realism", choices=("on", "off"), default="on",
+                    help="SITL effects the study does not model (deploy/vehicles/realism.py); off = the study's twin")
+    for eff in EFFECTS:
+        ap.add_argument(f"--sim-no-{eff.replace('_', '-')}", dest=f"sim_no_{eff}", action="store_true",
+                        help=f"SITL: switch the {eff.replace('_', ' ')} effect off")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--log", default="runs/flight", help="log directory (flight_log.csv, events.jsonl, summary.json)")
     ap.add_argument("-v", "--verbose", action="store_true")
@@ -110,12 +124,26 @@ def main(argv=None) -> int:
     control = args.vehicle_control or "thrust"
     calib_present = True
     closers = []
+    sim_camera = args.vehicle == "sim" or args.camera == "sim"
+    try:
+        realism = parse_realism_flags(args.sim_realism, [e for e in EFFECTS if getattr(args, f"sim_no_{e}")])
+    except RealismError as e:
+        log.error("%s", e)
+        return 1
+    if sim_camera:
+        camera = {"rate_hz": args.sim_camera_fps, "latency_s": args.sim_camera_latency_ms / 1e3}
+        meta.update(camera=camera, realism=realism.as_dict())
+    else:
+        camera = ({"rate_hz": args.camera_fps, "latency_s": args.camera_latency_ms / 1e3}
+                  if args.camera_fps is not None and args.camera_latency_ms is not None else None)
+        meta.update(camera=camera)
     if args.vehicle == "sim":
         from deploy.vehicles.sim import SimVehicle
         veh = SimVehicle(vehicle=art.vehicle["name"], control=control, rate_hz=args.rate_hz, seed=args.seed,
                          scene_distance_m=args.sim_scene_distance_m, image_px=tuple(int(x) for x in args.sim_image_px),
                          link_loss_at_s=args.sim_link_loss_at_s, gust_mps=args.sim_gust_mps,
-                         wind_mps=(args.sim_wind_mps[0], args.sim_wind_mps[1], 0.0))
+                         wind_mps=(args.sim_wind_mps[0], args.sim_wind_mps[1], 0.0),
+                         camera_fps=camera["rate_hz"], camera_latency_s=camera["latency_s"], realism=realism)
         if args.sim_vo_blackout:
             veh.camera.blackout(*args.sim_vo_blackout)
         cam_model, frames, truth = veh.camera.camera, veh.frame, veh.camera.true_center
@@ -138,13 +166,14 @@ def main(argv=None) -> int:
             flog.close()
             return 2
         if args.camera == "sim":
-            from deploy.vehicles.sim_camera import SimCamera
+            from deploy.vehicles.sim_camera import SimCamera, StatePoseSource
             simcam = SimCamera(args.sim_scene_distance_m, width_px=int(args.sim_image_px[0]),
-                               height_px=int(args.sim_image_px[1]), seed=args.seed + 1)
+                               height_px=int(args.sim_image_px[1]), seed=args.seed + 1, fps_hz=camera["rate_hz"],
+                               latency_s=camera["latency_s"], realism=realism)
             if args.sim_vo_blackout:
                 simcam.blackout(*args.sim_vo_blackout)
             cam_model, truth, sim_scale = simcam.camera, simcam.true_center, args.sim_scale
-            frames = lambda st: simcam.render(st.t_s, st.true_R_wb, st.true_pos_m)   # noqa: E731
+            frames = StatePoseSource(simcam)      # poses of the telemetry ticks (vehicle effects: the autopilot's)
             meta.update(scale_requested=args.sim_scale, scene_distance_m=args.sim_scene_distance_m)
         else:
             from deploy.camera import CaptureFrames, load_calibration
@@ -157,12 +186,13 @@ def main(argv=None) -> int:
                 if args.camera is None:
                     log.error("refusing to arm: --camera is required with --vehicle mavlink")
                     return 2
-                frames = CaptureFrames(args.camera, cam_model)
+                frames = CaptureFrames(args.camera, cam_model, latency_s=(camera or {}).get("latency_s", 0.0))
                 closers.append(frames.close)
     vo = VOAdapter(cam_model, sim_scale=sim_scale, truth_center=truth) if cam_model is not None else None
     cfg = FlightConfig(duration_s=args.duration_s, rtf_hover_s=args.rtf_hover_s, waypoints=args.waypoints,
                        waypoint_hold_s=args.waypoint_hold_s, send_vision=args.send_vision)
-    flight = Flight(art, veh, vo, frames, flog, cfg, meta=meta, calib_present=calib_present)
+    flight = Flight(art, veh, vo, frames, flog, cfg, meta=meta, calib_present=calib_present, camera=camera,
+                    truth_at=truth)
     signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt()))
     # Ctrl-C / SIGINT lands even when the parent ignored SIGINT (a background job of a non-interactive
     # shell, some service managers): Python then installs no KeyboardInterrupt handler of its own

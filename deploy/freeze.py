@@ -8,7 +8,7 @@ Usage::
 
 ``tuned_params.json``: ``{"law": {LawConfig fields}, "control": "thrust"|"velocity", "rate_hz": 100.0,
 "vehicle": "ardrone", "metrics": {...}, "provenance": {"git_rev", "config_hash", "created"},
-optional "limits": {...}, optional "hover_thrust_norm": 0.5}``. Missing law fields take the LawConfig
+optional "limits": {...}, optional "hover_thrust_norm": 0.5, optional "camera": {"rate_hz", "latency_s"}}``. Missing law fields take the LawConfig
 defaults (the artifact lists every field explicitly).
 """
 from __future__ import annotations
@@ -48,7 +48,7 @@ def freeze(tuned_path: str | Path, out: str | Path, *, hover_thrust_norm: float 
     if not isinstance(tuned, dict):
         raise ArtifactError(f"{tuned_path}: expected a JSON object")
     known = {"law", "control", "rate_hz", "vehicle", "metrics", "provenance", "limits", "hover_thrust_norm",
-             "alpha_model", "method", "objective"}
+             "alpha_model", "method", "objective", "camera"}
     unknown = sorted(set(tuned) - known)
     if unknown:
         raise ArtifactError(f"{tuned_path}: key {unknown[0]!r} is unknown (known: {', '.join(sorted(known))})")
@@ -85,7 +85,7 @@ def freeze(tuned_path: str | Path, out: str | Path, *, hover_thrust_norm: float 
     lim = dict(tuned.get("limits") or {})
     lim.update(limits or {})
     art = build_artifact(law, control=tuned["control"], rate_hz=tuned["rate_hz"], vehicle=veh, limits=lim,
-                         metrics=tuned.get("metrics") or {}, provenance=prov)
+                         metrics=tuned.get("metrics") or {}, provenance=prov, camera=tuned.get("camera"))
     write_artifact(art, out)
     log.info("froze %s -> %s (sha256 %s)", tuned_path, out, art.sha256[:12])
     return art

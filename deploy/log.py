@@ -2,7 +2,9 @@
 
 Files in the log directory:
 
-* ``flight_log.csv`` — header + one row per tick (columns :data:`COLUMNS`, units in the names).
+* ``flight_log.csv`` — header + one row per tick (columns :data:`COLUMNS`, units in the names;
+  ``frame_t_s`` is the capture time of the VO sample in use, ``frame_new`` 1 on a tick where a new
+  camera frame arrived, 0 where the last sample is held).
   Each row is written and flushed to the OS at once, so a crash or SIGKILL of the process loses at
   most the tick being written; ``os.fsync`` runs every ``fsync_every`` ticks (default 10, 0.1 s at
   100 Hz) against power loss.
@@ -23,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 COLUMNS = ("t_s", "wall_s", "flight_mode", "phase", "vo_state", "vo_ok", "vo_map_id", "vo_n_tracked",
+           "frame_t_s", "frame_new",
            "vo_x", "vo_y", "vo_z", "vo_vx", "vo_vy", "vo_vz", "d", "k", "scale", "law_u_z", "law_a_x", "law_a_y",
            "cmd_u_z", "cmd_a_x", "cmd_a_y", "safety", "events",
            "true_x_m", "true_y_m", "true_z_m", "true_vz_mps")
@@ -113,7 +116,8 @@ def _jsonable(v):
 def read_log(log_dir_or_csv: str | Path) -> dict:
     """Columns of a flight log as numpy arrays (text columns as object arrays).
 
-    A truncated last line (the process died while writing it) is dropped.
+    A truncated last line (the process died while writing it) is dropped; columns that a log written
+    by an older version lacks come back as NaN (text: "").
     """
     p = Path(log_dir_or_csv)
     if p.is_dir():
@@ -122,11 +126,16 @@ def read_log(log_dir_or_csv: str | Path) -> dict:
     if text and not text.endswith("\n"):
         text = text[: text.rfind("\n") + 1]
     rows = list(csv.reader(io.StringIO(text)))
-    if not rows or tuple(rows[0]) != COLUMNS:
+    header = tuple(rows[0]) if rows else ()
+    if not header or header[0] != "t_s" or not set(header) <= set(COLUMNS):
         raise ValueError(f"{p}: not a flight log (header {rows[0] if rows else None!r})")
-    body = [r for r in rows[1:] if len(r) == len(COLUMNS)]
+    body = [r for r in rows[1:] if len(r) == len(header)]
     out = {}
-    for j, c in enumerate(COLUMNS):
+    for c in COLUMNS:                  # a log of an older version lacks some columns: NaN / ""
+        if c not in header:
+            out[c] = np.array([""] * len(body), dtype=object) if c in TEXT_COLUMNS else np.full(len(body), np.nan)
+            continue
+        j = header.index(c)
         col = [r[j] for r in body]
         if c in TEXT_COLUMNS:
             out[c] = np.array(col, dtype=object)

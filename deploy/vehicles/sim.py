@@ -5,6 +5,12 @@ Wraps :class:`~deploy.vehicles.simquad.SimQuad` (physics + the autopilot's own m
 the CPU allows). Fault injection for tests: ``link_loss_at_s`` (the link to the autopilot dies: no
 heartbeats reach the companion and no setpoints reach the autopilot, which lands by itself after
 ``offboard_loss_s``, like PX4's ``COM_OF_LOSS_T``) and ``camera.blackout(t0, t1)``.
+
+The camera runs on its own clock (``camera_fps``, default 30 frames/s) and its frames reach the
+companion ``camera_latency_s`` (default 50 ms) after capture; :meth:`SimVehicle.frame` is the flight
+loop's frame source (None on ticks without a new frame). ``realism`` (default
+:class:`~deploy.vehicles.realism.RealismConfig`, all effects on; ``RealismConfig.off()`` = the study's
+twin) configures the effects the study does not model.
 """
 from __future__ import annotations
 
@@ -14,7 +20,8 @@ import math
 import numpy as np
 
 from deploy.vehicles.base import Vehicle, VehicleState
-from deploy.vehicles.sim_camera import SimCamera
+from deploy.vehicles.realism import RealismConfig
+from deploy.vehicles.sim_camera import Frame, SimCamera
 from deploy.vehicles.simquad import SimQuad
 
 log = logging.getLogger(__name__)
@@ -26,10 +33,15 @@ class SimVehicle(Vehicle):
 
     def __init__(self, *, vehicle: str = "ardrone", control: str = "thrust", rate_hz: float = 100.0, seed: int = 0,
                  scene_distance_m: float = 4.0, image_px=(320, 240), link_loss_at_s: float | None = None,
-                 offboard_loss_s: float = 0.5, wind_mps=(0.0, 0.0, 0.0), gust_mps: float = 0.0):
+                 offboard_loss_s: float = 0.5, wind_mps=(0.0, 0.0, 0.0), gust_mps: float = 0.0,
+                 camera_fps: float = 30.0, camera_latency_s: float = 0.050, realism: RealismConfig | None = None):
+        self.realism = RealismConfig() if realism is None else realism
         self.quad = SimQuad(vehicle, control=control, rate_hz=rate_hz, seed=seed, wind_mps=wind_mps,
-                            gust_mps=gust_mps)
-        self.camera = SimCamera(scene_distance_m, width_px=image_px[0], height_px=image_px[1], seed=seed + 1)
+                            gust_mps=gust_mps, realism=self.realism)
+        self.camera = SimCamera(scene_distance_m, width_px=image_px[0], height_px=image_px[1], seed=seed + 1,
+                                fps_hz=camera_fps, latency_s=camera_latency_s, realism=self.realism)
+        self.camera_fps = float(camera_fps)
+        self.camera_latency_s = float(camera_latency_s)
         self.control = control
         self.rate_hz = float(rate_hz)
         self.mass_kg = float(self.quad.cfg.mass_kg)
@@ -106,6 +118,7 @@ class SimVehicle(Vehicle):
             q.step(0.0, (0.0, 0.0), mode="pilot", pilot_target=self._pilot_target())
         return self.state()
 
-    def frame(self, st: VehicleState) -> np.ndarray:
-        """The camera frame at this tick, rendered from the true pose."""
-        return self.camera.render(st.t_s, st.true_R_wb, st.true_pos_m)
+    def frame(self, st: VehicleState) -> Frame | None:
+        """The frame source: the newest camera frame that reached the companion by ``st.t_s`` (rendered
+        from the true pose at its capture time, with its capture stamp and attitude), or None."""
+        return self.camera.poll(st.t_s, self.quad.history.at)

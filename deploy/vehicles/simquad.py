@@ -17,16 +17,22 @@ World frame ENU-like: x towards the wall, z up; body FLU. Units: metres, seconds
 from __future__ import annotations
 
 import logging
+import math
+from collections import deque
 
 import numpy as np
 
 from diffscale.config import VEHICLE_PRESETS, VehicleConfig
 from diffscale.vehicle import G, autopilot, drag_force, euler_from_quat, mjcf, vehicle_static
 
+from deploy.vehicles import realism as RE
+
 log = logging.getLogger(__name__)
 
 #: The SITL physics step (s): 2 MuJoCo steps per 100 Hz tick, independent of ``VehicleConfig.sim_dt_s``.
 SITL_PHYSICS_DT_S = 0.005
+#: How far back a pose history reaches, s (camera latency + exposure + readout must stay below it).
+POSE_HISTORY_S = 1.0
 
 
 def quat_to_rot(q) -> np.ndarray:
@@ -35,6 +41,30 @@ def quat_to_rot(q) -> np.ndarray:
     return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
                      [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
                      [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+
+
+class PoseHistory:
+    """The last ``span_s`` seconds of poses ``(t_s, R_wb, pos_m)``; :meth:`at` returns the nearest one."""
+
+    def __init__(self, span_s: float = POSE_HISTORY_S):
+        self.span_s = float(span_s)
+        self._buf: deque = deque()
+
+    def record(self, t_s: float, R_wb, pos_m) -> None:
+        self._buf.append((float(t_s), np.array(R_wb, float), np.array(pos_m, float)))
+        while len(self._buf) > 2 and self._buf[0][0] < t_s - self.span_s:
+            self._buf.popleft()
+
+    def at(self, t_s: float) -> tuple:
+        """``(R_wb, pos_m)`` of the recorded pose nearest in time to ``t_s`` (LookupError if empty)."""
+        if not self._buf:
+            raise LookupError("pose history is empty")
+        best = min(self._buf, key=lambda e: abs(e[0] - t_s))     # ~200 entries: a scan is cheap
+        return best[1], best[2]
+
+    @property
+    def latest_t_s(self) -> float:
+        return self._buf[-1][0] if self._buf else -math.inf
 
 
 class SimQuad:
@@ -51,12 +81,17 @@ class SimQuad:
             from the preset's ``sim_dt_s``: the SITL stands in for the real world, so changing the
             study's physics step must not silently change the SITL (and its calibrated α).
             ``1 / rate_hz`` must be a whole multiple of it.
+        realism: :class:`~deploy.vehicles.realism.RealismConfig` (its vehicle effects: thrust curve,
+            battery sag, rotor drag) or None = all off (the study's twin).
+
+    ``history`` (:class:`PoseHistory`) keeps the pose after every physics
+    substep (the simulated camera captures from it at its own times).
     """
 
     def __init__(self, vehicle: str | VehicleConfig = "ardrone", *, control: str = "thrust", rate_hz: float = 100.0,
                  seed: int = 0, wind_mps=(0.0, 0.0, 0.0), gust_mps: float = 0.0, initial_velocity_mps: float = 0.02,
                  ground_z_m: float = 0.0, land_speed_mps: float = 0.5, start_on_ground: bool = True,
-                 physics_dt_s: float | None = None):
+                 physics_dt_s: float | None = None, realism: RE.RealismConfig | None = None):
         import dataclasses
 
         import mujoco
@@ -93,6 +128,10 @@ class SimQuad:
         self.armed = False
         self.touchdown_speed_mps = float("nan")
         self.max_tilt_seen = 0.0
+        self.realism = realism if realism is not None else RE.RealismConfig.off()
+        self.armed_s = 0.0                              # time armed (battery sag)
+        self.history = PoseHistory()
+        self.history.record(0.0, self.R_wb, self.pos)
 
     # ------------------------------------------------------------------ state
     @property
@@ -137,7 +176,9 @@ class SimQuad:
         m = self.cfg.mass_kg
         if mode not in ("offboard", "pilot", "land"):
             raise ValueError(f"mode = {mode!r}: expected offboard, pilot or land")
-        for _ in range(self.vs.n_substeps):
+        sub_dt = self.vs.sim_dt
+        t_start = self.t_s
+        for j in range(self.vs.n_substeps):
             if self.on_ground and (not self.armed or mode == "land"):
                 break
             qpos, qvel = self.data.qpos, self.data.qvel
@@ -155,12 +196,19 @@ class SimQuad:
                 vs = self.vs_thrust
                 uz = m * 4.0 * (-self.land_speed_mps - qvel[2])
                 axy = -1.0 * qvel[0:2]
-            self.data.ctrl[:] = autopilot(vs, qpos, qvel, uz, axy, np) if self.armed else 0.0
+            self.data.ctrl[:] = self._rotors(autopilot(vs, qpos, qvel, uz, axy, np)) if self.armed else 0.0
             if self.gust_mps > 0:
                 phi = np.exp(-self.vs.sim_dt / 1.0)
                 self.gust = phi * self.gust + self.gust_mps * np.sqrt(1 - phi ** 2) * self.rng.normal(size=3)
-            self.data.xfrc_applied[1, 0:3] = drag_force(self.vs, qvel[0:3].copy(), self.wind + self.gust, np)
+            f_drag = drag_force(self.vs, qvel[0:3].copy(), self.wind + self.gust, np)
+            if self.realism.rotor_drag:
+                f_drag = f_drag + RE.rotor_drag_force(self.R_wb, qvel[0:3] - self.wind - self.gust,
+                                                      self.realism.rotor_drag_xy_n_per_mps,
+                                                      self.realism.rotor_drag_z_n_per_mps)
+            self.data.xfrc_applied[1, 0:3] = f_drag
             self._mujoco.mj_step(self.model, self.data)
+            if self.armed:
+                self.armed_s += sub_dt
             if not self.on_ground:
                 r, p, _ = euler_from_quat(self.data.qpos[3:7], np)
                 self.max_tilt_seen = max(self.max_tilt_seen, float(np.hypot(r, p)))
@@ -168,10 +216,23 @@ class SimQuad:
                 self._ground_contact()
             elif self.data.qpos[2] > self.ground_z_m + 0.02:
                 self.on_ground = False
+            self.history.record(t_start + (j + 1) * sub_dt, self.R_wb, self.data.qpos[0:3])
         self.t_s += self.dt_s
+        if self.history.latest_t_s < self.t_s - 0.5 * sub_dt:       # the substeps were skipped (on the ground)
+            self.history.record(self.t_s, self.R_wb, self.data.qpos[0:3])
         if self.on_ground and mode == "land" and self.armed:
             self.armed = False
             log.info("landed and disarmed at t = %.2f s", self.t_s)
+
+    def _rotors(self, f_cmd):
+        """What the rotors produce for the mixer's commands (N): the commands themselves with the thrust
+        curve and battery sag off; else :func:`deploy.vehicles.realism.rotor_forces`."""
+        re = self.realism
+        if not (re.thrust_curve or re.battery_sag):
+            return f_cmd
+        scale = RE.battery_thrust_scale(self.armed_s, re.battery_thrust_loss_per_min) if re.battery_sag else 1.0
+        return RE.rotor_forces(f_cmd, f_max_n=self.vs.f_max, f_hover_n=self.cfg.mass_kg * G / 4,
+                               kappa=re.thrust_curve_kappa if re.thrust_curve else 0.0, thrust_scale=scale)
 
     def _ground_contact(self) -> None:
         v = float(self.data.qvel[2])

@@ -18,6 +18,9 @@ ROOT = Path(__file__).resolve().parents[2]
 FLY = ROOT / "deploy" / "fly.py"
 SITL_ARTIFACT = ROOT / "deploy" / "estimator_sitl.json"
 MAX_PARALLEL = int(os.environ.get("DEPLOY_TEST_PARALLEL", "3"))
+# what the shipped SITL artifact was made for: one camera frame per 100 Hz tick, no latency, no realism
+# effects (the SITL defaults are a 30 fps / 50 ms camera with realism on; the artifact is re-made for those)
+ARTIFACT_CAMERA = ["--sim-camera-fps", "100", "--sim-camera-latency-ms", "0", "--sim-realism", "off"]
 
 
 def free_udp_port() -> int:
@@ -61,7 +64,7 @@ class FlightRunner:
             ap = None
             try:
                 cmd = [sys.executable, str(FLY), "--artifact", str(SITL_ARTIFACT), "--rtf-hover-s", "6",
-                       "--log", str(out), *args]
+                       "--log", str(out), *ARTIFACT_CAMERA, *args]
                 if ap_args is not None:
                     port = free_udp_port()
                     state = self.base / f"{name}_autopilot.json"

@@ -1,0 +1,86 @@
+"""Camera frames into the VO at the camera's own rate, for a control loop that runs faster.
+
+The control loop ticks at the artifact's ``rate_hz``; the camera delivers frames at its frame rate,
+each some latency after it was captured. :class:`FrameFeed` polls the frame source once a tick and
+runs the VO only on a new frame, stamped with its *capture* time and given the attitude at that time
+(:class:`AttitudeBuffer`: the autopilot attitude recorded every tick, looked up at the capture stamp,
+unless the source knows the attitude itself, as the SITL camera does). Between frames the last
+sample is *held* — the study's ``vo_rate_hz`` sample-and-hold, with the camera latency as its
+``delay_steps = round(latency_s * rate_hz)``. A held sample older than ``stale_s`` (the camera
+stopped) is not valid any more, so the VO-lost failsafe runs.
+
+A frame source is ``callable(VehicleState) -> None | (image, capture_t_s, R_wb or None)``; one that
+returns a bare image (a frame per tick, no latency) is stamped with the tick's time.
+"""
+from __future__ import annotations
+
+import math
+from collections import deque
+
+import numpy as np
+
+
+class AttitudeBuffer:
+    """The last ``span_s`` seconds of ``(t_s, R_wb)``; :meth:`at` gives the nearest recorded attitude."""
+
+    def __init__(self, span_s: float = 2.0):
+        self.span_s = float(span_s)
+        self._buf: deque = deque()
+
+    def record(self, t_s: float, R_wb) -> None:
+        if R_wb is None:
+            return
+        self._buf.append((float(t_s), np.asarray(R_wb, float)))
+        while len(self._buf) > 2 and self._buf[0][0] < t_s - self.span_s:
+            self._buf.popleft()
+
+    def at(self, t_s: float):
+        """The recorded attitude nearest in time to ``t_s``, or None when nothing was recorded."""
+        if not self._buf:
+            return None
+        return min(self._buf, key=lambda e: abs(e[0] - t_s))[1]
+
+
+class FrameFeed:
+    """Frame source + VO adapter at the camera rate; :meth:`update` once per control tick.
+
+    Attributes after an update: ``sample`` (the held VO sample, None before the first frame), ``new``
+    (a new frame arrived this tick), ``t_arrival_s`` (tick time of the last new frame).
+    """
+
+    def __init__(self, frames, vo, *, stale_s: float = 0.25):
+        self.frames, self.vo = frames, vo
+        self.stale_s = float(stale_s)
+        self.att = AttitudeBuffer()
+        self.sample = None
+        self.new = False
+        self.t_arrival_s = -math.inf
+        self.n_frames = 0
+
+    def record_attitude(self, st) -> None:
+        self.att.record(st.t_s, st.R_wb)
+
+    def update(self, st):
+        """Poll the source; on a new frame run the VO (capture stamp, attitude at capture). Returns the sample."""
+        self.new = False
+        fr = self.frames(st)
+        if fr is None:
+            return self.sample
+        if isinstance(fr, np.ndarray):
+            img, t_cap, R = fr, st.t_s, None
+        else:
+            img, t_cap, R = fr
+        if R is None:
+            R = self.att.at(t_cap)
+            if R is None:
+                R = st.R_wb
+        self.sample = self.vo.process(img, float(t_cap), attitude=R)
+        self.new = True
+        self.t_arrival_s = st.t_s
+        self.n_frames += 1
+        return self.sample
+
+    def ok(self, t_s: float) -> bool:
+        """The held sample is valid and not stale at ``t_s``."""
+        s = self.sample
+        return bool(s is not None and s.ok and t_s - self.t_arrival_s <= self.stale_s + 1e-9)
