@@ -52,7 +52,7 @@ class FlightConfig:
     sway_period_s: float = 3.0
     land_timeout_s: float = 20.0
     send_vision: bool = False
-    frame_timeout_s: float = 0.25      # no new camera frame this long: the held VO sample is invalid
+    frame_timeout_s: float = 0.25      # no new camera frame this long (or 2.5 frame periods): the sample is invalid
 
 
 @dataclass
@@ -72,19 +72,26 @@ class Flight:
     a :class:`FlightLog` and a :class:`FlightConfig`; ``meta`` is copied into the summary (seed, scene
     distance, ...); ``camera`` = ``{"rate_hz", "latency_s"}`` of the camera flown (checked against the
     artifact's camera block at preflight; None = unknown); ``truth_at`` (SITL) = ``t_s -> true camera
-    centre`` at a frame's capture time, for the ground-truth metrics."""
+    centre`` at a frame's capture time, for the ground-truth metrics.
+
+    ``controller`` (default: the artifact's :class:`~deploy.runtime.Estimator`) flies after the take-over
+    instead of the law, with the interface Flight uses of the estimator: ``reset(pos)``,
+    ``step(pos, vel, ok) -> RuntimeCommand``, ``state`` (None: no law columns in the log), ``static.u_max``,
+    ``in_rtf``, ``estimated``, ``scale``, and ``finished`` (True: its manoeuvre is over and Flight lands;
+    ``deploy.identify.IdentController``)."""
 
     def __init__(self, art: Artifact, vehicle, vo, frames, flog: FlightLog, cfg: FlightConfig | None = None,
                  meta: dict | None = None, calib_present: bool = True, camera: dict | None = None,
-                 truth_at=None):
+                 truth_at=None, controller=None):
         self.art, self.vehicle, self.vo, self.frames, self.log = art, vehicle, vo, frames, flog
         self.cfg = cfg or FlightConfig()
         self.camera = dict(camera) if camera is not None else None
         self.truth_at = truth_at
-        self.feed = FrameFeed(frames, vo, stale_s=self.cfg.frame_timeout_s)
+        rate = (self.camera or {}).get("rate_hz")
+        self.feed = FrameFeed(frames, vo, stale_s=max(self.cfg.frame_timeout_s, 2.5 / rate if rate else 0.0))
         self.meta = dict(meta or {})
         self.calib_present = calib_present
-        self.est = Estimator(art)
+        self.est = Estimator(art) if controller is None else controller
         self.safety = SafetyMonitor(art.limits, art.dt_s)
         self.mode = "preflight"
         self.trace = _Trace()
@@ -165,6 +172,9 @@ class Flight:
                     self._event("duration", f"{c.duration_s} s after take-over -> land", failsafe=True)
                     self._begin_land("duration")
                 elif self._rtf_hover_end is not None and t >= self._plan_end():
+                    self._begin_land("plan_complete")
+                elif getattr(self.est, "finished", False):
+                    self._event("manoeuvre_complete", "the controller's manoeuvre is over -> land")
                     self._begin_land("plan_complete")
         self._land_and_wait()
 
@@ -349,6 +359,7 @@ class Flight:
         from deploy.metrics import flight_metrics
         est = self.est
         s = dict(self.meta)
+        s.setdefault("camera", self.camera)
         s.update(artifact=self.art.path, artifact_sha256=self.art.sha256, control=self.art.control,
                  rate_hz=self.art.rate_hz, alpha=self.art.law.alpha, d_thr=self.art.law.d_thr, vehicle_kind=getattr(self.vehicle, "kind", "?"),
                  refused=self.refused, ended_by=self.ended_by,

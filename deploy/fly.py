@@ -130,6 +130,13 @@ def main(argv=None) -> int:
     except RealismError as e:
         log.error("%s", e)
         return 1
+    for flag, v, lo, hi in (("--sim-camera-fps", args.sim_camera_fps, 1.0, 1000.0),
+                            ("--sim-camera-latency-ms", args.sim_camera_latency_ms, 0.0, 500.0),
+                            ("--camera-fps", args.camera_fps, 1.0, 1000.0),
+                            ("--camera-latency-ms", args.camera_latency_ms, 0.0, 1000.0)):
+        if v is not None and not lo <= v <= hi:
+            log.error("%s %r: expected %g..%g", flag, v, lo, hi)
+            return 1
     if sim_camera:
         camera = {"rate_hz": args.sim_camera_fps, "latency_s": args.sim_camera_latency_ms / 1e3}
         meta.update(camera=camera, realism=realism.as_dict())
@@ -168,8 +175,8 @@ def main(argv=None) -> int:
         if args.camera == "sim":
             from deploy.vehicles.sim_camera import SimCamera, StatePoseSource
             simcam = SimCamera(args.sim_scene_distance_m, width_px=int(args.sim_image_px[0]),
-                               height_px=int(args.sim_image_px[1]), seed=args.seed + 1, fps_hz=camera["rate_hz"],
-                               latency_s=camera["latency_s"], realism=realism)
+                               height_px=int(args.sim_image_px[1]), seed=args.seed + 1, camera_fps=camera["rate_hz"],
+                               camera_latency_s=camera["latency_s"], realism=realism)
             if args.sim_vo_blackout:
                 simcam.blackout(*args.sim_vo_blackout)
             cam_model, truth, sim_scale = simcam.camera, simcam.true_center, args.sim_scale

@@ -39,7 +39,7 @@ class SimVehicle(Vehicle):
         self.quad = SimQuad(vehicle, control=control, rate_hz=rate_hz, seed=seed, wind_mps=wind_mps,
                             gust_mps=gust_mps, realism=self.realism)
         self.camera = SimCamera(scene_distance_m, width_px=image_px[0], height_px=image_px[1], seed=seed + 1,
-                                fps_hz=camera_fps, latency_s=camera_latency_s, realism=self.realism)
+                                camera_fps=camera_fps, camera_latency_s=camera_latency_s, realism=self.realism)
         self.camera_fps = float(camera_fps)
         self.camera_latency_s = float(camera_latency_s)
         self.control = control

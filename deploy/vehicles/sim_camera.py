@@ -7,10 +7,10 @@ camera centres are kept (by capture time) so the VO adapter can set the SITL sca
 can measure the realized λ. Faults: :meth:`blackout` renders a featureless frame (lens covered /
 lights out) between two times, which makes the real VO lose tracking.
 
-Timing (:meth:`SimCamera.poll`): frame ``k`` is captured at ``k / fps_hz`` (plus the optional
+Timing (:meth:`SimCamera.poll`): frame ``k`` is captured at ``k / camera_fps`` (plus the optional
 Gaussian frame-time jitter of :class:`~deploy.vehicles.realism.RealismConfig`) from the pose at
 that instant (:class:`PoseHistory`: the nearest physics substep) and reaches the companion
-``latency_s`` later. A poll returns the newest frame that has arrived since the last poll, or None;
+``camera_latency_s`` later. A poll returns the newest frame that has arrived since the last poll, or None;
 frames that arrived and were overtaken before a poll are dropped, as a companion reading the newest
 frame does. With the realism camera effects on, a frame averages renders across the exposure
 (motion blur) and reads its rows out over the rolling-shutter time in bands rendered at their own
@@ -48,24 +48,24 @@ class SimCamera:
         width_px, height_px: image size; 320x240 keeps the SITL faster than real time on a CPU.
         hfov_deg: horizontal field of view, degrees.
         seed: sensor-noise (and frame-jitter) seed; texture_seed: wall texture.
-        fps_hz: frame rate, frames/s (captures at ``k / fps_hz``).
-        latency_s: capture-to-companion latency, s.
+        camera_fps: frame rate, frames/s (captures at ``k / camera_fps``).
+        camera_latency_s: capture-to-companion latency, s.
         realism: a :class:`~deploy.vehicles.realism.RealismConfig` (its camera effects: exposure blur,
             rolling shutter, frame-time jitter) or None (all off).
     """
 
     def __init__(self, scene_distance_m: float, *, width_px: int = 320, height_px: int = 240, hfov_deg: float = 65.0,
-                 seed: int = 0, texture_seed: int = 0, noise_sigma: float = 2.0, fps_hz: float = 30.0,
-                 latency_s: float = 0.050, realism=None):
+                 seed: int = 0, texture_seed: int = 0, noise_sigma: float = 2.0, camera_fps: float = 30.0,
+                 camera_latency_s: float = 0.050, realism=None):
         if not scene_distance_m > 0.5:
             raise ValueError(f"scene_distance_m = {scene_distance_m!r}: expected > 0.5 m")
-        if not (isinstance(fps_hz, (int, float)) and 1.0 <= fps_hz <= 1000.0):
-            raise ValueError(f"camera fps_hz = {fps_hz!r}: expected 1..1000 frames/s")
-        if not (isinstance(latency_s, (int, float)) and 0.0 <= latency_s <= 0.5):
-            raise ValueError(f"camera latency_s = {latency_s!r}: expected 0..0.5 s")
+        if not (isinstance(camera_fps, (int, float)) and 1.0 <= camera_fps <= 1000.0):
+            raise ValueError(f"camera_fps = {camera_fps!r}: expected 1..1000 frames/s")
+        if not (isinstance(camera_latency_s, (int, float)) and 0.0 <= camera_latency_s <= 0.5):
+            raise ValueError(f"camera_latency_s = {camera_latency_s!r}: expected 0..0.5 s")
         self.scene_distance_m = float(scene_distance_m)
-        self.fps_hz = float(fps_hz)
-        self.latency_s = float(latency_s)
+        self.camera_fps = float(camera_fps)
+        self.camera_latency_s = float(camera_latency_s)
         self.realism = realism
         self.camera = PinholeCamera.default(width_px, height_px, hfov_deg)
         self.noise_sigma = float(noise_sigma)
@@ -83,10 +83,10 @@ class SimCamera:
 
     # ------------------------------------------------------------------ timing
     def _capture_time(self, k: int) -> float:
-        t = k / self.fps_hz
+        t = k / self.camera_fps
         j = self.realism.frame_jitter_sigma_s if (self.realism is not None and self.realism.frame_jitter) else 0.0
         if j > 0 and k > 0:
-            t += float(np.clip(self._jitter_rng.normal(0.0, j), -0.4 / self.fps_hz, 0.4 / self.fps_hz))
+            t += float(np.clip(self._jitter_rng.normal(0.0, j), -0.4 / self.camera_fps, 0.4 / self.camera_fps))
         return t
 
     def poll(self, t_now_s: float, pose_at: Callable[[float], tuple]) -> Frame | None:
@@ -95,7 +95,7 @@ class SimCamera:
         ``pose_at(t) -> (R_wb, pos_m)``: the true body pose at time ``t`` (the vehicle's pose history).
         """
         k, t_cap = None, None
-        while self._next_capture + self.latency_s <= t_now_s + _EPS_S:
+        while self._next_capture + self.camera_latency_s <= t_now_s + _EPS_S:
             k, t_cap = self._next_k, self._next_capture
             self._next_k += 1
             self._next_capture = self._capture_time(self._next_k)

@@ -162,3 +162,38 @@ def test_fly_refuses_to_arm_with_a_mismatched_camera(tmp_path):
     s = json.loads((log / "summary.json").read_text())
     assert "camera 60 fps but the artifact was tuned for 30 fps" in s["refused"]
     assert s["camera"] == {"rate_hz": 60.0, "latency_s": 0.05}
+
+
+def test_capture_frames_stamps_a_real_camera_at_read_time_minus_latency(tmp_path):
+    """``deploy.camera.CaptureFrames`` on a video file: new frames only, stamped read time - latency, no attitude."""
+    import time
+
+    import cv2
+
+    from deploy.camera import CaptureFrames
+    from deploy.vehicles.base import VehicleState
+    from vo.camera import PinholeCamera
+    path = str(tmp_path / "clip.avi")
+    w = cv2.VideoWriter(path, cv2.VideoWriter_fourcc(*"MJPG"), 50.0, (64, 48), False)
+    if not w.isOpened():
+        pytest.skip("OpenCV cannot write MJPG here")
+    for i in range(20):
+        w.write(np.full((48, 64), 10 * i, np.uint8))
+    w.release()
+    cam = PinholeCamera(60.0, 60.0, 32.0, 24.0, 64, 48, ())
+    src = CaptureFrames(path, cam, latency_s=0.040)
+    try:
+        got, t0 = [], time.monotonic()
+        while len(got) < 5 and time.monotonic() - t0 < 5.0:
+            t = time.monotonic() - t0
+            fr = src(VehicleState(t_s=t, heartbeat_age_s=0.0, R_wb=np.eye(3), armed=True, landed=False, mode="x"))
+            if fr is not None:
+                got.append((t, fr))
+            time.sleep(0.005)
+    finally:
+        src.close()
+    assert len(got) == 5
+    for t, (img, t_cap, R) in got:
+        assert img.shape == (48, 64) and R is None
+        assert t - 0.040 - 0.05 < t_cap <= t - 0.040 + 1e-9           # read at most a few ms before this tick
+    assert np.all(np.diff([fr[1] for _, fr in got]) > 0)

@@ -50,8 +50,8 @@ def test_all_off_is_todays_sitl_step_bit_for_bit():
 
 
 def test_camera_effects_off_render_exactly_as_before():
-    cam = SimCamera(4.0, width_px=160, height_px=120, fps_hz=100.0, latency_s=0.0, realism=OFF, seed=5)
-    ref = SimCamera(4.0, width_px=160, height_px=120, fps_hz=100.0, latency_s=0.0, seed=5)
+    cam = SimCamera(4.0, width_px=160, height_px=120, camera_fps=100.0, camera_latency_s=0.0, realism=OFF, seed=5)
+    ref = SimCamera(4.0, width_px=160, height_px=120, camera_fps=100.0, camera_latency_s=0.0, seed=5)
     R, C = np.eye(3), np.array([0.0, 0.0, 1.0])
     fr = cam.poll(0.0, lambda t: (R, C + [0.0, t, 0.0]))
     np.testing.assert_array_equal(fr.image, ref.render(0.0, R, C))
@@ -113,7 +113,7 @@ def test_rotor_drag_opposes_the_air_relative_velocity():
 # --------------------------------------------------------------------------- camera effects
 
 def _cam(cfg, **kw):
-    return SimCamera(3.0, width_px=160, height_px=120, fps_hz=30.0, latency_s=0.0, realism=cfg, noise_sigma=0.0,
+    return SimCamera(3.0, width_px=160, height_px=120, camera_fps=30.0, camera_latency_s=0.0, realism=cfg, noise_sigma=0.0,
                      seed=1, **kw)
 
 
