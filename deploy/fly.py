@@ -2,15 +2,18 @@
 
 Examples::
 
-    # software in the loop (CPU MuJoCo + rendered wall + the real VO), scale λ = 2, wall at 4 m
+    # software in the loop (CPU MuJoCo + rendered wall + the real VO), scale λ = 2, wall at 4 m; by default a
+    # 30 fps camera with 50 ms latency and the realism effects on (deploy/vehicles/realism.py)
     python deploy/fly.py --vehicle sim --sim-scale 2 --sim-scene-distance-m 4 --seed 1 --log runs/sitl
+    # the study's twin: a frame every control tick, no latency, no realism effects (or --sim-no-<effect>)
+    python deploy/fly.py --vehicle sim --sim-camera-fps 100 --sim-camera-latency-ms 0 --sim-realism off --log runs/twin
     # the same through MAVLink against the loopback test autopilot
     python -m deploy.vehicles.loopback_autopilot --port 14560 --lockstep &
     python deploy/fly.py --vehicle mavlink --connect udpout:127.0.0.1:14560 --lockstep --camera sim \\
         --sim-scale 2 --log runs/mav
     # a real vehicle (PX4 OFFBOARD attitude setpoints), USB camera 0
     python deploy/fly.py --vehicle mavlink --connect /dev/ttyAMA0,921600 --camera 0 --calib cam.json \\
-        --autopilot px4 --log runs/flight1
+        --camera-fps 30 --camera-latency-ms 60 --autopilot px4 --log runs/flight1
 
 Exit status: 0 flown (see summary.json for failsafes), 2 refused to arm (message names the
 problem), 1 error.

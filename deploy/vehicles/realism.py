@@ -44,10 +44,10 @@ class RealismConfig:
     rotor_drag_z_n_per_mps: float = 0.01       # body z
     motion_blur: bool = True
     exposure_s: float = 0.008
-    blur_samples: int = 2
+    blur_samples: int = 3                      # renders averaged over the exposure
     rolling_shutter: bool = True
     rolling_shutter_readout_s: float = 0.020
-    rolling_shutter_bands: int = 4
+    rolling_shutter_bands: int = 8             # bands of rows, each rendered at its own time
     frame_jitter: bool = True
     frame_jitter_sigma_s: float = 0.001
 

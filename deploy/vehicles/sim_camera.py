@@ -134,13 +134,31 @@ class SimCamera:
             for j in range(n_blur):
                 t_j = t_row + exposure * ((j + 0.5) / n_blur - 0.5)
                 Rb, Cb = pose_at(t_j)
-                img = self.renderer.render_clean(np.asarray(Rb) @ R_BODY_CAM_FORWARD, np.asarray(Cb, float))
-                acc[r0:r1] += img[r0:r1]
+                acc[r0:r1] += self._render_rows(np.asarray(Rb) @ R_BODY_CAM_FORWARD, np.asarray(Cb, float), r0, r1)
         acc *= np.float32(1.0 / n_blur)
-        if self.noise_sigma > 0:
-            rng = np.random.default_rng([self._seed, i])
-            acc += rng.normal(0.0, self.noise_sigma, acc.shape).astype(np.float32)
-        return np.clip(acc + 0.5, 0, 255).astype(np.uint8)
+        if self.noise_sigma > 0:            # seeded per frame, as vo.render's sensor noise
+            import cv2
+            cv2.setRNGSeed((self._seed * 1_000_003 + i * 7919) & 0x7FFFFFFF)
+            noise = np.empty_like(acc)
+            cv2.randn(noise, 0.0, self.noise_sigma)
+            acc += noise
+        acc += np.float32(0.5)
+        return np.clip(acc, 0, 255).astype(np.uint8)
+
+    def _render_rows(self, R_wc, C_w, r0: int, r1: int) -> np.ndarray:
+        """Rows ``r0:r1`` of the noise-free render from (R_wc, C_w). The wall scene is one infinite plane:
+        warp only those rows (the same homography and mip level as ``vo.render.Renderer.render_clean``,
+        offset by ``r0``), else render the whole image and cut."""
+        r = self.renderer
+        if r._rays is not None or len(r.scene.planes) != 1:
+            return r.render_clean(R_wc, C_w)[r0:r1]
+        import cv2
+        p = r.scene.planes[0]
+        L = r._mip_level(p, R_wc, C_w, len(r._mips[0]))
+        H = r._plane_homography(p, L, R_wc, C_w)
+        M = np.linalg.inv(H) @ np.array([[1.0, 0.0, 0.0], [0.0, 1.0, float(r0)], [0.0, 0.0, 1.0]])
+        return cv2.warpPerspective(r._mips[0][L], M, (self.camera.width_px, r1 - r0),
+                                   flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_WRAP)
 
     def row_capture_times(self, capture_t_s: float) -> np.ndarray:
         """Readout time of every image row (s) of a frame stamped ``capture_t_s`` (rolling shutter bands)."""

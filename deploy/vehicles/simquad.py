@@ -44,7 +44,12 @@ def quat_to_rot(q) -> np.ndarray:
 
 
 class PoseHistory:
-    """The last ``span_s`` seconds of poses ``(t_s, R_wb, pos_m)``; :meth:`at` returns the nearest one."""
+    """The last ``span_s`` seconds of poses ``(t_s, R_wb, pos_m)`` (recorded in time order).
+
+    :meth:`at` gives the pose at any time inside: a recorded pose within 1 µs of it as it is, else the
+    linear interpolation of the two recorded poses around it (the rotation re-orthonormalized), so a
+    camera capturing between physics substeps sees the vehicle where it was at that instant.
+    """
 
     def __init__(self, span_s: float = POSE_HISTORY_S):
         self.span_s = float(span_s)
@@ -56,11 +61,22 @@ class PoseHistory:
             self._buf.popleft()
 
     def at(self, t_s: float) -> tuple:
-        """``(R_wb, pos_m)`` of the recorded pose nearest in time to ``t_s`` (LookupError if empty)."""
-        if not self._buf:
+        """``(R_wb, pos_m)`` at ``t_s`` (clamped to the recorded span; LookupError if empty)."""
+        buf = self._buf
+        if not buf:
             raise LookupError("pose history is empty")
-        best = min(self._buf, key=lambda e: abs(e[0] - t_s))     # ~200 entries: a scan is cheap
-        return best[1], best[2]
+        i = len(buf) - 1
+        while i > 0 and buf[i][0] > t_s + 1e-6:       # newest first: cameras ask for recent poses
+            i -= 1
+        t0, R0, p0 = buf[i]
+        if abs(t0 - t_s) <= 1e-6 or t_s < t0 or i == len(buf) - 1:
+            return R0, p0
+        t1, R1, p1 = buf[i + 1]
+        if abs(t1 - t_s) <= 1e-6:
+            return R1, p1
+        w = (t_s - t0) / (t1 - t0)
+        u, _, vt = np.linalg.svd((1.0 - w) * R0 + w * R1)
+        return u @ vt, (1.0 - w) * p0 + w * p1
 
     @property
     def latest_t_s(self) -> float:
@@ -223,6 +239,13 @@ class SimQuad:
         if self.on_ground and mode == "land" and self.armed:
             self.armed = False
             log.info("landed and disarmed at t = %.2f s", self.t_s)
+
+    @property
+    def hover_command_fraction(self) -> float:
+        """The rotor command (fraction of full thrust, 0..1) that hovers at full battery: the autopilot's
+        hover setting (PX4 ``MPC_THR_HOVER``-like); ``m g / (4 f_max)`` with the thrust curve off."""
+        f = self.cfg.mass_kg * G / (4 * self.vs.f_max)
+        return RE.curve_hover_fraction(f, self.realism.thrust_curve_kappa) if self.realism.thrust_curve else f
 
     def _rotors(self, f_cmd):
         """What the rotors produce for the mixer's commands (N): the commands themselves with the thrust

@@ -149,8 +149,8 @@ def test_rolling_shutter_reads_rows_at_their_own_times():
     for b in (0, cfg.rolling_shutter_bands - 1):
         r0, r1 = edges[b], edges[b + 1]
         t_b = t_cap + cfg.rolling_shutter_readout_s * ((r0 + r1) / (2.0 * 120) - 0.5)
-        ref = _cam(OFF).render(t_b, *_moving()(t_b))
-        np.testing.assert_array_equal(img[r0:r1], ref[r0:r1])
+        ref = _cam(OFF).render(t_b, *_moving()(t_b))          # (band warps round to within one gray level)
+        assert np.abs(img[r0:r1].astype(int) - ref[r0:r1]).max() <= 1
     assert np.abs(img.astype(float) - _cam(OFF).poll(t_cap, _moving()).image).mean() > 2.0
 
 
