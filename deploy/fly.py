@@ -140,6 +140,8 @@ def main(argv=None) -> int:
         if v is not None and not lo <= v <= hi:
             log.error("%s %r: expected %g..%g", flag, v, lo, hi)
             return 1
+    if args.vehicle != "sim":          # the loopback autopilot flies its own vehicle: camera effects only here
+        realism = realism.without("thrust_curve", "battery_sag", "rotor_drag")
     if sim_camera:
         camera = {"rate_hz": args.sim_camera_fps, "latency_s": args.sim_camera_latency_ms / 1e3}
         meta.update(camera=camera, realism=realism.as_dict())

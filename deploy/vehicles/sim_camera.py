@@ -18,7 +18,7 @@ times; the stamp is the middle of the exposure of the middle row.
 """
 from __future__ import annotations
 
-import math
+import logging
 from typing import Callable, NamedTuple
 
 import numpy as np
@@ -30,6 +30,7 @@ from vo.render import Renderer, wall_scene
 from deploy.vehicles.simquad import PoseHistory
 
 _EPS_S = 1e-6
+log = logging.getLogger(__name__)
 
 
 class Frame(NamedTuple):
@@ -79,7 +80,13 @@ class SimCamera:
         self._jitter_rng = np.random.default_rng([int(seed), 7])
         self._next_k = 0
         self._next_capture = self._capture_time(0)
-        self._last_k = -1
+        if realism is not None:
+            late = ((realism.rolling_shutter_readout_s if realism.rolling_shutter else 0.0)
+                    + (realism.exposure_s if realism.motion_blur else 0.0)) / 2
+            if self.camera_latency_s < late:
+                log.warning("camera_latency_s = %g s is shorter than half the readout + exposure (%g s): the last "
+                            "rows of a frame would be read after it arrived; they see the newest pose instead",
+                            self.camera_latency_s, late)
 
     # ------------------------------------------------------------------ timing
     def _capture_time(self, k: int) -> float:
@@ -101,7 +108,6 @@ class SimCamera:
             self._next_capture = self._capture_time(self._next_k)
         if k is None:
             return None
-        self._last_k = k
         R_wb, pos = pose_at(t_cap)
         return Frame(self._render_at(t_cap, R_wb, pos, pose_at), t_cap, np.array(R_wb, float))
 
