@@ -1,0 +1,182 @@
+"""Vehicle identification (deploy.identify, deploy.ident_fit): the fits recover a known latency, lag, scale
+and noise on synthetic flights generated with the study's vehicle step; one short SITL identification
+recovers the configured camera latency to one tick and the VO noise (checked against ground truth, which
+only this test reads); bad input fails naming the value."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import tomllib
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from deploy import ident_fit as F
+
+ROOT = Path(__file__).resolve().parents[2]
+DT = 0.01
+M = 0.42
+
+
+def synthetic_flight(*, latency_s, fps, tau_s=0.02, scale=1.5, sigma_p_m=3e-5, c2=0.0, tail_mps=0.0, seed=0,
+                     spec=F.Excitation(duration_s=12.0, hover_s=3.0), phase_s=0.0013, gain_hf=0.0):
+    """A flight of the identification loop on the study's vehicle step (ident_fit's model is the truth):
+    frames captured every 1/fps (from phase_s), delivered latency_s later at the next tick; VO position
+    z/λ + white noise (metric σ_p); velocity from the VO's own filter plus a one-sided tail sign(v)·Exp(μ);
+    thrust = u + c2 u²; gain_hf adds a VO amplitude error ∝ acceleration (the SITL VO's high-frequency
+    overshoot). Returns (FlightSeries, effective latency = mean(arrival − capture))."""
+    from vo.velocity import ConstantVelocityFilter
+    rng = np.random.default_rng(seed)
+    h = 0.005
+    Phi, Gam = F._substep_matrices("thrust", M, tau_s, h, None)
+    n = int(spec.total_s / DT)
+    x = np.zeros(3)
+    zs, vs, accs = [0.0], [0.0], [0.0]
+    kf = ConstantVelocityFilter(10.0, 0.002)
+    t_next, y, vz, cap = phase_s, np.nan, 0.0, np.nan
+    rows = {k: [] for k in ("t", "u", "y", "vz", "nf", "cap")}
+    z0, eff = None, []
+    for k in range(n):
+        t = k * DT
+        new = False
+        while t_next + latency_s <= t + 1e-9:
+            i = int(round(t_next / h))
+            zc, vc, ac = zs[min(i, len(zs) - 1)], vs[min(i, len(vs) - 1)], accs[min(i, len(accs) - 1)]
+            y = (zc - gain_hf * ac) / scale + sigma_p_m / scale * rng.normal()
+            vz = kf.update(np.array([0.0, 0.0, y]), t_next)[2]
+            if tail_mps > 0:
+                vz = vz + np.sign(vc) * rng.exponential(tail_mps) / scale
+            cap, new = t_next, True
+            eff.append(t - t_next)
+            t_next += 1.0 / fps
+        if z0 is None and np.isfinite(y):
+            z0 = y
+        u = F.excitation_signal(t, spec) + ((-0.3 * vz - 0.6 * (y - z0)) if np.isfinite(y) else 0.0)
+        for key, v in zip(rows, (t, u, y, vz, new, cap)):
+            rows[key].append(v)
+        for _ in range(int(round(DT / h))):
+            x = Phi @ x + Gam * (u + c2 * u * u)
+            zs.append(x[2])
+            vs.append(x[1])
+            accs.append(x[0])
+    y = np.array(rows["y"])
+    fl = F.FlightSeries(t_s=np.array(rows["t"]), u=np.array(rows["u"]), y=y, vz=np.array(rows["vz"]),
+                        new_frame=np.array(rows["nf"]), frame_t_s=np.array(rows["cap"]), ok=np.isfinite(y),
+                        distance_m=4.0, name="synthetic")
+    return fl, float(np.mean(eff))
+
+
+REF = (1.5, 6.0)       # the chirp below ~3 Hz: where the gain is read as 1/λ
+
+
+@pytest.mark.parametrize("latency_s,fps", [(0.05, 30.0), (0.02, 60.0), (0.10, 20.0)])
+def test_fit_recovers_latency_lag_and_scale(latency_s, fps):
+    fl, eff = synthetic_flight(latency_s=latency_s, fps=fps, c2=0.05, gain_hf=5e-5, seed=int(fps))
+    fit = F.fit_response([fl], dt_s=DT, control="thrust", mass_kg=M, gain_ref_window_s=REF)
+    assert abs(fit.latency_s - eff) < 0.006, (fit.latency_s, eff)           # sub-tick
+    assert abs(fit.tau_s - 0.02) < 0.006, fit.tau_s
+    assert abs(1.0 / fit.gain[0] / 1.5 - 1.0) < 0.03, 1.0 / fit.gain[0]
+    assert abs(fit.extra["quadratic"][0]["c2"] - 0.05) < 0.02
+    assert abs(int(round(fit.latency_s / DT)) - int(round(eff / DT))) <= 1
+
+
+def test_noise_and_tail_recovered():
+    spec = F.Excitation(duration_s=12.0, hover_s=3.0)
+    fl, _ = synthetic_flight(latency_s=0.04, fps=30.0, sigma_p_m=1e-4, tail_mps=0.005, seed=3, spec=spec)
+    fit = F.fit_response([fl], dt_s=DT, control="thrust", mass_kg=M, gain_ref_window_s=REF)
+    n = F.noise_from_fit(fl, fit, 0, dt_s=DT, control="thrust", mass_kg=M, accel_density=10.0, meas_sigma=0.002,
+                         hover_from_s=spec.settle_s + spec.duration_s)
+    assert abs(n.position_sigma_m / 1e-4 - 1) < 0.10, n.position_sigma_m
+    assert abs(n.position_sigma_hover_m / 1e-4 - 1) < 0.30, n.position_sigma_hover_m     # 3 s: ~90 frames
+    # the velocity noise is the VO filter's of white position noise: the filter predicts it
+    assert abs(n.velocity_std_mps ** 2 - 2 * n.overestimation_mps ** 2 - n.velocity_from_position_mps ** 2) \
+        < 0.15 * n.velocity_std_mps ** 2
+    assert n.velocity_extra_sigma_mps < 0.4 * n.velocity_std_mps
+    assert abs(n.overestimation_mps / 0.005 - 1) < 0.3, (n.overestimation_raw_mps, n.overestimation_se_mps)
+    # no tail -> reported 0 (not significant)
+    fl0, _ = synthetic_flight(latency_s=0.04, fps=30.0, sigma_p_m=1e-4, seed=4, spec=spec)
+    fit0 = F.fit_response([fl0], dt_s=DT, control="thrust", mass_kg=M, gain_ref_window_s=REF)
+    n0 = F.noise_from_fit(fl0, fit0, 0, dt_s=DT, control="thrust", mass_kg=M, accel_density=10.0, meas_sigma=0.002)
+    assert n0.overestimation_mps < 0.001
+
+
+def test_camera_rate_and_noise_law():
+    t = np.arange(0, 10, DT)
+    cap = np.arange(0, 10, 1 / 30.0)
+    nf = np.zeros(t.size, bool)
+    nf[np.searchsorted(t, cap + 0.05 - 1e-9)[:-3]] = True
+    stamps = np.full(t.size, np.nan)
+    stamps[nf] = cap[:nf.sum()]
+    assert abs(F.camera_rate(t, nf)["rate_hz"] - 30.0) < 0.2
+    assert abs(F.camera_rate(t, nf, stamps)["rate_hz"] - 30.0) < 1e-6
+    law = F.fit_noise_law([2, 4, 6], [1e-4 * (d / 2) ** 1.5 for d in (2, 4, 6)])
+    assert abs(law["sigma_2m"] - 1e-4) < 1e-9 and abs(law["exponent"] - 1.5) < 1e-9
+
+
+def test_identification_gains_are_safe_for_any_scale():
+    from deploy.identify import SAFE_SCALE, check_gains
+    assert check_gains(0.3, 0.6, control="thrust", mass_kg=M, tau_s=0.02, dt_s=DT, camera_rate_hz=30.0,
+                       latency_s=0.1) == []
+    bad = check_gains(20.0, 0.6, control="thrust", mass_kg=M, tau_s=0.02, dt_s=DT, camera_rate_hz=30.0,
+                      latency_s=0.05)
+    assert bad and bad[0][0] == pytest.approx(SAFE_SCALE[0])
+
+
+def test_bad_input_names_the_value(tmp_path):
+    with pytest.raises(F.IdentError, match="ticks in the identification window"):
+        F.FlightSeries(t_s=np.arange(10) * DT, u=np.zeros(10), y=np.zeros(10), vz=np.zeros(10),
+                       new_frame=np.ones(10, bool), frame_t_s=np.zeros(10), ok=np.ones(10, bool), name="short")
+    with pytest.raises(F.IdentError, match="control = 'altitude'"):
+        F.simulate(np.zeros(5), DT, control="altitude", mass_kg=M, tau_s=0.02)
+    py = str(ROOT / ".venv" / "bin" / "python") if (ROOT / ".venv" / "bin" / "python").exists() else sys.executable
+    p = subprocess.run([py, "-m", "deploy.identify", "--from-logs", str(tmp_path / "nope"), "--out",
+                        str(tmp_path / "o")], capture_output=True, text=True, cwd=ROOT)
+    assert p.returncode == 1 and "nope" in p.stderr
+    p = subprocess.run([py, "-m", "deploy.identify", "--distances", "0.2", "--out", str(tmp_path / "o")],
+                       capture_output=True, text=True, cwd=ROOT)
+    assert p.returncode == 1 and "0.2" in p.stderr
+    assert not (tmp_path / "o" / "vehicle_profile.toml").exists()
+
+
+def _truth_noise(flight_dir: Path) -> float:
+    """Ground-truth metric VO position noise of a SITL flight (test only): λ_map × VO − true height at
+    each frame's capture, processed like the estimate (0.3 Hz high-pass, robust σ)."""
+    from deploy.identify import load_flight
+    from deploy.log import read_log
+    fl, info = load_flight(flight_dir)
+    L = read_log(flight_dir)
+    m = (L["t_s"] >= info["t0_s"]) & (L["t_s"] <= info["t1_s"])
+    nf = fl.new_frame & fl.ok
+    zt = np.interp(fl.frame_t_s[nf], fl.t_s, L["true_z_m"][m])
+    e = info["summary"]["scale_true"] * fl.y[nf] - zt
+    e = F.zero_phase(e, F._butter_sos(30.0, 0.3, None))
+    return F.robust_sigma(e[30:-30])
+
+
+def test_sitl_identification_recovers_latency_and_noise(tmp_path):
+    """One short SITL identification (one wall distance, realism on) with a latency the defaults do not use."""
+    out = tmp_path / "ident"
+    py = str(ROOT / ".venv" / "bin" / "python") if (ROOT / ".venv" / "bin" / "python").exists() else sys.executable
+    p = subprocess.run([py, "-m", "deploy.identify", "--vehicle", "sim", "--distances", "3", "--sim-camera-fps", "30",
+                        "--sim-camera-latency-ms", "70", "--seed", "31", "--chirp-s", "12", "--hover-s", "3",
+                        "--out", str(out)], capture_output=True, text=True, cwd=ROOT)
+    assert p.returncode == 0, p.stderr[-3000:]
+    ident = json.loads((out / "identification.json").read_text())
+    lat = ident["latency"]
+    assert abs(lat["delay_steps"] - 7) <= 1, lat
+    assert abs(lat["latency_s"] - 0.0733) < 0.010, lat        # 70 ms + the wait for the next tick (3.3 ms mean)
+    prof = tomllib.loads((out / "vehicle_profile.toml").read_text())
+    lo, hi = prof["scenarios"]["delay_steps"]
+    assert lo <= 7 <= hi
+    assert abs(prof["scenarios"]["vo_rate_hz"] - 30.0) < 0.1
+    from diffscale.config import scenarios_from_dict
+    sc = scenarios_from_dict(prof)
+    assert sc.vo_velocity == "filter" and sc.vo_noise.position_sigma_m
+    flight = Path(ident["per_flight"][0]["dir"])
+    truth = _truth_noise(flight)
+    est = ident["per_flight"][0]["noise"]["position_sigma_m"]
+    assert abs(est / truth - 1) < 0.25, (est, truth)
+    assert (out / "report.html").stat().st_size > 10000
+    assert ident["provenance"]["git_rev"] and ident["config"]["sim_camera_latency_ms"] == 70.0
