@@ -141,6 +141,19 @@ def frame_ref_times(fl) -> np.ndarray:
     return (ref - t[0])[hold]
 
 
+def tick_wait(fl, dt_s: float) -> float:
+    """Mean wait from a frame's capture to the end of the tick interval it was captured in,
+    ``mean(ceil(t_cap / T) T − t_cap)`` over the window's frames (capture stamps on the tick clock);
+    ``T / 2`` when no stamps are logged."""
+    nf = np.asarray(fl.new_frame, bool)
+    cap = np.asarray(fl.frame_t_s, float)[nf]
+    cap = cap[np.isfinite(cap)]
+    if cap.size < 3 or np.allclose(cap, np.asarray(fl.t_s, float)[nf][:cap.size]):
+        return 0.5 * dt_s if cap.size < 3 else 0.0
+    k = np.ceil(cap / dt_s - 1e-6)
+    return float(np.mean(k * dt_s - cap))
+
+
 def frame_hold_index(new_frame) -> np.ndarray:
     """For each tick, the index of the newest frame's arrival tick at or before it (−1 before the first)."""
     nf = np.asarray(new_frame, bool)
@@ -753,10 +766,12 @@ def fit_noise_law(distance_m, sigma) -> dict:
     return dict(sigma_2m=float(np.exp(c[0])), exponent=float(c[1]), exponent_se=float(math.sqrt(max(cov[1, 1], 0.0))))
 
 
-def hover_offset(fl: FlightSeries, scale: float, *, dt_s: float, mass_kg: float, control: str) -> dict:
-    """Thrust needed beyond the nominal hover: ``−mean(u) + m Δv / T`` (thrust mode; velocity mode: the
-    mean velocity command against the mean VO velocity). A nonzero value means the thrust curve or
-    the hover setting is not the nominal one."""
+def hover_offset(fl: FlightSeries, scale: float, *, dt_s: float, mass_kg: float, control: str,
+                 thrust_slope: float = 1.0) -> dict:
+    """Thrust needed beyond the nominal hover, in command units (N): the vehicle's mean acceleration over
+    the window is ``m Δv / T`` (VO velocity × λ̂), so ``b = m Δv / (T s) − mean(u + (s − 1) u² / (s T_h))``
+    with ``s`` the thrust slope (the quadratic term's mean thrust). Velocity mode: the mean VO velocity
+    against the mean command. Nonzero: the hover setting (or the thrust curve) is not the nominal one."""
     u = np.asarray(fl.u, float)
     t = np.asarray(fl.t_s, float)
     vz = np.asarray(fl.vz, float) * scale
@@ -764,8 +779,11 @@ def hover_offset(fl: FlightSeries, scale: float, *, dt_s: float, mass_kg: float,
     n = max(int(0.5 / dt_s), 1)
     dv = float(np.nanmean(vz[-n:]) - np.nanmean(vz[:n]))
     if control == "thrust":
-        b = float(-np.mean(u) + mass_kg * dv / T)
-        return dict(thrust_offset_n=b, thrust_offset_fraction_of_hover=b / (mass_kg * G), mean_command=float(np.mean(u)))
+        th = mass_kg * G
+        s = float(thrust_slope)
+        b = float(mass_kg * dv / (T * s) - np.mean(u + (s - 1.0) * u * u / (s * th)))
+        return dict(thrust_offset_n=b, thrust_offset_fraction_of_hover=b / th, mean_command=float(np.mean(u)),
+                    mean_acceleration_mps2=dv / T)
     return dict(velocity_offset_mps=float(np.nanmean(vz) - np.mean(u)), mean_command=float(np.mean(u)))
 
 

@@ -258,39 +258,59 @@ def _preset_tau(name: str) -> float | None:
 
 
 def _fly_mavlink(args, distance: float, out: str) -> dict:
-    """One identification flight on a MAVLink vehicle (mirrors deploy/fly.py main() for --vehicle mavlink)."""
+    """One identification flight on a MAVLink vehicle (mirrors deploy/fly.py main() for --vehicle mavlink;
+    ``--camera sim`` renders the SITL wall at ``distance`` from the autopilot's reported pose, for the
+    loopback autopilot)."""
     from deploy.artifact import load_artifact
-    from deploy.camera import CaptureFrames, load_calibration
     from deploy.flight import Flight, FlightConfig
-    from deploy.fly import DEFAULT_ARTIFACT
+    from deploy.fly import DEFAULT_ARTIFACT, SITL_ARTIFACT
     from deploy.log import FlightLog
     from deploy.vehicles.mavlink import MavlinkVehicle
     from deploy.vo_adapter import VOAdapter
-    art = load_artifact(args.artifact or str(DEFAULT_ARTIFACT))
+    sim_cam = args.camera == "sim"
+    art = load_artifact(args.artifact or str(SITL_ARTIFACT if sim_cam else DEFAULT_ARTIFACT))
     spec = _excitation(args, art)
     control = args.vehicle_control or art.control
-    if args.calib is None or args.camera is None:
-        raise F.IdentError("--vehicle mavlink needs --camera and --calib (the VO runs on the real camera)")
-    camera = ({"rate_hz": args.camera_fps, "latency_s": args.camera_latency_ms / 1e3}
-              if args.camera_fps is not None and args.camera_latency_ms is not None else None)
+    closers = []
+    if sim_cam:
+        from deploy.vehicles.realism import EFFECTS, parse_realism_flags
+        from deploy.vehicles.sim_camera import SimCamera, StatePoseSource
+        realism = parse_realism_flags(args.sim_realism, [e for e in EFFECTS if getattr(args, f"sim_no_{e}")])
+        camera = {"rate_hz": args.sim_camera_fps, "latency_s": args.sim_camera_latency_ms / 1e3}
+        simcam = SimCamera(distance, width_px=int(args.sim_image_px[0]), height_px=int(args.sim_image_px[1]),
+                           seed=args.seed + 1, camera_fps=camera["rate_hz"], camera_latency_s=camera["latency_s"],
+                           realism=realism)
+        cam_model, frames, truth = simcam.camera, StatePoseSource(simcam), simcam.true_center
+        vo = VOAdapter(cam_model, sim_scale=args.sim_scale, truth_center=truth)
+    else:
+        from deploy.camera import CaptureFrames, load_calibration
+        if args.calib is None or args.camera is None:
+            raise F.IdentError("--vehicle mavlink needs --camera and --calib (the VO runs on the real camera)")
+        camera = ({"rate_hz": args.camera_fps, "latency_s": args.camera_latency_ms / 1e3}
+                  if args.camera_fps is not None and args.camera_latency_ms is not None else None)
+        cam_model = load_calibration(args.calib)
+        frames = CaptureFrames(args.camera, cam_model, latency_s=(camera or {}).get("latency_s", 0.0))
+        closers.append(frames.close)
+        vo, truth = VOAdapter(cam_model), None
     veh = MavlinkVehicle(args.connect, control=control, rate_hz=args.rate_hz, autopilot=args.autopilot,
                          mass_kg=args.vehicle_mass_kg or art.vehicle["mass_kg"],
                          hover_thrust_norm=art.vehicle["hover_thrust_norm"], lockstep=args.lockstep,
                          max_tilt_rad=art.limits["max_tilt_rad"])
-    veh.connect(timeout_s=10.0)
-    cam_model = load_calibration(args.calib)
-    frames = CaptureFrames(args.camera, cam_model, latency_s=(camera or {}).get("latency_s", 0.0))
+    closers.append(veh.close)
     try:
+        veh.connect(timeout_s=10.0)
         ctrl = IdentController(art, spec, kv=args.gain_kv, kp=args.gain_kp)
         meta = dict(seed=args.seed, vehicle="mavlink", scene_distance_m=distance, camera=camera,
                     identification=_ident_meta(art, spec, ctrl, control))
-        flight = Flight(art, veh, VOAdapter(cam_model), frames, FlightLog(out), FlightConfig(duration_s=spec.total_s + 2),
-                        meta=meta, camera=camera, controller=ctrl)
+        if sim_cam:
+            meta.update(scale_requested=args.sim_scale)
+        flight = Flight(art, veh, vo, frames, FlightLog(out), FlightConfig(duration_s=spec.total_s + 2),
+                        meta=meta, camera=camera, truth_at=truth, controller=ctrl)
         with flight:
             flight.run()
     finally:
-        frames.close()
-        veh.close()
+        for c in closers:
+            c()
     return {"dir": out, "summary": json.loads((Path(out) / "summary.json").read_text())}
 
 
@@ -400,7 +420,7 @@ def analyse(dirs, *, envelope_distances=(2.0, 7.0), envelope_scale=(0.3, 5.0)) -
         try:
             pf = F.fit_response([f], **fit_kw)
             per.append(dict(latency_s=pf.latency_s, latency_sigma_s=pf.latency_sigma_s, tau_s=pf.tau_s,
-                            tau_sigma_s=pf.tau_sigma_s, scale=1.0 / pf.gain[0], on_edge=pf.on_edge))
+                            tau_sigma_s=pf.tau_sigma_s, vo_gain=pf.gain[0], on_edge=pf.on_edge))
         except F.IdentError as e:
             per.append(dict(error=str(e)))
     lat_sig = fit.latency_sigma_s
@@ -425,10 +445,19 @@ def analyse(dirs, *, envelope_distances=(2.0, 7.0), envelope_scale=(0.3, 5.0)) -
                              accel_density=voc["velocity_process_accel"], meas_sigma=voc["velocity_meas_sigma"],
                              hover_from_s=hover_from, thrust_slope=thrust_slope)
         noises.append(n)
-    hov = [F.hover_offset(f, n.scale, dt_s=dt, mass_kg=mass, control=control) for f, n in zip(flights, noises)]
-    steps = int(round(fit.latency_s * rate_hz))
-    lo = min(steps - 1, int(math.floor((fit.latency_s - 2 * lat_unc) * rate_hz)))
-    hi = max(steps + 1, int(math.ceil((fit.latency_s + 2 * lat_unc) * rate_hz)))
+    hov = [F.hover_offset(f, n.scale, dt_s=dt, mass_kg=mass, control=control, thrust_slope=thrust_slope)
+           for f, n in zip(flights, noises)]
+    # the fitted latency is the effective one: capture to the tick that uses the frame, so it includes the wait
+    # for the next tick after the frame arrives. The study models that wait itself (a frame captured inside a
+    # tick interval is sampled at its end, then delayed delay_steps ticks), so the camera latency it needs is
+    # the effective one less the wait its frame model adds: mean(ceil(t_cap / T) T − t_cap) over the frames'
+    # capture stamps on the tick grid (T/2 without stamps)
+    waits = [F.tick_wait(f, dt) for f in flights]
+    wait = float(np.mean(waits))
+    cam_lat = max(fit.latency_s - wait, 0.0)
+    steps = int(round(cam_lat * rate_hz))
+    lo = min(steps - 1, int(math.floor((cam_lat - 2 * lat_unc) * rate_hz)))
+    hi = max(steps + 1, int(math.ceil((cam_lat + 2 * lat_unc) * rate_hz)))
     law_p = F.fit_noise_law([n.distance_m for n in noises], [n.position_sigma_m for n in noises])
     law_v = F.fit_noise_law([n.distance_m for n in noises], [n.velocity_std_mps for n in noises])
     veh_over = {}
@@ -446,11 +475,14 @@ def analyse(dirs, *, envelope_distances=(2.0, 7.0), envelope_scale=(0.3, 5.0)) -
     return dict(
         control=control, rate_hz=rate_hz, mass_kg=mass, vehicle_preset=preset, vo_config=voc,
         camera=dict(rate_hz=cam_rate, per_flight=cams),
-        latency=dict(latency_s=fit.latency_s, sigma_s=lat_unc, sigma_fit_s=lat_sig, spread_across_flights_s=spread,
-                     delay_steps=steps, delay_steps_range=[max(lo, 0), hi], on_grid_edge=fit.on_edge,
-                     band_hz=list(fit.band_hz),
-                     definition=("camera-to-command latency: the VO sample a command acts on shows the vehicle "
-                                 "this long before the command's tick (frame arrival quantization included)")),
+        latency=dict(latency_s=cam_lat, effective_latency_s=fit.latency_s, tick_wait_s=wait,
+                     tick_wait_per_flight_s=waits, sigma_s=lat_unc, sigma_fit_s=lat_sig,
+                     spread_across_flights_s=spread, delay_steps=steps, delay_steps_range=[max(lo, 0), hi],
+                     on_grid_edge=fit.on_edge, band_hz=list(fit.band_hz),
+                     definition=("latency_s: camera latency (capture to arrival at the companion) = effective_latency_s "
+                                 "(fitted: capture to the tick whose command acts on the frame) - tick_wait_s (the "
+                                 "mean wait for the next tick, which the study's frame model adds itself); "
+                                 "delay_steps = round(latency_s * rate_hz)")),
         response=dict(tau_s=fit.tau_s, sigma_s=fit.tau_sigma_s,
                       lag=("motor lag tau (m z'' = f, tau f' = u - f)" if control == "thrust"
                            else "velocity loop tau_v (tau_v z'' = u - z')"),
@@ -523,8 +555,9 @@ def profile_toml(res: dict, *, git_rev: str, created: str) -> str:
           ("scale", [float(x) for x in res["envelope"]["scale"]]),
           ("vehicle", res["vehicle_preset"])]
     notes = {"vo_rate_hz": "identified camera rate, frames/s",
-             "delay_steps": (f"latency {lat['latency_s'] * 1e3:.1f} ± {lat['sigma_s'] * 1e3:.1f} ms = "
-                             f"{lat['delay_steps']} ticks (range: ±1 tick at least)"),
+             "delay_steps": (f"camera latency {lat['latency_s'] * 1e3:.1f} ± {lat['sigma_s'] * 1e3:.1f} ms = "
+                             f"{lat['delay_steps']} ticks (range: ±1 tick at least; effective "
+                             f"{lat['effective_latency_s'] * 1e3:.1f} ms with the wait for the tick)"),
              "vo_velocity": "the VO's constant-velocity Kalman filter on the sampled positions",
              "vehicle": f"preset closest in mass ({res['mass_kg']:.3g} kg)"}
     lines = [f"# written by deploy.identify at {git_rev}, {created}; evidence: report.html, identification.json",
@@ -542,6 +575,11 @@ def profile_toml(res: dict, *, git_rev: str, created: str) -> str:
         elif k == "velocity_loop_tau_s":
             note = f"    # ± {r['sigma_s']:.3g} s"
         lines.append(f"{k} = {_toml_value(v)}{note}")
+    if res["control"] == "thrust":
+        hv = [h.get("thrust_offset_n") for h in res["hover"]]
+        lines.append(f"# thrust slope at hover {r['thrust_slope']:.3f} (thrust curve not linear; the study's vehicle "
+                     "has slope 1 and no field for it)")
+        lines.append("# hover thrust offset per flight, N: " + ", ".join(f"{x:+.3g}" for x in hv if x is not None))
     lines.append("")
     lines.append("[vo_noise]                        # per scene distance; metric (x identified scale)")
     for k in ("distance_m", "position_sigma_m", "velocity_sigma_mps", "overestimation_mps", "dropout_rate_per_s",
@@ -609,8 +647,10 @@ def main(argv=None) -> int:
     config["flight_dirs"] = [str(d) for d in dirs]
     prov = write_outputs(res, out, config=config, argv=argv_list)
     lat = res["latency"]
-    log.info("latency %.1f ± %.1f ms = %d ticks (profile %s); lag %.1f ± %.1f ms; camera %.2f fps; -> %s (git %s)",
+    log.info("camera latency %.1f ± %.1f ms = %d ticks (profile %s; effective %.1f ms); lag %.1f ± %.1f ms; "
+             "camera %.2f fps; -> %s (git %s)",
              lat["latency_s"] * 1e3, lat["sigma_s"] * 1e3, lat["delay_steps"], lat["delay_steps_range"],
+             lat["effective_latency_s"] * 1e3,
              res["response"]["tau_s"] * 1e3, res["response"]["sigma_s"] * 1e3, res["camera"]["rate_hz"],
              out / "vehicle_profile.toml", prov["git_rev"])
     for n in res["_noises"]:

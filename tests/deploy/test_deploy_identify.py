@@ -21,7 +21,8 @@ M = 0.42
 
 
 def synthetic_flight(*, latency_s, fps, tau_s=0.02, scale=1.5, sigma_p_m=3e-5, c2=0.0, tail_mps=0.0, seed=0,
-                     spec=F.Excitation(duration_s=12.0, hover_s=3.0), phase_s=0.0013, gain_hf=0.0):
+                     spec=F.Excitation(duration_s=12.0, hover_s=3.0), phase_s=0.0013, gain_hf=0.0, control="thrust",
+                     motor_tau_s=None):
     """A flight of the identification loop on the study's vehicle step (ident_fit's model is the truth):
     frames captured every 1/fps (from phase_s), delivered latency_s later at the next tick; VO position
     z/λ + white noise (metric σ_p); velocity from the VO's own filter plus a one-sided tail sign(v)·Exp(μ);
@@ -30,7 +31,7 @@ def synthetic_flight(*, latency_s, fps, tau_s=0.02, scale=1.5, sigma_p_m=3e-5, c
     from vo.velocity import ConstantVelocityFilter
     rng = np.random.default_rng(seed)
     h = 0.005
-    Phi, Gam = F._substep_matrices("thrust", M, tau_s, h, None)
+    Phi, Gam = F._substep_matrices(control, M, tau_s, h, motor_tau_s)
     n = int(spec.total_s / DT)
     x = np.zeros(3)
     zs, vs, accs = [0.0], [0.0], [0.0]
@@ -53,7 +54,10 @@ def synthetic_flight(*, latency_s, fps, tau_s=0.02, scale=1.5, sigma_p_m=3e-5, c
             t_next += 1.0 / fps
         if z0 is None and np.isfinite(y):
             z0 = y
-        u = F.excitation_signal(t, spec) + ((-0.3 * vz - 0.6 * (y - z0)) if np.isfinite(y) else 0.0)
+        fb = 0.0
+        if z0 is not None:
+            fb = (-0.3 * vz - 0.6 * (y - z0)) if control == "thrust" else -0.6 * (y - z0)
+        u = F.excitation_signal(t, spec) + fb
         for key, v in zip(rows, (t, u, y, vz, new, cap)):
             rows[key].append(v)
         for _ in range(int(round(DT / h))):
@@ -80,6 +84,16 @@ def test_fit_recovers_latency_lag_and_scale(latency_s, fps):
     assert abs(1.0 / fit.gain[0] / 1.5 - 1.0) < 0.03, 1.0 / fit.gain[0]
     assert abs(fit.extra["quadratic"][0]["c2"] - 0.05) < 0.02
     assert abs(int(round(fit.latency_s / DT)) - int(round(eff / DT))) <= 1
+
+
+def test_velocity_mode_fit_recovers_latency_and_loop_lag():
+    spec = F.Excitation(duration_s=12.0, hover_s=3.0, amp_hi=0.1)
+    fl, eff = synthetic_flight(latency_s=0.05, fps=30.0, control="velocity", tau_s=0.1, motor_tau_s=0.02, seed=5,
+                               spec=spec)
+    fit = F.fit_response([fl], dt_s=DT, control="velocity", mass_kg=M, motor_tau_s=0.02, gain_ref_window_s=REF)
+    assert abs(fit.latency_s - eff) < 0.008, (fit.latency_s, eff)
+    assert abs(fit.tau_s / 0.1 - 1) < 0.2, fit.tau_s
+    assert abs(1.0 / fit.gain[0] / 1.5 - 1.0) < 0.03
 
 
 def test_noise_and_tail_recovered():
@@ -166,7 +180,8 @@ def test_sitl_identification_recovers_latency_and_noise(tmp_path):
     ident = json.loads((out / "identification.json").read_text())
     lat = ident["latency"]
     assert abs(lat["delay_steps"] - 7) <= 1, lat
-    assert abs(lat["latency_s"] - 0.0733) < 0.010, lat        # 70 ms + the wait for the next tick (3.3 ms mean)
+    assert abs(lat["latency_s"] - 0.070) < 0.010, lat         # the camera's latency (the wait for the tick taken off)
+    assert abs(lat["effective_latency_s"] - lat["tick_wait_s"] - lat["latency_s"]) < 1e-9
     prof = tomllib.loads((out / "vehicle_profile.toml").read_text())
     lo, hi = prof["scenarios"]["delay_steps"]
     assert lo <= 7 <= hi
