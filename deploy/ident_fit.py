@@ -33,6 +33,10 @@ import numpy as np
 G = 9.81
 
 
+#: high-pass (Hz) of the model response before it is delayed and gain-modulated (below the fit band)
+PRE_HP_HZ = 0.1
+
+
 class IdentError(ValueError):
     """The data cannot support an estimate (the message names the value and what was expected)."""
 
@@ -469,11 +473,14 @@ def _model_columns(u, t_ref, M, dt_s, control, mass_kg, tau, lat_grid, model, qu
     """Model columns for every latency: ``(n_L, n_cols, n_ticks)``, held like the VO: the response to
     ``u`` times each gain-basis column, then (``quadratic``) the response to ``u²`` (a thrust curve
     that is not linear in the command: exact for a quadratic curve, which acts before the motor lag)."""
-    zs = simulate(u, dt_s, control=control, mass_kg=mass_kg, tau_s=tau, **model)
+    # the model's own slow drift (the unknown hover offset integrated twice) is not in the data: take it off
+    # before the gain modulation (a drift times g(t) would leak through the band-pass)
+    sos_pre = _butter_sos(1.0 / model["sim_dt_s"], PRE_HP_HZ, None)
+    zs = zero_phase(simulate(u, dt_s, control=control, mass_kg=mass_kg, tau_s=tau, **model), sos_pre)
     Z = np.stack([delayed(zs, dt_s, L, u.size, sim_dt_s=model["sim_dt_s"], t_ref_s=t_ref) for L in lat_grid])
     cols = Z[:, None, :] * M.T[None]
     if quadratic:
-        zq = simulate(u * u, dt_s, control=control, mass_kg=mass_kg, tau_s=tau, **model)
+        zq = zero_phase(simulate(u * u, dt_s, control=control, mass_kg=mass_kg, tau_s=tau, **model), sos_pre)
         Zq = np.stack([delayed(zq, dt_s, L, u.size, sim_dt_s=model["sim_dt_s"], t_ref_s=t_ref) for L in lat_grid])
         cols = np.concatenate([cols, Zq[:, None, :]], axis=1)
     return cols
@@ -697,7 +704,7 @@ def noise_from_fit(fl: FlightSeries, fit: ResponseFit, index: int, *, dt_s: floa
     sig_hover = robust_sigma(r_pos[hov]) * corr * lam if hov.sum() >= 30 else float("nan")
     # velocity: the VO's filter on the full model positions, at the frames' times
     fi = np.where(np.asarray(fl.new_frame, bool) & ok)[0]
-    model_full = zmod + N @ c
+    model_full = zmod + N @ c                    # drift-free model (pre-high-passed) + the fitted slow terms
     ft = np.asarray(fl.frame_t_s, float)
     ft = np.where(np.isfinite(ft), ft, t)
     v_model = _kf_velocity(model_full[fi], ft[fi], accel_density, meas_sigma)
