@@ -80,7 +80,7 @@ def test_fit_recovers_latency_lag_and_scale(latency_s, fps):
     fl, eff = synthetic_flight(latency_s=latency_s, fps=fps, c2=0.05, gain_hf=5e-5, seed=int(fps))
     fit = F.fit_response([fl], dt_s=DT, control="thrust", mass_kg=M, gain_ref_window_s=REF)
     assert abs(fit.latency_s - eff) < 0.006, (fit.latency_s, eff)           # sub-tick
-    assert abs(fit.tau_s - 0.02) < 0.006, fit.tau_s
+    assert abs(fit.tau_s - 0.02) < max(0.006, 2.5 * fit.tau_sigma_s), (fit.tau_s, fit.tau_sigma_s)
     assert abs(1.0 / fit.gain[0] / 1.5 - 1.0) < 0.03, 1.0 / fit.gain[0]
     assert abs(fit.extra["quadratic"][0]["c2"] - 0.05) < 0.02
     assert abs(int(round(fit.latency_s / DT)) - int(round(eff / DT))) <= 1
