@@ -38,12 +38,35 @@ def test_space_roundtrip_and_bounds(runner):
     assert lp.alpha.shape == (3,) and np.allclose(lp.alpha, LAW.alpha)
 
 
-def test_delay_alpha_model_follows_theory():
-    """α(N) = c α_theory(N + N_lag) falls with delay as eq. 20 does."""
+def _kcr_linear(m, tau, n_delay, h=0.005, dt=0.01):
+    """Exact fixed-gain K_cr/λ of the discrete vertical loop: two Euler substeps of v' = a/m, a' = (u - a)/τ
+    (MuJoCo's filter actuator), velocity measured at the tick and delayed n ticks, u = -K v (no drag)."""
+    def radius(k):
+        n = 3 + n_delay
+        u = np.zeros(n)
+        u[2 + n_delay if n_delay else 1] = -k
+        A = np.eye(n)[:3]
+        p, v, a = np.eye(n)[0], np.eye(n)[1], np.eye(n)[2]
+        for _ in range(2):
+            v = v + h * a / m
+            p = p + h * v
+            a = a + h * (u - a) / tau
+        rows = [p, v, a] + ([np.eye(n)[1]] if n_delay else []) + [np.eye(n)[3 + j] for j in range(n_delay - 1)]
+        return max(abs(np.linalg.eigvals(np.array(rows)))) - 1.0
+    ks = np.linspace(1.0, 120.0, 2400)
+    r = np.array([radius(k) for k in ks])
+    return float(ks[np.argmax(r > 1e-7)])
+
+
+def test_delay_alpha_model_is_the_measured_fixed_gain_boundary():
+    """α_0(N) is MJX's fixed-gain K_cr/λ: it falls with the delay and equals the exact discrete loop with the
+    vehicle's motor lag (which the old closed form α_theory(N + τ/T_s) got 1.45–2.3× wrong at N = 0–1)."""
     tab = tune.alpha_table(config.ScenarioConfig(), 12)
-    assert np.all(np.diff(tab) < 0)
+    assert np.all(np.diff(tab) <= 0) and tab[12] < 0.5 * tab[3]
+    for n in (0, 1, 3):
+        assert math.isclose(tab[n], _kcr_linear(0.42, 0.02, n), rel_tol=0.02), (n, tab[n])
     from diffscale.theory import alpha_prediction
-    assert math.isclose(tab[3], alpha_prediction(mass_kg=0.42, ts_s=0.01, delay_steps=5), rel_tol=1e-12)
+    assert tab[0] > 2.0 * alpha_prediction(mass_kg=0.42, ts_s=0.01, delay_steps=2)
     sp = tune.make_space(config.ScenarioConfig(), LAW, dataclasses.replace(TC, alpha_model="delay"))
     lp = sp.law_params(np.log([1.5, 0.3, 2.0, 1.0, 0.05]), np.array([0, 3]), np)
     assert np.allclose(lp.alpha, 2.0 * tab[[0, 3]])

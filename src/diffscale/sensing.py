@@ -33,7 +33,8 @@ class SensingState(NamedTuple):
     drop_left: jax.Array  # ticks of tracking loss remaining (int)
     kf_x: jax.Array       # [3, 2] velocity filter state (metric position, velocity) per axis
     kf_p: jax.Array       # [3, 3] its covariance per axis (P_pp, P_pv, P_vv)
-    kf_t: jax.Array       # tick of the last filter update
+    kf_t: jax.Array       # capture time of the last filter update, s
+    prev: jax.Array       # [6] true position and velocity at the previous tick (capture interpolation)
 
 
 class FrameModel(NamedTuple):
@@ -51,12 +52,22 @@ def frame_model(scenario) -> FrameModel:
 
 
 def new_frame(fm: FrameModel, tick):
-    """True at ticks where a camera frame is captured (tick 0 always)."""
+    """True at ticks ``t`` where a camera frame was captured in ``((t-1) T_s, t T_s]`` (tick 0 always)."""
     r = fm.frames_per_tick
     if r >= 1.0:
         return tick >= 0
     f = lambda t: jnp.floor(t * r + 1e-6)
     return (tick == 0) | (f(tick) > f(tick - 1))
+
+
+def capture_fraction(fm: FrameModel, tick):
+    """Where in the previous tick interval the frame of tick ``t`` was captured: ``w`` in (0, 1], the capture
+    instant ``(t - 1 + w) T_s`` of frame ``k = floor(t r)`` at ``k / fps`` (1 when every tick has a frame)."""
+    r = fm.frames_per_tick
+    if r >= 1.0:
+        return jnp.ones_like(jnp.asarray(tick, jnp.float32))
+    k = jnp.floor(tick * r + 1e-6)
+    return jnp.clip(k / r - (tick - 1), 0.0, 1.0)
 
 
 def kf_update(x, P, z, dt, q, r):
@@ -83,7 +94,7 @@ def init(ep: EpisodeParams, pos, vel, max_delay: int, fm: FrameModel | None = No
     kf_p = jnp.tile(jnp.array([r, 0.0, 1.0], jnp.float32)[None], (3, 1))
     return SensingState(buf=jnp.tile(sample[None], (max_delay + 1, 1)), held=sample,
                         drop_left=jnp.asarray(0, jnp.int32), kf_x=jnp.stack([pos, vel], axis=-1),
-                        kf_p=kf_p, kf_t=jnp.asarray(0, jnp.int32))
+                        kf_p=kf_p, kf_t=jnp.asarray(0.0, jnp.float32), prev=jnp.concatenate([pos, vel]))
 
 
 def step(ep: EpisodeParams, state: SensingState, tick, pos, vel, *, dt_s: float, fm: FrameModel):
@@ -94,21 +105,28 @@ def step(ep: EpisodeParams, state: SensingState, tick, pos, vel, *, dt_s: float,
     lam_t = ep.scale * jnp.exp(ep.drift_per_s * t)
     n = ep.vel_sigma_mps * jax.random.normal(kn, (3,))
     e = ep.over_mean_mps * jax.random.exponential(ke, (3,))
-    p_meas = pos + ep.pos_sigma_m * jax.random.normal(kp, (3,))
     frame = new_frame(fm, tick)
+    # the frame is captured between the previous tick and this one (a camera is not synchronized with the
+    # control loop): the true state at the capture instant, linearly interpolated
+    w = capture_fraction(fm, tick)
+    t_cap = (tick - 1 + w) * dt_s
+    cur = jnp.concatenate([pos, vel])
+    cap = jnp.where(tick > 0, state.prev + w * (cur - state.prev), cur)
+    pos_c, vel_c = cap[0:3], cap[3:6]
+    p_meas = pos_c + ep.pos_sigma_m * jax.random.normal(kp, (3,))
     kf_x, kf_p, kf_t = state.kf_x, state.kf_p, state.kf_t
     if fm.filter:
-        # the flight VO: positions at the frame times through its constant-velocity filter (metric here:
+        # the flight VO: positions at the capture times through its constant-velocity filter (metric here:
         # the filter is linear and only q/r matters, so filtering before the 1/λ scaling is the same)
-        x1, p1 = kf_update(kf_x, kf_p, p_meas, (tick - kf_t).astype(jnp.float32) * dt_s, fm.kf_q, fm.kf_r)
+        x1, p1 = kf_update(kf_x, kf_p, p_meas, t_cap - kf_t, fm.kf_q, fm.kf_r)
         upd = frame & (state.drop_left == 0) & (tick > 0)
         kf_x = jnp.where(upd, x1, kf_x)
         kf_p = jnp.where(upd, p1, kf_p)
-        kf_t = jnp.where(upd, tick, kf_t)
+        kf_t = jnp.where(upd, t_cap, kf_t)
         v_base = kf_x[:, 1]
     else:
-        v_base = vel
-    v_meas = v_base + n + jnp.sign(vel) * e
+        v_base = vel_c
+    v_meas = v_base + n + jnp.sign(vel_c) * e
     fresh = jnp.concatenate([p_meas / lam_t, v_meas / lam_t, jnp.ones((1,))])
 
     # tracking loss: start with probability rate*dt, duration ~ Exp(mean)
@@ -123,5 +141,5 @@ def step(ep: EpisodeParams, state: SensingState, tick, pos, vel, *, dt_s: float,
     buf = state.buf.at[tick % L].set(out)
     delayed = buf[(tick - ep.delay_steps) % L]
     # before `delay_steps` ticks have passed the delay line still holds the initial sample
-    return (SensingState(buf=buf, held=held, drop_left=drop_left, kf_x=kf_x, kf_p=kf_p, kf_t=kf_t),
+    return (SensingState(buf=buf, held=held, drop_left=drop_left, kf_x=kf_x, kf_p=kf_p, kf_t=kf_t, prev=cur),
             (delayed[0:3], delayed[3:6], delayed[6] > 0.5), lam_t)

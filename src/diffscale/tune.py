@@ -4,9 +4,12 @@ r"""Tuning the estimator law: objective, gradient descent through MJX rollouts, 
 ``config.TUNABLE = (d_thr, p_gain, alpha, k0, decrease_rate_per_s)``; all are positive, so the optimizer
 works on ``θ = log x`` (``x = exp θ``), projected onto a box ``[log lo, log hi]`` per parameter
 (:data:`BOUNDS`) after each step. With ``alpha_model="delay"`` the ``alpha`` slot holds a
-dimensionless factor ``c`` and each episode uses ``α(N) = c · α_theory(N + N_lag)``
-(:func:`alpha_table`, from :func:`diffscale.theory.alpha_prediction`; ``N`` is the link delay, measured
-on the drone from frame timestamps; ``N_lag = round(τ_motor / T_s)`` counts the motor lag as dead time).
+dimensionless factor ``c`` and each episode uses ``α(N) = c · α_0(N)`` (:func:`alpha_table`): ``α_0(N)``
+is the *fixed-gain* critical gain per unit scale of this scenario's closed loop (vehicle, motor lag,
+camera rate, the VO's velocity filter) at a camera-to-command delay of ``N`` control ticks, measured in
+MJX by :mod:`diffscale.twin`; ``c`` absorbs only where the detector fires relative to it. ``N`` is the
+vehicle's identified latency (``deploy.identify``). An earlier closed form, ``α_theory(N + τ_motor/T_s)``,
+counted the motor lag as dead time and was 1.45–2.3× low at N = 0–1 (README, twin agreement).
 
 **Objective** (per episode ``i``, averaged over the scenario distribution):
 
@@ -54,6 +57,8 @@ from .config import TUNABLE, LawConfig, ScenarioConfig, to_dict
 from .montecarlo import (CALIBRATION_SEED_OFFSET, PAPER_D_THR, abs_errors_with_failures, bootstrap_median,
                          fit_alpha, valid_estimates)
 
+# the alpha(N) table covers the tuned delay range plus this many ticks (freeze refuses delays beyond it)
+ALPHA_TABLE_MARGIN = 8
 # box of each parameter (natural units; thrust-mode D_thr in m/s²); alpha's box is for "constant"
 BOUNDS = {"d_thr": (0.1, 20.0), "p_gain": (0.02, 3.0), "alpha": (0.3, 1000.0), "k0": (0.05, 100.0),
           "decrease_rate_per_s": (0.002, 2.0)}
@@ -144,15 +149,42 @@ def seeds(seed: int) -> dict:
 
 # =========================================================================== parameter space
 def alpha_table(scenario: ScenarioConfig, n_max: int) -> np.ndarray:
-    """``α_theory(N + N_lag)`` for ``N = 0..n_max`` (the delay-aware calibration's shape)."""
-    from .theory import alpha_prediction
-    v = scenario.vehicle_config()
-    if scenario.control == "thrust":
-        lag = int(round(v.motor_tau_s / v.ctrl_dt_s))
-        return np.asarray(alpha_prediction(mass_kg=v.mass_kg, ts_s=v.ctrl_dt_s,
-                                           delay_steps=np.arange(n_max + 1) + lag, mode="thrust"), float)
-    return np.asarray(alpha_prediction(ts_s=v.ctrl_dt_s, delay_steps=np.arange(n_max + 1), mode="velocity",
-                                       tau_s=v.velocity_loop_tau_s), float)
+    """``α_0(N)`` for ``N = 0..n_max``: the fixed-gain ``K_cr / λ`` of the scenario's closed loop, noise off,
+    measured in MJX (:func:`diffscale.twin.critical_gain_ratio`; the delay-aware calibration's shape)."""
+    # one measurement covers every caller of a run (tuning range + margin, the wide-delay comparison)
+    return np.array(_alpha_table(_alpha_key(scenario), max(int(n_max), 20))[: int(n_max) + 1])
+
+
+def _alpha_key(scenario: ScenarioConfig) -> ScenarioConfig:
+    """The scenario with everything that does not change the noise-free fixed-gain boundary normalized
+    (one cache entry for the train/val/test/compare variants of a run)."""
+    return dataclasses.replace(scenario, scale=(1.0, 1.0), delay_steps=(0, 0), scene_distance_m=(4.0, 4.0),
+                               duration_s=1.0, vo_noise=None, vo_velocity_noise_mps=0.0, vo_overestimation_mps=0.0,
+                               vo_position_noise_m=0.0, dropout_rate_per_s=0.0, wind_mps=(0.0, 0.0),
+                               vertical_wind_mps=(0.0, 0.0), gust_mps=0.0, scale_drift_per_min=(0.0, 0.0))
+
+
+@functools.lru_cache(maxsize=8)
+def _alpha_table(scenario: ScenarioConfig, n_max: int) -> tuple:
+    from .twin import critical_gain_ratio
+    delays = np.arange(n_max + 1)
+    tab = critical_gain_ratio(scenario, 1.0, delays, 4.0)
+    if not np.all(np.isfinite(tab)):
+        bad = delays[~np.isfinite(tab)].tolist()
+        raise RuntimeError(f"alpha table: no fixed-gain stability boundary found at delay_steps {bad}")
+    # more delay never makes the loop more stable: pool the (~1-2 %) probe errors into a non-increasing table
+    return tuple(float(a) for a in _non_increasing(tab))
+
+
+def _non_increasing(y: np.ndarray) -> np.ndarray:
+    """Least-squares non-increasing fit (pool adjacent violators)."""
+    blocks = []                         # [mean, weight]
+    for v in np.asarray(y, float):
+        blocks.append([v, 1.0])
+        while len(blocks) > 1 and blocks[-2][0] < blocks[-1][0]:
+            (m2, w2), (m1, w1) = blocks.pop(), blocks.pop()
+            blocks.append([(m1 * w1 + m2 * w2) / (w1 + w2), w1 + w2])
+    return np.concatenate([np.full(int(w), m) for m, w in blocks])
 
 
 @dataclass(frozen=True)
@@ -161,7 +193,7 @@ class Space:
     base: LawConfig
     names: tuple
     alpha_model: str
-    table: tuple          # α_theory(N + N_lag) per delay N (delay model)
+    table: tuple          # α_0(N), fixed-gain K_cr/λ per delay N (delay model)
     n_nominal: int = 0    # the delay whose α goes into LawConfig.alpha (delay model)
 
     @property
@@ -210,7 +242,7 @@ class Space:
 
 def make_space(scenario: ScenarioConfig, base: LawConfig, tc: TuneConfig, *, n_max: int | None = None) -> Space:
     n_max = int(scenario.delay_steps[1]) if n_max is None else n_max
-    table = tuple(alpha_table(scenario, n_max + 64).tolist()) if tc.alpha_model == "delay" else ()
+    table = tuple(alpha_table(scenario, n_max + ALPHA_TABLE_MARGIN).tolist()) if tc.alpha_model == "delay" else ()
     n_nom = int(round(0.5 * (scenario.delay_steps[0] + scenario.delay_steps[1])))
     return Space(base=base, names=tuple(tc.tuned), alpha_model=tc.alpha_model, table=table, n_nominal=n_nom)
 
@@ -614,11 +646,13 @@ def tuned_params_doc(scenario: ScenarioConfig, space: Space, theta, metrics: dic
     if space.alpha_model == "delay":
         nat = space.natural(theta)
         doc["alpha_model"] = {"mode": "delay", "c": nat.get("alpha", 1.0),
-                              "alpha_by_delay_steps": [nat.get("alpha", 1.0) * a for a in space.table[:65]],
+                              "alpha_by_delay_steps": [nat.get("alpha", 1.0) * a for a in space.table],
+                              "fixed_gain_alpha_by_delay_steps": list(space.table),
                               "nominal_delay_steps": space.n_nominal,
-                              "note": "alpha(N) = c * alpha_theory(N + N_lag) for a measured delay of N samples "
-                                      "(alpha_by_delay_steps[N]); law.alpha is alpha(nominal_delay_steps), for "
-                                      "a runtime with one constant alpha"}
+                              "note": "alpha(N) = c * alpha_0(N) for a measured delay of N control ticks "
+                                      "(alpha_by_delay_steps[N]); alpha_0(N) = fixed-gain K_cr/lambda of the "
+                                      "tuned scenario's closed loop (diffscale.twin); law.alpha is "
+                                      "alpha(nominal_delay_steps), for a runtime with one constant alpha"}
     if extra:
         doc.update(extra)
     return doc

@@ -7,8 +7,8 @@ the VO's velocity filter, motor lag, the thrust clamp — and not of the detecto
 two simulators (this MJX study and ``deploy``'s CPU MuJoCo + rendered camera + real VO) are compared on
 (``deploy/twin.py`` measures the SITL side), and the one the delay-aware ``α`` model is built from.
 
-One *probe* (the same protocol in both simulators): from hover, a vertical velocity kick of
-``PROBE.kick_mps``, then ``PROBE.test_s`` seconds at gain ``K``; the growth rate (1/s) is the log ratio of the
+One *probe* (the same protocol in both simulators): from hover, a vertical velocity kick (sized by
+:func:`kick_velocity` so that the first command is ``PROBE.kick_fraction`` of the clamp), then ``PROBE.test_s`` seconds at gain ``K``; the growth rate (1/s) is the log ratio of the
 rms true vertical velocity in a late and an early window. ``K_cr`` is where the growth rate crosses zero,
 interpolated linearly in ``log K`` between the two probes around the first sign change of a gain grid.
 """
@@ -23,18 +23,64 @@ from .config import LawConfig, ScenarioConfig, VehicleConfig
 
 
 class Probe(NamedTuple):
-    kick_mps: float = 0.03          # vertical velocity kick at the start of a probe
+    kick_fraction: float = 0.2      # the kick makes the probe's first command this fraction of the clamp u_max
     test_s: float = 2.0             # time at the probe gain after the kick
     early_s: tuple = (0.3, 0.8)     # rms windows after the kick
     late_s: tuple = (1.3, 1.8)
 
 
 PROBE = Probe()
+#: growth value of a probe whose command reached the clamp after the kick: a stable loop's kick response
+#: decays, so a clamp-limited oscillation (whose measured growth would read ~0) is an unstable gain
+CLAMPED = float("inf")
 
 
-def growth_rate(t_s: np.ndarray, vz: np.ndarray, t_kick_s: float, probe: Probe = PROBE) -> float:
-    """Growth rate (1/s) of the vertical oscillation after a kick at ``t_kick_s``: ``log(rms late / rms early)``
-    divided by the time between the windows' centres. Positive = unstable."""
+def clamped(t_s, u, t_kick_s: float, u_max: float, probe: Probe = PROBE):
+    """True where the command reached 98 % of the clamp between the early window and the end of the probe
+    (``u`` [..., ticks])."""
+    t = np.asarray(t_s, float) - t_kick_s
+    m = (t >= probe.early_s[0]) & (t < probe.test_s)
+    return np.max(np.abs(np.asarray(u, float)[..., m]), axis=-1) >= 0.98 * u_max
+
+
+def growth_rate(t_s: np.ndarray, vz: np.ndarray, t_kick_s: float, probe: Probe = PROBE, *, order: int = 8,
+                freq_hz: tuple = (2.0, 45.0)) -> float:
+    """Growth rate (1/s) of the loop's dominant oscillatory mode after a kick at ``t_kick_s``; positive = unstable.
+
+    An autoregressive model of order ``order`` is fitted by least squares to the vertical velocity from
+    ``probe.early_s[0]`` to ``probe.test_s`` after the kick; the growth rate is ``ln|z| / T`` of the complex
+    root with a frequency in ``freq_hz`` whose mode carries most of the signal late in the window (Prony). Unlike an amplitude ratio this also reads a stable
+    loop correctly when VO noise, not the kick, drives the response near the boundary (a noise-driven
+    steady state has an amplitude ratio of 1, i.e. growth 0, at any stable gain)."""
+    t = np.asarray(t_s, float) - t_kick_s
+    vz = np.asarray(vz, float)
+    m = (t >= probe.early_s[0]) & (t < probe.test_s) & np.isfinite(vz)
+    x = vz[m]
+    if len(x) < 4 * order:
+        raise ValueError(f"probe window holds {len(x)} samples (need >= {4 * order})")
+    dt = float(np.median(np.diff(t[m])))
+    x = x - x.mean()
+    X = np.stack([x[order - i - 1: len(x) - i - 1] for i in range(order)], axis=1)
+    a, *_ = np.linalg.lstsq(X, x[order:], rcond=None)
+    roots = np.roots(np.concatenate([[1.0], -a]))
+    f = np.abs(np.angle(roots)) / (2 * np.pi * dt)
+    band = (np.abs(roots.imag) > 1e-9) & (f >= freq_hz[0]) & (f <= freq_hz[1])
+    if not band.any():
+        return float("nan")
+    # Prony: the modes' amplitudes by least squares; an over-fitted AR model has spurious roots that carry
+    # no energy, so take the in-band mode that carries most of the signal in the second half of the window
+    nn = np.arange(len(x))
+    V = np.power(roots[None, :].astype(complex), nn[:, None])
+    c, *_ = np.linalg.lstsq(V, x.astype(complex), rcond=None)
+    late = nn >= len(x) // 2
+    energy = np.abs(c) ** 2 * np.sum(np.abs(V[late]) ** 2, axis=0)
+    i = int(np.argmax(np.where(band, energy, -1.0)))
+    return float(np.log(np.abs(roots[i])) / dt)
+
+
+def amplitude_growth_rate(t_s: np.ndarray, vz: np.ndarray, t_kick_s: float, probe: Probe = PROBE) -> float:
+    """``log(rms late / rms early)`` over the time between the windows' centres (1/s): a cross-check of
+    :func:`growth_rate` for noise-free runs (biased towards 0 when noise drives the response)."""
     t = np.asarray(t_s, float) - t_kick_s
     vz = np.asarray(vz, float)
 
@@ -47,6 +93,14 @@ def growth_rate(t_s: np.ndarray, vz: np.ndarray, t_kick_s: float, probe: Probe =
     return float(np.log(max(rms(probe.late_s), 1e-12) / max(rms(probe.early_s), 1e-12)) / span)
 
 
+def kick_velocity(control: str, gain, scale, u_max: float, probe: Probe = PROBE):
+    """Metric vertical velocity of a probe's kick: thrust mode ``|u| = K v / λ = kick_fraction · u_max``;
+    velocity mode (position feedback) a tenth of ``kick_fraction · u_max`` m/s."""
+    if control == "thrust":
+        return probe.kick_fraction * u_max * np.asarray(scale, float) / np.asarray(gain, float)
+    return 0.1 * probe.kick_fraction * u_max + 0.0 * np.asarray(gain, float)
+
+
 def zero_crossing(gains: np.ndarray, growth: np.ndarray) -> float:
     """Gain of the first negative-to-positive sign change of ``growth`` over increasing ``gains``
     (linear in log K); NaN if the grid does not bracket it."""
@@ -55,8 +109,10 @@ def zero_crossing(gains: np.ndarray, growth: np.ndarray) -> float:
     order = np.argsort(k)
     k, g = k[order], g[order]
     for i in range(len(k) - 1):
-        if np.isfinite(g[i]) and np.isfinite(g[i + 1]) and g[i] <= 0 < g[i + 1]:
-            lk = np.log(k[i]) + (np.log(k[i + 1]) - np.log(k[i])) * (-g[i]) / (g[i + 1] - g[i])
+        if np.isfinite(g[i]) and not np.isnan(g[i + 1]) and g[i] <= 0 < g[i + 1]:
+            # a clamped probe (CLAMPED) has no growth rate: the crossing is then put half-way in log K
+            g1 = g[i + 1] if np.isfinite(g[i + 1]) else max(-g[i], 1e-9)
+            lk = np.log(k[i]) + (np.log(k[i + 1]) - np.log(k[i])) * (-g[i]) / (g1 - g[i])
             return float(np.exp(lk))
     return float("nan")
 
@@ -94,23 +150,27 @@ def probe_growth(scenario: ScenarioConfig, gains, scales, delays, distances, *, 
     if sc.vo_noise is not None and sc.vo_noise.position_sigma_m:
         pos_sigma = np.interp(distances, sc.vo_noise.distance_m, sc.vo_noise.position_sigma_m)
     z = np.zeros(n)
+    kick = kick_velocity(sc.control, gains, scales, env.ls.u_max)
     f32 = lambda a: jnp.asarray(a, jnp.float32)                         # noqa: E731
     ep = ep._replace(scale=f32(scales), delay_steps=jnp.asarray(delays, jnp.int32), scene_distance_m=f32(distances),
                      vel_sigma_mps=f32(vel_sigma if noise else z), over_mean_mps=f32(over if noise else z),
                      pos_sigma_m=f32(pos_sigma if noise else z),
-                     v0_mps=f32(np.stack([z, z, np.full(n, PROBE.kick_mps)], -1)), p0_offset_m=f32(np.zeros((n, 3))))
+                     v0_mps=f32(np.stack([z, z, kick], -1)), p0_offset_m=f32(np.zeros((n, 3))))
     # fixed gain: P = 0, unreachable threshold, alpha = K/λ so that λ' = λ (the horizontal loop is exact)
     lp = L.LawParams(f32(np.full(n, 1e9)), f32(z), f32(gains / scales), f32(gains), f32(z))
     _, tr = rollout.run_batch(env, ep, lp, record=True)
     vz = np.asarray(tr["vz_mps"], float)                                # [n, ticks]
     t = np.arange(vz.shape[1]) * sc.ctrl_dt_s
-    return np.array([growth_rate(t, v, 0.0) for v in vz]).reshape(shape)
+    uz = np.asarray(tr["u_z"], float)
+    g = np.array([growth_rate(t, v, 0.0) for v in vz])
+    g = np.where(clamped(t, uz, 0.0, env.ls.u_max), CLAMPED, g)
+    return g.reshape(shape)
 
 
 def critical_gain_ratio(scenario: ScenarioConfig, scales, delays, distances, *, noise: bool = False, seed: int = 0,
-                        vehicle: VehicleConfig | None = None, guess=None, coarse: int = 28, fine: int = 14) -> np.ndarray:
+                        vehicle: VehicleConfig | None = None, guess=None, coarse: int = 20, fine: int = 10) -> np.ndarray:
     """Fixed-gain ``K_cr / λ`` of the MJX closed loop for each (scale, delay, distance), by a coarse log grid
-    (0.2–5× ``guess``, default the free-body theory) and a fine one (±8 % around the coarse crossing)."""
+    (0.2–4× ``guess``, default the free-body theory) and a fine one (±8 % around the coarse crossing)."""
     from .theory import critical_gain
     scales, delays, distances = np.broadcast_arrays(np.asarray(scales, float), np.asarray(delays, int),
                                                     np.asarray(distances, float))
@@ -118,11 +178,12 @@ def critical_gain_ratio(scenario: ScenarioConfig, scales, delays, distances, *, 
     scales, delays, distances = scales.ravel(), delays.ravel(), distances.ravel()
     veh = vehicle or scenario.vehicle_config()
     if guess is None:
+        tau = veh.velocity_loop_tau_s if scenario.control == "velocity" else 0.0
         guess = np.array([critical_gain(s, mass_kg=veh.mass_kg, ts_s=veh.ctrl_dt_s, delay_steps=int(d),
-                                        mode=scenario.control) for s, d in zip(scales, delays)])
+                                        mode=scenario.control, tau_s=tau) for s, d in zip(scales, delays)])
     guess = np.broadcast_to(np.asarray(guess, float), scales.shape)
     out = np.full(len(scales), np.nan)
-    grid = np.exp(np.linspace(np.log(0.2), np.log(5.0), coarse))
+    grid = np.exp(np.linspace(np.log(0.2), np.log(4.0), coarse))
     k = guess[:, None] * grid[None]
     g = probe_growth(scenario, k, scales[:, None], delays[:, None], distances[:, None], noise=noise, seed=seed,
                      vehicle=vehicle)
