@@ -1,12 +1,14 @@
 """Real cameras for ``fly.py``: OpenCV capture (device index, GStreamer pipeline or video file) and
 the calibration file.
 
-Calibration JSON (pixels): ``{"fx_px", "fy_px", "cx_px", "cy_px", "width_px", "height_px", "dist": [k1, k2,
-p1, p2(, k3)]}`` — the fields of :class:`vo.camera.PinholeCamera`.
+Calibration: the one reader of :mod:`vo.calib` (shared with ``vo.evaluate --calib``): the JSON of
+:class:`vo.camera.PinholeCamera` fields ``{"fx_px", "fy_px", "cx_px", "cy_px", "width_px", "height_px",
+"dist": [k1, k2, p1, p2(, k3)]}``, OpenCV FileStorage YAML/XML, ROS ``camera_info`` YAML, Kalibr camchain,
+EuRoC ``sensor.yaml`` or a plain ``fx, fy, cx, cy, width, height`` YAML/JSON; the file must give the image
+size.
 """
 from __future__ import annotations
 
-import json
 import logging
 from pathlib import Path
 
@@ -14,24 +16,13 @@ log = logging.getLogger(__name__)
 
 
 def load_calibration(path: str | Path):
-    """A ``vo.camera.PinholeCamera`` from a calibration JSON; ValueError naming the bad field."""
-    from vo.camera import PinholeCamera
-    p = Path(path)
-    if not p.is_file():
-        raise ValueError(f"--calib {p}: file does not exist")
-    try:
-        d = json.loads(p.read_text())
-    except json.JSONDecodeError as e:
-        raise ValueError(f"--calib {p}: not valid JSON ({e})") from None
-    need = ("fx_px", "fy_px", "cx_px", "cy_px", "width_px", "height_px")
-    for k in need:
-        if k not in d:
-            raise ValueError(f"--calib {p}: key {k!r} is missing (need {', '.join(need)})")
-    extra = sorted(set(d) - set(need) - {"dist"})
-    if extra:
-        raise ValueError(f"--calib {p}: key {extra[0]!r} is unknown")
-    return PinholeCamera(float(d["fx_px"]), float(d["fy_px"]), float(d["cx_px"]), float(d["cy_px"]),
-                         int(d["width_px"]), int(d["height_px"]), tuple(float(x) for x in d.get("dist", ())))
+    """A ``vo.camera.PinholeCamera`` from a calibration file, read by :func:`vo.calib.read_camera`.
+
+    The file must give the image size (``fly.py`` has no image to take it from). ValueError (a
+    ``vo.io.VOInputError``) naming the file and the bad key.
+    """
+    from vo.calib import read_camera
+    return read_camera(path)
 
 
 class CaptureFrames:

@@ -1,5 +1,5 @@
-"""File I/O: calibration (KITTI P-matrix or JSON/YAML), ground truth (KITTI / TUM), TUM output,
-image folders, atomic writes. Every failure raises :class:`VOInputError` with a one-line message
+"""File I/O: ground truth (KITTI / TUM), trajectory writers (TUM, KITTI), image folders, atomic
+writes (calibration files: :mod:`vo.calib`). Every failure raises :class:`VOInputError` with a one-line message
 naming the file and what was expected."""
 from __future__ import annotations
 
@@ -67,7 +67,8 @@ def list_images(folder) -> list[Path]:
     return files
 
 
-def _read_text(path) -> str:
+def read_text(path) -> str:
+    """The text of ``path``; VOInputError naming the file when it is missing or unreadable."""
     path = Path(path)
     if not path.is_file():
         raise VOInputError(f"file not found: {path}")
@@ -77,65 +78,10 @@ def _read_text(path) -> str:
         raise VOInputError(f"cannot read {path}: {e}") from None
 
 
-def read_calibration(path, width_px: int, height_px: int) -> PinholeCamera:
-    """Camera from a KITTI projection-matrix file or a JSON/YAML with fx, fy, cx, cy.
-
-    KITTI: first non-empty line, 12 numbers (optional ``P0:`` style prefix), ``P = K [R|t]``.
-    JSON/YAML: keys fx, fy, cx, cy, optional width/height and distortion as ``dist`` (list) or
-    k1, k2, p1, p2, k3. ``width_px``/``height_px`` (from the images) are used when absent.
-    """
-    path = Path(path)
-    text = _read_text(path)
-    if path.suffix.lower() in (".json", ".yaml", ".yml"):
-        return _calib_from_mapping(path, text, width_px, height_px)
-    lines = [ln for ln in text.splitlines() if ln.strip()]
-    if not lines:
-        raise VOInputError(f"calibration file is empty: {path}")
-    tokens = lines[0].split()
-    if tokens and tokens[0].endswith(":"):
-        tokens = tokens[1:]
-    try:
-        vals = np.array([float(x) for x in tokens])
-    except ValueError:
-        raise VOInputError(f"calibration {path}: first line is not numeric: {lines[0][:80]!r}") from None
-    if vals.size != 12:
-        raise VOInputError(f"calibration {path}: first line has {vals.size} numbers, expected 12 (3x4 projection matrix)")
-    P = vals.reshape(3, 4)
-    K = P[:, :3]
-    if abs(K[2, 2]) < 1e-12:
-        raise VOInputError(f"calibration {path}: P[2,2] is zero, not a projection matrix")
-    K = K / K[2, 2]
-    try:
-        return PinholeCamera(float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]), width_px, height_px)
-    except ValueError as e:
-        raise VOInputError(f"calibration {path}: {e}") from None
-
-
-def _calib_from_mapping(path, text, width_px, height_px) -> PinholeCamera:
-    try:
-        if path.suffix.lower() == ".json":
-            d = json.loads(text)
-        else:
-            import yaml
-            d = yaml.safe_load(text)
-    except Exception as e:  # parse errors of either format
-        raise VOInputError(f"calibration {path}: cannot parse: {str(e).splitlines()[0]}") from None
-    if not isinstance(d, dict):
-        raise VOInputError(f"calibration {path}: expected a mapping with fx, fy, cx, cy")
-    missing = [k for k in ("fx", "fy", "cx", "cy") if k not in d]
-    if missing:
-        raise VOInputError(f"calibration {path}: missing key(s) {missing}; expected fx, fy, cx, cy")
-    if "dist" in d:
-        dist = tuple(float(x) for x in d["dist"])
-    else:
-        dist = tuple(float(d.get(k, 0.0)) for k in ("k1", "k2", "p1", "p2", "k3"))
-        if not any(dist):
-            dist = ()
-    try:
-        return PinholeCamera(float(d["fx"]), float(d["fy"]), float(d["cx"]), float(d["cy"]),
-                             int(d.get("width", width_px)), int(d.get("height", height_px)), dist)
-    except (ValueError, TypeError) as e:
-        raise VOInputError(f"calibration {path}: {e}") from None
+def read_calibration(path, width_px: int | None = None, height_px: int | None = None) -> PinholeCamera:
+    """Camera from a calibration file: see :func:`vo.calib.read_camera` (the one reader of all formats)."""
+    from vo.calib import read_camera
+    return read_camera(path, width_px, height_px)
 
 
 def _numeric_rows(path, text, ncols: int, what: str) -> np.ndarray:
@@ -158,18 +104,23 @@ def _numeric_rows(path, text, ncols: int, what: str) -> np.ndarray:
 
 def read_gt_kitti(path) -> np.ndarray:
     """KITTI poses: N lines of 12 numbers (camera-to-world 3x4). Returns (N, 3, 4)."""
-    return _numeric_rows(path, _read_text(path), 12, "KITTI ground truth").reshape(-1, 3, 4)
+    return _numeric_rows(path, read_text(path), 12, "KITTI ground truth").reshape(-1, 3, 4)
 
 
 def read_gt_tum(path):
     """TUM trajectory: ``t x y z qx qy qz qw`` lines. Returns (t_s (N,), position (N,3), quat_wxyz (N,4))."""
-    a = _numeric_rows(path, _read_text(path), 8, "TUM ground truth")
+    a = _numeric_rows(path, read_text(path), 8, "TUM ground truth")
     if np.any(np.diff(a[:, 0]) <= 0):
         raise VOInputError(f"TUM ground truth {path}: timestamps are not strictly increasing")
     return a[:, 0], a[:, 1:4], a[:, [7, 4, 5, 6]]
 
 
 def format_tum(t_s, position, quat_wxyz) -> str:
+    """TUM trajectory text (``t tx ty tz qx qy qz qw``; quaternions given as w, x, y, z).
+
+    Stamps are written with 6 decimals (µs, as the TUM tools do), so a ground-truth file and an
+    estimate written here for the same frames carry byte-identical stamps and evo associates them
+    exactly."""
     lines = ["# timestamp tx ty tz qx qy qz qw"]
     for t, p, q in zip(t_s, position, quat_wxyz):
         lines.append(f"{t:.6f} {p[0]:.9f} {p[1]:.9f} {p[2]:.9f} {q[1]:.9f} {q[2]:.9f} {q[3]:.9f} {q[0]:.9f}")
@@ -177,4 +128,5 @@ def format_tum(t_s, position, quat_wxyz) -> str:
 
 
 def format_kitti(poses_3x4) -> str:
+    """KITTI odometry trajectory text: one row-major 3x4 ``[R | t]`` (camera-to-world) per line."""
     return "\n".join(" ".join(f"{v:.9e}" for v in P.ravel()) for P in poses_3x4) + "\n"

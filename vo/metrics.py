@@ -56,3 +56,50 @@ def distribution_summary(x: np.ndarray) -> dict:
     return dict(n=int(len(x)), mean=float(x.mean()), std=float(x.std()), skewness=float(stats.skew(x)),
                 p5=float(np.percentile(x, 5)), p50=float(np.percentile(x, 50)), p95=float(np.percentile(x, 95)),
                 max=float(x.max()))
+
+
+# ---------------------------------------------------------------- relative pose error (as evo_rpe)
+def sim3_apply(s: float, R: np.ndarray, t: np.ndarray, position: np.ndarray, R_wc: np.ndarray):
+    """Apply ``x -> s R x + t`` to positions (N,3) and ``R_wc -> R R_wc`` to orientations (N,3,3)."""
+    return s * position @ R.T + t, R @ R_wc
+
+
+def pairs_by_frames(n: int, delta: int = 1) -> np.ndarray:
+    """Consecutive pairs ``(i, i + delta)`` for i = 0, delta, 2 delta, .. (evo's default, not all pairs)."""
+    ids = np.arange(0, n, delta)
+    return np.stack([ids[:-1], ids[1:]], 1) if len(ids) > 1 else np.zeros((0, 2), int)
+
+
+def pairs_by_path(position: np.ndarray, delta_m: float) -> np.ndarray:
+    """Consecutive pairs whose path length along ``position`` first reaches ``delta_m`` (evo ``--delta_unit m``)."""
+    ids, run = [0], 0.0
+    step = np.linalg.norm(np.diff(position, axis=0), axis=1)
+    for i, d in enumerate(step, start=1):
+        run += float(d)
+        if run >= delta_m:
+            ids.append(i)
+            run = 0.0
+    return np.stack([ids[:-1], ids[1:]], 1) if len(ids) > 1 else np.zeros((0, 2), int)
+
+
+def rpe_translation(gt_pos, gt_R, est_pos, est_R, pairs) -> np.ndarray:
+    """Translation part of the relative pose error per pair (gt units), as evo's ``RPE(translation_part)``.
+
+    .. math:: E_{ij} = (Q_i^{-1} Q_j)^{-1} (P_i^{-1} P_j), \\quad e_{ij} = \\lVert \\mathrm{trans}(E_{ij}) \\rVert
+              = \\lVert R_{P_i}^T (p_j - p_i) - R_{Q_i}^T (q_j - q_i) \\rVert
+
+    (Sturm et al., IROS 2012, eq. 1, with Q ground truth and P the estimate, both camera-to-world).
+    """
+    i, j = pairs[:, 0], pairs[:, 1]
+    d_est = np.einsum("nba,nb->na", est_R[i], est_pos[j] - est_pos[i])
+    d_gt = np.einsum("nba,nb->na", gt_R[i], gt_pos[j] - gt_pos[i])
+    return np.linalg.norm(d_est - d_gt, axis=1)
+
+
+def error_stats(e: np.ndarray) -> dict:
+    """rmse, mean, median, max, n of an error sample (the statistics evo reports)."""
+    e = np.asarray(e, float)
+    if not len(e):
+        return dict(n=0, rmse=float("nan"), mean=float("nan"), median=float("nan"), max=float("nan"))
+    return dict(n=int(len(e)), rmse=float(np.sqrt(np.mean(e ** 2))), mean=float(e.mean()),
+                median=float(np.median(e)), max=float(e.max()))
