@@ -24,6 +24,7 @@ the per-frame remap). Every failure is one :class:`vo.io.VOInputError` line nami
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -142,7 +143,7 @@ def camera_from_mapping(d: dict, where: str, width_px=None, height_px=None, came
     """A camera from a parsed calibration mapping (any of the module docstring's key sets)."""
     if any(k in d for k in NATIVE_KEYS):
         return _native(d, where)
-    cams = sorted(k for k, v in d.items() if isinstance(v, dict) and str(k).startswith("cam"))
+    cams = sorted(k for k, v in d.items() if isinstance(v, dict) and re.fullmatch(r"cam\d+", str(k)))
     if "intrinsics" not in d and cams:
         if camera not in d:
             raise VOInputError(f"{where}: no camera {camera!r} in the camchain (has {', '.join(cams)})")
@@ -283,9 +284,7 @@ def _camera(where, fx, fy, cx, cy, w, h, dist) -> PinholeCamera:
     dist = tuple(float(x) for x in dist)
     if not any(dist):
         dist = ()
-    elif len(dist) == 4 or len(dist) in (5, 8, 12, 14):
-        pass
-    elif len(dist) < 5:
+    elif len(dist) < 5:   # k1 k2 p1 p2 (Kalibr, EuRoC) -> OpenCV's k1 k2 p1 p2 k3: one form per camera
         dist = dist + (0.0,) * (5 - len(dist))
     try:
         return PinholeCamera(float(fx), float(fy), float(cx), float(cy), int(w), int(h), dist)

@@ -191,7 +191,8 @@ def gt_attitudes(seq: Sequence, R_body_cam: np.ndarray, noise_deg: float = 0.0, 
     return out
 
 
-def _write_outputs(out: Path, run: VORun, seq: Sequence, metrics: dict, config: VOConfig, args: dict):
+def write_outputs(out: Path, run: VORun, seq: Sequence, metrics: dict, config: VOConfig, args: dict):
+    """Write every output file of the module docstring for ``run`` on ``seq`` into ``out``."""
     out.mkdir(parents=True, exist_ok=True)
     has_gt = seq.has_gt
     for k in np.unique(run.map_id[run.ok]) if run.ok.any() else []:
@@ -254,7 +255,7 @@ def evaluate_sequence(seq: Sequence, out_dir, config: VOConfig | None = None, at
     metrics["attitude_from_gt"] = dict(enabled=bool(attitude_from_gt), noise_deg=float(attitude_noise_deg),
                                        seed=int(seed))
     metrics["evo"] = EVO_COMMANDS
-    _write_outputs(Path(out_dir), run, seq, metrics, config, args or {})
+    write_outputs(Path(out_dir), run, seq, metrics, config, args or {})
     return metrics
 
 
