@@ -8,12 +8,16 @@ import numpy as np
 import pytest
 
 from vo.camera import PinholeCamera
-from vo.evaluate import main
+from vo.config import VOConfig
+from vo.datasets import load_dataset
+from vo.evaluate import gt_attitudes, main
+from vo.geometry import quat_to_rot, rotvec
 from vo.render import Renderer, corridor_scene, wall_scene
 from vo.sequences import driving_trajectory, hover_trajectory
 from vo.synthetic import write_sequence
 
 REPO = Path(__file__).resolve().parents[2]
+DATA = REPO.parent / "shared" / "data"
 CAM = PinholeCamera.default(320, 240)
 
 
@@ -41,8 +45,13 @@ def _check_outputs(out, n_frames):
     for k in ("frames", "tracked_fraction", "ate_rmse_m", "scale_drift", "fps"):
         assert k in m
     assert m["frames"] == n_frames
-    lines = [ln for ln in (out / "trajectory_tum.txt").read_text().splitlines() if not ln.startswith("#")]
-    assert len(lines) == m["tracked_frames"] and all(len(ln.split()) == 8 for ln in lines)
+    def rows(f):
+        return [ln for ln in (out / f).read_text().splitlines() if not ln.startswith("#")]
+    lines = rows("trajectory_tum.txt")                       # the main map, the frames the metrics use
+    assert len(lines) == m["main_map_frames"] == m["evaluated"]["n"] and all(len(ln.split()) == 8 for ln in lines)
+    per_map = sorted(out.glob("trajectory_map*_tum.txt"))
+    assert len(per_map) == m["maps"] and sum(len(rows(f.name)) for f in per_map) == m["tracked_frames"]
+    assert len(rows("groundtruth_tum.txt")) == n_frames
     assert (out / "trajectory.png").stat().st_size > 1000
     cfg = json.loads((out / "config.json").read_text())
     assert "vo_config" in cfg and cfg["git_rev"] == (out / "git_rev.txt").read_text().strip()
@@ -114,3 +123,48 @@ def test_cli_subprocess_one_line_error(tmp_path):
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 2
     assert r.stderr.strip().startswith("error: image folder not found") and "Traceback" not in r.stderr
+
+
+def _rotation_errors_deg(out):
+    """Angle between each estimated orientation and the ground truth at the same stamp (no alignment)."""
+    est = np.loadtxt(out / "trajectory_tum.txt", ndmin=2)
+    gt = {round(r[0], 6): r for r in np.loadtxt(out / "groundtruth_tum.txt", ndmin=2)}
+    errs = []
+    for r in est:
+        g = gt[round(r[0], 6)]
+        R_e, R_g = quat_to_rot(np.r_[r[7], r[4:7]]), quat_to_rot(np.r_[g[7], g[4:7]])
+        errs.append(np.degrees(np.linalg.norm(rotvec(R_e.T @ R_g))))
+    return np.array(errs)
+
+
+def test_attitude_from_gt_puts_the_output_in_the_world_frame(tmp_path):
+    """With the autopilot's attitude (here ground truth through R_wb = R_wc R_body_cam^T) the VO reports
+    orientations in the ground-truth world frame; without it, in its first camera's frame."""
+    base = ["--dataset", "folder", str(DATA / "euroc_mh01"), "--max-frames", "30"]
+    assert main(base + ["--out", str(tmp_path / "plain")]) == 0
+    assert main(base + ["--out", str(tmp_path / "att"), "--attitude-from-gt"]) == 0
+    m = json.loads((tmp_path / "att" / "metrics.json").read_text())
+    assert m["attitude_from_gt"] == dict(enabled=True, noise_deg=0.0, seed=0) and m["evaluated"]["n"] >= 20
+    assert np.median(_rotation_errors_deg(tmp_path / "att")) < 2.0
+    assert np.median(_rotation_errors_deg(tmp_path / "plain")) > 30.0    # EuRoC cam0 is far from level
+
+
+def test_attitude_noise_is_seeded_with_the_stated_rms():
+    seq = load_dataset(DATA / "tum_fr3_teddy")
+    R_bc = np.asarray(VOConfig().R_body_cam, float)
+    clean = gt_attitudes(seq, R_bc)
+    np.testing.assert_allclose(clean[0], seq.gt_R_wc[0] @ R_bc.T)
+    noisy = [gt_attitudes(seq, R_bc, 1.0, seed) for seed in range(25)]
+    ang = np.degrees([np.linalg.norm(rotvec(n[i] @ clean[i].T)) for n in noisy for i in range(len(clean))])
+    assert np.sqrt(np.mean(ang ** 2)) == pytest.approx(1.0, rel=0.05)      # 3000 draws
+    np.testing.assert_array_equal(gt_attitudes(seq, R_bc, 1.0, 3)[5], noisy[3][5])
+    assert not np.allclose(noisy[3][5], noisy[4][5])
+
+
+def test_folder_form_with_times_txt_accepts_100hz_gt(tmp_path):
+    """--images DIR with times.txt beside it: 100 Hz ground truth vs 30 Hz images is associated, not refused."""
+    d = DATA / "tum_fr3_teddy"
+    assert main(["--images", str(d / "images"), "--calib", str(d / "camera.yaml"), "--gt", str(d / "groundtruth_tum.txt"),
+                 "--gt-format", "tum", "--out", str(tmp_path / "o"), "--max-frames", "20"]) == 0
+    cfg = json.loads((tmp_path / "o" / "config.json").read_text())
+    assert cfg["dataset"]["gt_sync"] == "associate" and cfg["dataset"]["gt_samples"] == 401
