@@ -3,7 +3,8 @@
 Usage::
 
     python -m vo.evaluate --dataset [kitti|tum|euroc|folder] DIR --out OUT [--calib FILE] [--gt FILE]
-        [--t-max-diff 0.02] [--gt-interpolate] [--attitude-from-gt [--attitude-noise-deg X] [--seed S]]
+        [--t-max-diff 0.02] [--gt-interpolate]
+        [--attitude-from-gt [--attitude-noise-deg X] [--attitude-noise-tau-s T] [--seed S]]
         [--config vo_config.json] [--max-frames N]
     python -m vo.evaluate --images DIR --calib FILE --gt FILE --gt-format kitti|tum --out OUT [--rate-hz 10] ...
 
@@ -19,7 +20,9 @@ hold one pose per image (its stamps are used) and KITTI stamps are ``index / --r
 ``--attitude-from-gt`` feeds ``MonocularVO.process(..., attitude=R_wb)`` the ground-truth orientation,
 as the autopilot's IMU attitude would be in flight: ``R_wb = R_wc @ R_body_cam.T`` (``R_body_cam`` of
 the VO config). ``--attitude-noise-deg X`` perturbs every frame independently by a rotation whose
-vector is Gaussian with RMS angle X degrees (seeded by ``--seed``). Frames without ground truth get none.
+vector is Gaussian with RMS angle X degrees (seeded by ``--seed``); ``--attitude-noise-tau-s T`` makes
+it a slowly drifting error of correlation time T s, as an autopilot's attitude error is (see
+:func:`gt_attitudes`). Frames without ground truth get none.
 
 Outputs in ``--out`` (each written atomically; nothing is written when the input is refused):
 
@@ -172,21 +175,33 @@ def plot_trajectory(run: VORun, gt_pos: np.ndarray, title: str = ""):
     return fig
 
 
-def gt_attitudes(seq: Sequence, R_body_cam: np.ndarray, noise_deg: float = 0.0, seed: int = 0) -> list:
+def gt_attitudes(seq: Sequence, R_body_cam: np.ndarray, noise_deg: float = 0.0, seed: int = 0,
+                 noise_tau_s: float = 0.0) -> list:
     """Body-to-world attitude per frame from ground truth (None where none), optionally perturbed.
 
-    ``R_wb = R_wc @ R_body_cam.T``; the noise is ``Exp(w) R_wb`` with ``w ~ N(0, (X/√3)² I)`` rad, so
-    the RMS perturbation angle is ``noise_deg``.
+    ``R_wb = R_wc @ R_body_cam.T``; the noise is ``Exp(w_k) R_wb`` with ``w_k`` Gaussian of per-axis std
+    ``noise_deg / √3`` (so the RMS perturbation angle is ``noise_deg``): independent per frame when
+    ``noise_tau_s`` is 0, else a first-order Gauss-Markov process of correlation time ``noise_tau_s``
+    (``w_k = a w_{k-1} + √(1 - a²) σ n_k``, ``a = exp(-Δt / τ)``), closer to an autopilot's attitude
+    error, which drifts slowly rather than jumping every frame.
     """
     if not noise_deg >= 0:
         raise VOInputError(f"--attitude-noise-deg {noise_deg}: expected >= 0")
+    if not noise_tau_s >= 0:
+        raise VOInputError(f"--attitude-noise-tau-s {noise_tau_s}: expected >= 0")
     if not seq.has_gt.any():
         raise VOInputError(f"--attitude-from-gt: sequence {seq.name} has no ground truth")
     rng = np.random.default_rng(seed)
     sigma = np.radians(noise_deg) / np.sqrt(3)
-    out = []
-    for R_wc, ok in zip(seq.gt_R_wc, seq.has_gt):
-        w = rng.normal(0.0, sigma, 3) if sigma > 0 else np.zeros(3)
+    out, w, t_prev = [], None, None
+    for t, R_wc, ok in zip(seq.t_s, seq.gt_R_wc, seq.has_gt):
+        n = rng.normal(0.0, sigma, 3)
+        if w is None or noise_tau_s == 0:
+            w = n
+        else:
+            a = np.exp(-(t - t_prev) / noise_tau_s)
+            w = a * w + np.sqrt(1 - a * a) * n
+        t_prev = t
         out.append(rodrigues(w) @ R_wc @ R_body_cam.T if ok else None)
     return out
 
@@ -232,7 +247,8 @@ EVO_COMMANDS = dict(
 
 
 def evaluate_sequence(seq: Sequence, out_dir, config: VOConfig | None = None, attitude_from_gt: bool = False,
-                      attitude_noise_deg: float = 0.0, seed: int = 0, args: dict | None = None) -> dict:
+                      attitude_noise_deg: float = 0.0, seed: int = 0, attitude_noise_tau_s: float = 0.0,
+                      args: dict | None = None) -> dict:
     """Run the VO over ``seq`` and write metrics, trajectories, ground truth, plot and config to ``out_dir``."""
     if seq.camera is None:
         raise VOInputError(f"no camera calibration found for {seq.info.get('dir', seq.name)}: pass --calib FILE")
@@ -241,8 +257,8 @@ def evaluate_sequence(seq: Sequence, out_dir, config: VOConfig | None = None, at
         raise VOInputError(f"calibration size {seq.camera.width_px}x{seq.camera.height_px} != image size "
                            f"{first.shape[1]}x{first.shape[0]}")
     config = config or VOConfig()
-    att = (gt_attitudes(seq, np.asarray(config.R_body_cam, float), attitude_noise_deg, seed) if attitude_from_gt
-           else [None] * len(seq.images))
+    att = (gt_attitudes(seq, np.asarray(config.R_body_cam, float), attitude_noise_deg, seed, attitude_noise_tau_s)
+           if attitude_from_gt else [None] * len(seq.images))
     vo = MonocularVO(seq.camera, config)
 
     def frames():
@@ -253,7 +269,7 @@ def evaluate_sequence(seq: Sequence, out_dir, config: VOConfig | None = None, at
     gt_R = seq.gt_R_wc if seq.has_gt.any() else None
     metrics = compute_metrics(run, seq.gt_position_m, gt_R)
     metrics["attitude_from_gt"] = dict(enabled=bool(attitude_from_gt), noise_deg=float(attitude_noise_deg),
-                                       seed=int(seed))
+                                       noise_tau_s=float(attitude_noise_tau_s), seed=int(seed))
     metrics["evo"] = EVO_COMMANDS
     write_outputs(Path(out_dir), run, seq, metrics, config, args or {})
     return metrics
@@ -292,6 +308,8 @@ def main(argv=None) -> int:
     p.add_argument("--gt-interpolate", action="store_true", help="interpolate ground truth instead of associating")
     p.add_argument("--attitude-from-gt", action="store_true", help="give the VO the ground-truth attitude (IMU)")
     p.add_argument("--attitude-noise-deg", type=float, default=0.0, help="RMS attitude noise, degrees")
+    p.add_argument("--attitude-noise-tau-s", type=float, default=0.0,
+                   help="correlation time of the attitude noise, s (0 = independent per frame)")
     p.add_argument("--seed", type=int, default=0, help="seed of the attitude noise")
     p.add_argument("--config", help="JSON file of VOConfig overrides")
     p.add_argument("--max-frames", type=int, default=None)
@@ -305,7 +323,8 @@ def main(argv=None) -> int:
                 cfg = VOConfig.from_dict(json.loads(Path(a.config).read_text()))
             except (OSError, json.JSONDecodeError) as e:
                 raise VOInputError(f"--config {a.config}: {e}") from None
-        att = dict(attitude_from_gt=a.attitude_from_gt, attitude_noise_deg=a.attitude_noise_deg, seed=a.seed)
+        att = dict(attitude_from_gt=a.attitude_from_gt, attitude_noise_deg=a.attitude_noise_deg, seed=a.seed,
+                   attitude_noise_tau_s=a.attitude_noise_tau_s)
         if a.dataset:
             if a.images or a.gt_format:
                 raise VOInputError("--dataset replaces --images/--gt-format: give one form, not both")

@@ -144,7 +144,7 @@ def test_attitude_from_gt_puts_the_output_in_the_world_frame(tmp_path):
     assert main(base + ["--out", str(tmp_path / "plain")]) == 0
     assert main(base + ["--out", str(tmp_path / "att"), "--attitude-from-gt"]) == 0
     m = json.loads((tmp_path / "att" / "metrics.json").read_text())
-    assert m["attitude_from_gt"] == dict(enabled=True, noise_deg=0.0, seed=0) and m["evaluated"]["n"] >= 20
+    assert m["attitude_from_gt"] == dict(enabled=True, noise_deg=0.0, noise_tau_s=0.0, seed=0) and m["evaluated"]["n"] >= 20
     assert np.median(_rotation_errors_deg(tmp_path / "att")) < 2.0
     assert np.median(_rotation_errors_deg(tmp_path / "plain")) > 30.0    # EuRoC cam0 is far from level
 
@@ -159,6 +159,15 @@ def test_attitude_noise_is_seeded_with_the_stated_rms():
     assert np.sqrt(np.mean(ang ** 2)) == pytest.approx(1.0, rel=0.05)      # 3000 draws
     np.testing.assert_array_equal(gt_attitudes(seq, R_bc, 1.0, 3)[5], noisy[3][5])
     assert not np.allclose(noisy[3][5], noisy[4][5])
+    # correlated (autopilot-like) error: the same RMS angle, but it drifts instead of jumping every frame
+    slow = [gt_attitudes(seq, R_bc, 1.0, seed, noise_tau_s=2.0) for seed in range(25)]
+    ang_s = np.degrees([np.linalg.norm(rotvec(n[i] @ clean[i].T)) for n in slow for i in range(len(clean))])
+    assert np.sqrt(np.mean(ang_s ** 2)) == pytest.approx(1.0, rel=0.2)
+
+    def step_rms(runs):   # RMS frame-to-frame change of the error rotation, degrees
+        return np.sqrt(np.mean([np.degrees(np.linalg.norm(rotvec((n[i] @ clean[i].T).T @ n[i + 1] @ clean[i + 1].T))) ** 2
+                                for n in runs for i in range(len(clean) - 1)]))
+    assert step_rms(noisy) > 1.2 and step_rms(slow) < 0.3     # white: sqrt(2) deg; tau 2 s at 30 Hz: ~0.13 deg
 
 
 def test_folder_form_with_times_txt_accepts_100hz_gt(tmp_path):
