@@ -210,9 +210,14 @@ def write_outputs(out: Path, run: VORun, seq: Sequence, metrics: dict, config: V
     """Write every output file of the module docstring for ``run`` on ``seq`` into ``out``."""
     out.mkdir(parents=True, exist_ok=True)
     has_gt = seq.has_gt
+    written = set()
     for k in np.unique(run.map_id[run.ok]) if run.ok.any() else []:
         m = run.ok & (run.map_id == k)
+        written.add(f"trajectory_map{k}_tum.txt")
         atomic_write_text(out / f"trajectory_map{k}_tum.txt", format_tum(run.t_s[m], run.position[m], run.quaternion[m]))
+    for stale in out.glob("trajectory_map*_tum.txt"):    # an earlier run's maps would read as this run's
+        if stale.name not in written:
+            stale.unlink()
     main = run.main_map_mask()
     atomic_write_text(out / "trajectory_tum.txt", format_tum(run.t_s[main], run.position[main], run.quaternion[main]))
     if has_gt.any():

@@ -89,7 +89,9 @@ def test_per_map_files_and_main_map_only(tmp_path, evo_home):
     seq = load_dataset(DATA / "kitti_07")
     run = _two_map_run(seq)
     m = compute_metrics(run, seq.gt_position_m, seq.gt_R_wc)
+    (tmp_path / "trajectory_map7_tum.txt").write_text("# an earlier run's map\n")
     write_outputs(tmp_path, run, seq, m, VOConfig(), {})
+    assert sorted(f.name for f in tmp_path.glob("trajectory_map*")) == ["trajectory_map0_tum.txt", "trajectory_map1_tum.txt"]
     assert m["maps"] == 2 and m["main_map_frames"] == 55
     assert m["evaluated"]["map_id"] == 1 and m["evaluated"]["frame_ranges"] == [[45, 99]]
     assert m["scale_m_per_unit"] == pytest.approx(2.0, rel=0.01) and 0.003 < m["ate_rmse_m"] < 0.03
