@@ -14,13 +14,14 @@ Layouts (``DIR`` is the folder given to ``vo.evaluate --dataset [KIND] DIR``):
   poses are ``T_WC = T_WB · T_BS``. The images stay distorted: the camera carries the coefficients and
   :class:`vo.odometry.MonocularVO` undistorts every frame with ``cv2.remap`` before tracking.
 * ``folder`` — ``DIR/images/`` (sorted names = time order), ``DIR/times.txt`` (one stamp a line, or TUM
-  monoVO ``id t exposure`` rows), a TUM ground-truth file at any rate (``groundtruth_tum.txt``,
+  monoVO ``id t exposure`` rows; without it, image names that are stamps in s or ns), a TUM ground-truth file at any rate (``groundtruth_tum.txt``,
   ``groundtruth.txt`` or ``--gt``), a camera file (``camera.yaml`` .., or ``--calib``): the layout of
   ``shared/data``.
 
 Ground truth is brought to the image stamps by TUM ``associate.py``'s rule (greedy one-to-one pairs by
 smallest ``|dt|``, kept when ``|dt| < t_max_diff``, default 0.02 s) or, with ``interpolate``, by linear
-position / slerp rotation between the two samples around the stamp when both are within ``t_max_diff``.
+position / slerp rotation between the two samples around the stamp when both are within ``t_max_diff``
+(a sample within 1 µs of the stamp is taken as it is).
 Every image stays in the sequence (the VO needs them all); frames without ground truth carry NaN and
 are left out of the metrics. Errors: :class:`vo.io.VOInputError`, one line naming file and value.
 """
@@ -37,6 +38,7 @@ from vo.geometry import quat_to_rot
 from vo.io import VOInputError, list_images, read_gt_kitti, read_gt_tum, read_text
 
 KINDS = ("kitti", "tum", "euroc", "folder")
+EXACT_S = 1e-6     # stamps this close are the same instant (TUM files carry µs)
 CAMERA_FILES = ("camera.yaml", "camera.yml", "camera.json", "calib.yaml", "calib.yml", "calib.json", "calib.txt")
 # TUM RGB-D colour cameras as published by TUM (file_formats, "intrinsic camera calibration"); d0..d4 = OpenCV order
 TUM_CAMERAS = {"freiburg1": (517.3, 516.5, 318.6, 255.3, (0.2624, -0.9531, -0.0054, 0.0026, 1.1633)),
@@ -127,16 +129,18 @@ def sync_ground_truth(t_img, t_gt, pos, R, t_max_diff: float = 0.02, interpolate
     p_out, R_out = no_ground_truth(n)
     if interpolate:
         k = np.clip(np.searchsorted(t_gt, t_img, side="right") - 1, 0, len(t_gt) - 1)
-        exact = np.isclose(t_gt[k], t_img, rtol=0, atol=1e-9)
         k1 = np.minimum(k + 1, len(t_gt) - 1)
+        near = np.where(np.abs(t_gt[k1] - t_img) < np.abs(t_gt[k] - t_img), k1, k)
+        exact = np.abs(t_gt[near] - t_img) <= EXACT_S       # same stamp up to the µs of a TUM file
         ok = exact | ((t_gt[k] <= t_img) & (t_img - t_gt[k] < t_max_diff) & (t_gt[k1] - t_img < t_max_diff)
                       & (k1 > k))
         idx = np.flatnonzero(ok)
-        a = np.where(exact[idx], 0.0, (t_img[idx] - t_gt[k[idx]]) / np.maximum(t_gt[k1[idx]] - t_gt[k[idx]], 1e-12))
-        p_out[idx] = (1 - a[:, None]) * pos[k[idx]] + a[:, None] * pos[k1[idx]]
+        k, k1 = np.where(exact, near, k)[idx], np.where(exact, near, k1)[idx]
+        a = np.where(exact[idx], 0.0, (t_img[idx] - t_gt[k]) / np.maximum(t_gt[k1] - t_gt[k], 1e-12))
+        p_out[idx] = (1 - a[:, None]) * pos[k] + a[:, None] * pos[k1]
         if len(idx):
-            R_out[idx] = _slerp(R[k[idx]], R[k1[idx]], a)
-        dt = np.minimum(np.abs(t_img[idx] - t_gt[k[idx]]), np.abs(t_gt[k1[idx]] - t_img[idx]))
+            R_out[idx] = _slerp(R[k], R[k1], a)
+        dt = np.minimum(np.abs(t_img[idx] - t_gt[k]), np.abs(t_gt[k1] - t_img[idx]))
         mode = "interpolate"
     else:
         idx, ib = associate(t_img, t_gt, t_max_diff)
@@ -172,6 +176,21 @@ def read_times(path) -> np.ndarray:
     if not len(t):
         raise VOInputError(f"times {path}: no stamps")
     _check_increasing(t, f"times {path}")
+    return t
+
+
+def stamps_from_names(images) -> np.ndarray | None:
+    """Stamps from file names that are stamps (TUM ``1341841873.441849.png``: s, with a decimal point;
+    EuRoC ``1403636592763555584.png``: ns, >= 16 digits), or None when any name is not one (``000000.png``)."""
+    stems = [Path(p).stem for p in images]
+    if not all((s.isdigit() and len(s) >= 16) or ("." in s) for s in stems):
+        return None     # frame counters (000000.png) are not stamps
+    try:
+        t = np.array([int(s) * 1e-9 if s.isdigit() else float(s) for s in stems])
+    except ValueError:
+        return None
+    if len(t) < 1 or np.any(np.diff(t) <= 0) or not np.all(np.isfinite(t)):
+        return None
     return t
 
 
@@ -356,15 +375,16 @@ def read_folder(folder, calib=None, gt=None, t_max_diff=0.02, interpolate=False,
     img_dir = Path(images_dir) if images_dir else (d / "images" if (d / "images").is_dir() else d)
     images = list_images(img_dir)
     times = _first_existing(d / "times.txt", img_dir / "times.txt", img_dir.parent / "times.txt")
-    if times is None:
-        raise VOInputError(f"folder {d}: no times.txt (one image stamp a line) beside the images")
-    t = read_times(times)
-    if len(t) != len(images):
+    t = read_times(times) if times is not None else stamps_from_names(images)
+    if t is None:
+        raise VOInputError(f"folder {d}: no times.txt (one image stamp a line) beside the images, and the image "
+                           f"names ({images[0].name} ..) are not stamps")
+    if times is not None and len(t) != len(images):
         raise VOInputError(f"folder {d}: {times} has {len(t)} stamps but {img_dir} has {len(images)} images")
     camera, cam_src = _camera_or_none(d, calib)
     gt_file = _first_existing(gt, d / "groundtruth_tum.txt", d / "groundtruth.txt")
     return _with_gt(d.name, "folder", images, t, camera, gt_file, t_max_diff, interpolate,
-                    dict(images=str(img_dir), times=str(times), calib=cam_src))
+                    dict(images=str(img_dir), times=str(times) if times else "image file names", calib=cam_src))
 
 
 READERS = dict(kitti=read_kitti, tum=read_tum, euroc=read_euroc, folder=read_folder)
@@ -405,9 +425,10 @@ def load_images_and_gt(images_dir, calib, gt, gt_format: str, rate_hz: float = 1
                        interpolate: bool = False) -> Sequence:
     """The ``--images --calib --gt --gt-format`` form.
 
-    Stamps come from ``times.txt`` beside (or in) the image folder when there is one; then TUM ground
-    truth at any rate is associated to them. Without it a TUM file must hold one pose per image (its
-    stamps are used) and KITTI stamps are ``index / rate_hz``.
+    Stamps come from ``times.txt`` beside (or in) the image folder when there is one, else from the
+    file names when they are stamps (:func:`stamps_from_names`); then TUM ground truth at any rate is
+    associated to them. Without either a TUM file must hold one pose per image (its stamps are used)
+    and KITTI stamps are ``index / rate_hz``.
     """
     images = list_images(images_dir)
     img_dir = Path(images_dir)
@@ -416,10 +437,11 @@ def load_images_and_gt(images_dir, calib, gt, gt_format: str, rate_hz: float = 1
         raise VOInputError(f"--rate-hz {rate_hz}: expected > 0")
     w, h = _image_size(images[0])
     camera = read_camera(calib, w, h)
-    t = read_times(times) if times is not None else None
-    if t is not None and len(t) != len(images):
+    t = read_times(times) if times is not None else stamps_from_names(images)
+    if times is not None and len(t) != len(images):
         raise VOInputError(f"{times} has {len(t)} stamps but the image folder {img_dir} has {len(images)} images")
-    info = dict(images=str(img_dir), times=str(times) if times else None, calib=str(calib), gt=str(gt),
+    info = dict(images=str(img_dir), times=str(times) if times else ("image file names" if t is not None else None),
+                calib=str(calib), gt=str(gt),
                 gt_format=gt_format)
     if gt_format == "kitti":
         P = read_gt_kitti(gt)

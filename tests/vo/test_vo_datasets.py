@@ -250,3 +250,27 @@ def test_folder_errors_name_the_file(tmp_path):
         detect_kind(d / "images")
     with pytest.raises(VOInputError, match="dataset kind 'kiti'"):
         load_dataset(d, "kiti")
+
+
+@pytest.mark.parametrize("name", ["tum_fr3_teddy", "euroc_mh01"])
+def test_stamps_from_image_names_without_times_txt(name, tmp_path):
+    """TUM names images by seconds, EuRoC by nanoseconds: a bare image folder + TUM file needs no times.txt."""
+    imgs, t, _ = _shared(name)
+    d = tmp_path / "imgs"
+    d.mkdir()
+    for p in imgs[:12]:
+        (d / p.name).write_bytes(p.read_bytes())
+    src = DATA / name
+    seq = load_images_and_gt(d, src / "camera.yaml", src / "groundtruth_tum.txt", "tum", t_max_diff=0.02)
+    np.testing.assert_allclose(seq.t_s, t[:12], atol=1e-6)
+    assert seq.info["times"] == "image file names" and seq.has_gt.all()
+    interp = load_dataset(d, "folder", calib=src / "camera.yaml", gt=src / "groundtruth_tum.txt", interpolate=True)
+    assert interp.info["gt_sync"] == "interpolate" and interp.has_gt.all()
+    # interpolated and associated poses agree to the motion over the association gap (< 5 ms at < 1 m/s)
+    assert np.abs(interp.gt_position_m - seq.gt_position_m).max() < 0.005
+
+
+def test_frame_counter_names_are_not_stamps(tmp_path):
+    from vo.datasets import stamps_from_names
+    assert stamps_from_names([tmp_path / f"{i:06d}.png" for i in range(3)]) is None
+    assert stamps_from_names([tmp_path / "1.5.png", tmp_path / "1.2.png"]) is None    # not increasing
