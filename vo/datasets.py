@@ -225,9 +225,10 @@ def _first_existing(*paths):
     return next((Path(p) for p in paths if p is not None and Path(p).exists()), None)
 
 
-def _camera_or_none(folder: Path, calib):
+def _camera_or_none(folder: Path, calib, first_image):
+    """The camera of ``--calib`` or of a camera file in ``folder`` (image size from the first image if absent)."""
     f = Path(calib) if calib else _first_existing(*(folder / n for n in CAMERA_FILES))
-    return (read_camera(f), str(f)) if f else (None, None)
+    return (read_camera(f, *_image_size(first_image)), str(f)) if f else (None, None)
 
 
 def _with_gt(name, kind, images, t, camera, gt_file, t_max_diff, interpolate, info):
@@ -291,7 +292,7 @@ def read_tum(folder, calib=None, gt=None, t_max_diff=0.02, interpolate=False) ->
         raise VOInputError(f"TUM {rgb}: listed image not found: {missing}")
     t = np.array(t)
     _check_increasing(t, f"TUM {rgb}")
-    camera, cam_src = _camera_or_none(d, calib)
+    camera, cam_src = _camera_or_none(d, calib, images[0])
     if camera is None:
         fr = next((k for k in TUM_CAMERAS if k in d.name.lower()), None)
         if fr is not None:
@@ -330,7 +331,7 @@ def read_euroc(folder, calib=None, gt=None, t_max_diff=0.02, interpolate=False) 
         raise VOInputError(f"EuRoC {sensor}: cannot parse: {str(e).splitlines()[0]}") from None
     if not isinstance(sd, dict):
         raise VOInputError(f"EuRoC {sensor}: expected a mapping")
-    camera = read_camera(calib) if calib else camera_from_mapping(sd, f"calibration {sensor}")
+    camera = read_camera(calib, *_image_size(images[0])) if calib else camera_from_mapping(sd, f"calibration {sensor}")
     T_BS = euroc_matrix(sd, "T_BS", sensor)
     info = dict(images=str(cam / "data.csv"), calib=str(calib or sensor), T_BS=T_BS.tolist())
     if gt is not None:
@@ -381,7 +382,7 @@ def read_folder(folder, calib=None, gt=None, t_max_diff=0.02, interpolate=False,
                            f"names ({images[0].name} ..) are not stamps")
     if times is not None and len(t) != len(images):
         raise VOInputError(f"folder {d}: {times} has {len(t)} stamps but {img_dir} has {len(images)} images")
-    camera, cam_src = _camera_or_none(d, calib)
+    camera, cam_src = _camera_or_none(d, calib, images[0])
     gt_file = _first_existing(gt, d / "groundtruth_tum.txt", d / "groundtruth.txt")
     return _with_gt(d.name, "folder", images, t, camera, gt_file, t_max_diff, interpolate,
                     dict(images=str(img_dir), times=str(times) if times else "image file names", calib=cam_src))

@@ -131,6 +131,8 @@ WRITERS = {
     "opencv.xml": _opencv,
     "ros_calibration.yaml": lambda p: p.write_text(ROS_CALIBRATION),
     "ros_camera_info.yaml": lambda p: p.write_text(ROS_CAMERA_INFO),
+    "ros2_camera_info.yaml": lambda p: p.write_text(ROS_CAMERA_INFO.replace("\nD:", "\nd:").replace("\nK:", "\nk:")
+                                                    .replace("\nR:", "\nr:").replace("\nP:", "\np:")),
     "kalibr-camchain.yaml": lambda p: p.write_text(KALIBR_CAMCHAIN),
     "sensor.yaml": lambda p: p.write_text(EUROC_SENSOR),
 }
@@ -201,3 +203,14 @@ def test_bad_file_one_line_naming_file_and_key(name, content, expect, tmp_path):
 def test_missing_file(tmp_path):
     with pytest.raises(VOInputError, match=f"file not found: {tmp_path / 'none.yaml'}"):
         load_calibration(tmp_path / "none.yaml")
+
+
+def test_evaluate_cli_reports_the_bad_key(tmp_path, capsys):
+    from vo.evaluate import main
+    bad = tmp_path / "cam.yaml"
+    bad.write_text(ROS_CALIBRATION.replace(f"data: {K9}", f"data: {K9[:8]}"))
+    d = DATA / "euroc_mh01"
+    assert main(["--dataset", str(d), "--calib", str(bad), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f"error: calibration {bad}: key 'camera_matrix' has 8 numbers, expected 9"]
+    assert not (tmp_path / "o").exists()
