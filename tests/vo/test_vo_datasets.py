@@ -274,3 +274,21 @@ def test_frame_counter_names_are_not_stamps(tmp_path):
     from vo.datasets import stamps_from_names
     assert stamps_from_names([tmp_path / f"{i:06d}.png" for i in range(3)]) is None
     assert stamps_from_names([tmp_path / "1.5.png", tmp_path / "1.2.png"]) is None    # not increasing
+
+
+def test_euroc_radtan_distortion_reaches_the_vo(tmp_path):
+    """EuRoC cam0 is strongly barrel-distorted (k1 = -0.28): the coefficients read from camera.yaml must reach
+    the VO (which undistorts every frame). Measured on 60 frames with the ground-truth attitude: ATE 0.005 m
+    with them, 0.11 m when the same file has them removed."""
+    src = DATA / "euroc_mh01" / "camera.yaml"
+    plain = tmp_path / "no_distortion.yaml"
+    plain.write_text("".join(ln + "\n" for ln in src.read_text().splitlines()
+                             if ln.split(":")[0] not in ("dist", "k1", "k2", "p1", "p2", "k3", "distortion_model")))
+    assert read_camera(plain).dist == () and len(read_camera(src).dist) == 5
+    ate = {}
+    for name, calib in (("radtan", src), ("none", plain)):
+        out = tmp_path / name
+        assert main(["--dataset", str(DATA / "euroc_mh01"), "--calib", str(calib), "--out", str(out),
+                     "--max-frames", "60", "--attitude-from-gt"]) == 0
+        ate[name] = json.loads((out / "metrics.json").read_text())["ate_rmse_m"]
+    assert ate["radtan"] < 0.3 * ate["none"], ate
