@@ -427,7 +427,7 @@ def fit_response(flights: list, *, dt_s: float, control: str, mass_kg: float,
     tau_hat, lat_hat, cov = _refine(total, ft, fl_, i, j)
     # χ² surface: Δχ² = 1 is one sigma; the flight residuals are correlated over ~1/bw_frac frames,
     # which n_eff accounts for in s2
-    g_hat, g_sig, rmse, curves, gts, quad, zmodel = [], [], [], [], [], [], []
+    g_hat, g_sig, rmse, curves, gts, quad, zmodel, zconst = [], [], [], [], [], [], [], []
     for fi, (fl, (sos, hold, sel, Q, yp)) in enumerate(zip(flights, preps)):
         u = np.asarray(fl.u, float)
         M = _gain_basis(fl.t_s, gain_terms)
@@ -458,6 +458,8 @@ def fit_response(flights: list, *, dt_s: float, control: str, mass_kg: float,
         quad.append(dict(c2=float(c[-1] / g) if quadratic else 0.0,
                          c2_sigma=float(math.sqrt(max(cov_c[-1, -1], 0.0)) / abs(g)) if quadratic else 0.0))
         zmodel.append((cols.T @ c))                                      # unfiltered model, VO units, held
+        # the same with one constant gain (the reference g): the VO's amplitude response then counts as VO error
+        zconst.append(g * cols[0] * (1.0 / M[hold][:, 0]) + (c[-1] * cols[-1] if quadratic else 0.0))
     return ResponseFit(latency_s=float(lat_hat), latency_sigma_s=float(math.sqrt(max(cov[1, 1], 0.0))),
                        tau_s=float(tau_hat), tau_sigma_s=float(math.sqrt(max(cov[0, 0], 0.0))),
                        gain=g_hat, gain_sigma=g_sig, rmse=rmse, sse_grid=total_c, tau_grid=tau_grid_s,
@@ -465,7 +467,7 @@ def fit_response(flights: list, *, dt_s: float, control: str, mass_kg: float,
                        n_eff=float(n_eff.sum()),
                        extra=dict(per_flight_sse=sse_c, per_flight_s2=s2, grid_min=(int(ic), int(jc)), fine_sse=total,
                                   fine_tau_grid=ft, fine_latency_grid=fl_, model=model, gain_curves=curves, gain_t=gts,
-                                  quadratic=quad, model_vo=zmodel,
+                                  quadratic=quad, model_vo=zmodel, model_vo_const_gain=zconst,
                                   gain_terms=gain_terms))
 
 
@@ -645,8 +647,13 @@ def thrust_slope_from_curvature(c2_per_n: float, hover_thrust_n: float) -> float
 
 def noise_from_fit(fl: FlightSeries, fit: ResponseFit, index: int, *, dt_s: float, control: str, mass_kg: float,
                    accel_density: float, meas_sigma: float, hover_from_s: float | None = None,
-                   hp_hz: float = 0.3, trim_s: float = 1.0, thrust_slope: float = 1.0) -> NoiseEstimate:
+                   hp_hz: float = 0.3, trim_s: float = 1.0, thrust_slope: float = 1.0,
+                   chirp_window_s: tuple | None = None) -> NoiseEstimate:
     """Metric VO noise of flight ``index`` of ``fit`` from its residuals (× λ̂ = s/g, ``s`` = ``thrust_slope``).
+
+    Inside ``chirp_window_s`` (s from the window start) the model has one constant gain (g at low
+    frequency): the VO's amplitude response against frequency (the fitted ``g(t)``) is then part of the VO
+    error there, as it is against ground truth; outside it (plain damping, hover) the fitted ``g(t)``.
 
     Position: residual of the VO position against the fitted model, high-passed at ``hp_hz`` only
     (white noise keeps ~all its power; the same filter on white noise gives the correction), its
@@ -677,7 +684,13 @@ def noise_from_fit(fl: FlightSeries, fit: ResponseFit, index: int, *, dt_s: floa
     sel = np.asarray(fl.new_frame, bool) & ok & (t >= t[0] + trim_s) & (t <= t[-1] - trim_s)
     N = _nuisance(frame_ref_times(fl))
     # nuisance coefficients from the high-passed data, applied unfiltered to rebuild the full model
-    zmod = fit.extra["model_vo"][index]                  # the fitted model (g(t), u² term), VO units, held
+    # the fitted model with one constant gain (g at low frequency) and the u² term, VO units, held: the VO's
+    # amplitude response (the fitted g(t)) is part of its error, as it is against ground truth
+    zmod = np.asarray(fit.extra["model_vo"][index], float).copy()
+    if chirp_window_s is not None:
+        tr_ = np.asarray(fl.t_s, float) - fl.t_s[0]
+        inside = (tr_ >= chirp_window_s[0]) & (tr_ <= chirp_window_s[1])
+        zmod[inside] = np.asarray(fit.extra["model_vo_const_gain"][index], float)[inside]
     yf = zero_phase(yh, sos)
     zf = zero_phase(zmod, sos)
     Nf = zero_phase(N, sos, axis=0)

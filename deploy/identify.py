@@ -443,7 +443,8 @@ def analyse(dirs, *, envelope_distances=(2.0, 7.0), envelope_scale=(0.3, 5.0)) -
         hover_from = i["t0_s"] + exc["settle_s"] + exc["duration_s"] if exc else None
         n = F.noise_from_fit(f, fit, k, dt_s=dt, control=control, mass_kg=mass,
                              accel_density=voc["velocity_process_accel"], meas_sigma=voc["velocity_meas_sigma"],
-                             hover_from_s=hover_from, thrust_slope=thrust_slope)
+                             hover_from_s=hover_from, thrust_slope=thrust_slope,
+                             chirp_window_s=((exc["settle_s"], exc["settle_s"] + exc["duration_s"]) if exc else None))
         noises.append(n)
     hov = [F.hover_offset(f, n.scale, dt_s=dt, mass_kg=mass, control=control, thrust_slope=thrust_slope)
            for f, n in zip(flights, noises)]

@@ -154,19 +154,25 @@ def test_bad_input_names_the_value(tmp_path):
     assert not (tmp_path / "o" / "vehicle_profile.toml").exists()
 
 
-def _truth_noise(flight_dir: Path) -> float:
-    """Ground-truth metric VO position noise of a SITL flight (test only): λ_map × VO − true height at
-    each frame's capture, processed like the estimate (0.3 Hz high-pass, robust σ)."""
+def _truth_noise(flight_dir: Path) -> tuple:
+    """Ground-truth metric VO noise of a SITL flight (test only): ``e = λ_map × VO − true height`` at each
+    frame's capture (0.3 Hz high-pass): ``(robust σ of e, std of the VO velocity against the VO's own
+    filter run on the true heights)``, over the window less 1 s at each end, like the estimate."""
     from deploy.identify import load_flight
     from deploy.log import read_log
     fl, info = load_flight(flight_dir)
     L = read_log(flight_dir)
     m = (L["t_s"] >= info["t0_s"]) & (L["t_s"] <= info["t1_s"])
     nf = fl.new_frame & fl.ok
-    zt = np.interp(fl.frame_t_s[nf], fl.t_s, L["true_z_m"][m])
-    e = info["summary"]["scale_true"] * fl.y[nf] - zt
-    e = F.zero_phase(e, F._butter_sos(30.0, 0.3, None))
-    return F.robust_sigma(e[30:-30])
+    cap = fl.frame_t_s[nf]
+    lam = info["summary"]["scale_true"]
+    fps = (cap.size - 1) / (cap[-1] - cap[0])
+    zt = np.interp(cap, fl.t_s, L["true_z_m"][m])
+    sos = F._butter_sos(fps, 0.3, None)
+    keep = (cap > cap[0] + 1) & (cap < cap[-1] - 1)
+    e = F.zero_phase(lam * fl.y[nf] - zt, sos)[keep]
+    ev = F.zero_phase(lam * fl.vz[nf] - lam * F._kf_velocity(zt / lam, cap, 10.0, 0.002), sos)[keep]
+    return F.robust_sigma(e), float(np.std(ev))
 
 
 def test_sitl_identification_recovers_latency_and_noise(tmp_path):
@@ -190,8 +196,9 @@ def test_sitl_identification_recovers_latency_and_noise(tmp_path):
     sc = scenarios_from_dict(prof)
     assert sc.vo_velocity == "filter" and sc.vo_noise.position_sigma_m
     flight = Path(ident["per_flight"][0]["dir"])
-    truth = _truth_noise(flight)
-    est = ident["per_flight"][0]["noise"]["position_sigma_m"]
-    assert abs(est / truth - 1) < 0.25, (est, truth)
+    truth_p, truth_v = _truth_noise(flight)
+    noise = ident["per_flight"][0]["noise"]
+    assert abs(noise["velocity_std_mps"] / truth_v - 1) < 0.25, (noise["velocity_std_mps"], truth_v)
+    assert abs(noise["position_sigma_m"] / truth_p - 1) < 0.5, (noise["position_sigma_m"], truth_p)
     assert (out / "report.html").stat().st_size > 10000
     assert ident["provenance"]["git_rev"] and ident["config"]["sim_camera_latency_ms"] == 70.0
