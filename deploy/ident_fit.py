@@ -788,10 +788,12 @@ def fit_noise_law(distance_m, sigma) -> dict:
 
 def hover_offset(fl: FlightSeries, scale: float, *, dt_s: float, mass_kg: float, control: str,
                  thrust_slope: float = 1.0) -> dict:
-    """Thrust needed beyond the nominal hover, in command units (N): the vehicle's mean acceleration over
-    the window is ``m Δv / T`` (VO velocity × λ̂), so ``b = m Δv / (T s) − mean(u + (s − 1) u² / (s T_h))``
-    with ``s`` the thrust slope (the quadratic term's mean thrust). Velocity mode: the mean VO velocity
-    against the mean command. Nonzero: the hover setting (or the thrust curve) is not the nominal one."""
+    """Thrust the vehicle needed beyond the nominal hover setting, in command units (N): with the mean
+    acceleration ``a = Δv / T`` over the window (VO velocity × λ̂), the thrust slope ``s`` and the u² term,
+    ``b = mean(u) + (s − 1) mean(u²) / (s T_h) − m a / s`` (positive: the hover setting gives too little
+    thrust, e.g. battery sag). Coarse: the loop's slow transient after the chirp enters through ``Δv``.
+    Velocity mode: the mean VO velocity against the mean command. Nonzero: the hover setting (or the
+    thrust curve) is not the nominal one."""
     u = np.asarray(fl.u, float)
     t = np.asarray(fl.t_s, float)
     vz = np.asarray(fl.vz, float) * scale
@@ -801,7 +803,7 @@ def hover_offset(fl: FlightSeries, scale: float, *, dt_s: float, mass_kg: float,
     if control == "thrust":
         th = mass_kg * G
         s = float(thrust_slope)
-        b = float(mass_kg * dv / (T * s) - np.mean(u + (s - 1.0) * u * u / (s * th)))
+        b = float(np.mean(u + (s - 1.0) * u * u / (s * th)) - mass_kg * dv / (T * s))
         return dict(thrust_offset_n=b, thrust_offset_fraction_of_hover=b / th, mean_command=float(np.mean(u)),
                     mean_acceleration_mps2=dv / T)
     return dict(velocity_offset_mps=float(np.nanmean(vz) - np.mean(u)), mean_command=float(np.mean(u)))

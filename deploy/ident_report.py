@@ -170,7 +170,7 @@ FIGURES = (("latency_fit.png", _fig_latency, "Latency fit"), ("response_fit.png"
            ("residuals.png", _fig_residuals, "Residual histograms and the tail"))
 
 
-def write_report(res: dict, out, *, provenance: dict) -> Path:
+def write_report(res: dict, out, *, provenance: dict, config: dict | None = None) -> Path:
     """Write the PNGs and ``report.html`` into ``out`` (atomically); returns the report path."""
     import matplotlib
     matplotlib.use("Agg")
@@ -193,15 +193,18 @@ def write_report(res: dict, out, *, provenance: dict) -> Path:
         b64 = base64.b64encode(buf.getvalue()).decode()
         parts.append(f"<h2>{html.escape(title)}</h2><img src=\"data:image/png;base64,{b64}\" alt=\"{name}\">")
     lat, r = res["latency"], res["response"]
-    rows = "".join(
-        f"<tr><td>{p['scene_distance_m']:g}</td><td>{p['fit'].get('latency_s', float('nan')) * 1e3:.1f} ± "
-        f"{p['fit'].get('latency_sigma_s', float('nan')) * 1e3:.1f}</td><td>{p['fit'].get('tau_s', float('nan')) * 1e3:.1f}</td>"
-        f"<td>{p['noise']['scale']:.4g}</td><td>{p['camera']['rate_hz']:.2f}</td>"
-        f"<td>{p['noise']['position_sigma_m'] * 1e3:.3g}</td><td>{p['noise']['velocity_std_mps'] * 1e3:.3g}</td>"
-        f"<td>{p['noise']['velocity_extra_sigma_mps'] * 1e3:.3g}</td><td>{p['noise']['overestimation_raw_mps'] * 1e3:.3g}"
-        f" ± {p['noise']['overestimation_se_mps'] * 1e3:.2g}</td><td>{p['noise']['dropout_rate_per_s']:.3g}</td>"
-        f"<td>{html.escape(str(p['ended_by']))}</td></tr>"
-        for p in res["per_flight"])
+    def _row(p):
+        n, fit = p["noise"], p["fit"]
+        return (f"<tr><td>{p['scene_distance_m']:g}</td><td>{fit.get('latency_s', float('nan')) * 1e3:.1f} ± "
+                f"{fit.get('latency_sigma_s', float('nan')) * 1e3:.1f}</td><td>{fit.get('tau_s', float('nan')) * 1e3:.1f}</td>"
+                f"<td>{n['scale']:.4g}</td><td>{p['camera']['rate_hz']:.2f}</td>"
+                f"<td>{n['position_sigma_m'] * 1e3:.3g} / {n['position_sigma_hover_m'] * 1e3:.3g}</td>"
+                f"<td>{n['velocity_std_mps'] * 1e3:.3g} / {n['velocity_std_hover_mps'] * 1e3:.3g}</td>"
+                f"<td>{n['velocity_from_position_mps'] * 1e3:.3g}</td><td>{n['position_sigma_velocity_equiv_m'] * 1e3:.3g}</td>"
+                f"<td>{n['velocity_extra_sigma_mps'] * 1e3:.3g}</td><td>{n['overestimation_raw_mps'] * 1e3:.3g}"
+                f" ± {n['overestimation_se_mps'] * 1e3:.2g}</td><td>{n['dropout_rate_per_s']:.3g}</td>"
+                f"<td>{html.escape(str(p['ended_by']))}</td></tr>")
+    rows = "".join(_row(p) for p in res["per_flight"])
     hov = "; ".join(f"{h.get('thrust_offset_n', h.get('velocity_offset_mps', float('nan'))):+.4g}" for h in res["hover"])
     doc = f"""<!doctype html><html><head><meta charset="utf-8"><title>vehicle identification</title>
 <style>body{{font-family:sans-serif;max-width:1200px;margin:auto}} td,th{{padding:2px 8px;text-align:right}}
@@ -217,13 +220,20 @@ img{{max-width:100%}} pre{{background:#f4f4f4;padding:8px}}</style></head><body>
 <li><b>{html.escape(r['lag'])}</b>: {r['tau_s'] * 1e3:.1f} ± {r['sigma_s'] * 1e3:.1f} ms
  (study motor_tau_s {r['study_motor_tau_s']})</li>
 <li><b>hover offset</b> per flight (N, or m/s): {hov}</li>
+<li><b>thrust slope at hover</b>: {r.get('thrust_slope', float('nan')):.3f} (from the u² term: {html.escape(str(r.get('thrust_slope_model', '')))})</li>
+<li>camera latency = effective {lat['effective_latency_s'] * 1e3:.1f} ms − mean wait for the tick {lat['tick_wait_s'] * 1e3:.1f} ms</li>
 </ul>
-<table><tr><th>d, m</th><th>L, ms</th><th>τ, ms</th><th>λ̂</th><th>fps</th><th>σ_p, mm</th><th>σ_v, mm/s</th>
+<table><tr><th>d, m</th><th>L eff., ms</th><th>τ, ms</th><th>λ̂</th><th>fps</th><th>σ_p all / hover, mm</th>
+<th>σ_v all / hover, mm/s</th><th>filter of white σ_p, mm/s</th><th>σ_p white-equivalent, mm</th>
 <th>extra σ_v</th><th>μ, mm/s</th><th>dropouts/s</th><th>ended by</th></tr>{rows}</table>
+<p>Per flight: its own fit (L is the effective latency, with the wait for the tick). σ_v is the VO velocity against
+the VO's own filter run on the fitted model; "filter of white σ_p" is what that filter makes of white position
+noise of σ_p, and the white-equivalent σ_p the white position noise that would give the measured σ_v: the VO's
+position noise is correlated from frame to frame when σ_v is below the filter's value.</p>
 {''.join(parts)}
 <h2>vehicle_profile.toml</h2><pre>{html.escape((out / 'vehicle_profile.toml').read_text()
                                               if (out / 'vehicle_profile.toml').exists() else '')}</pre>
-<h2>resolved config</h2><pre>{html.escape(json.dumps(provenance, indent=1))}</pre>
+<h2>provenance and resolved config</h2><pre>{html.escape(json.dumps(dict(provenance=provenance, config=config), indent=1, default=str))}</pre>
 </body></html>"""
     p = out / "report.html"
     write_text_atomic(p, doc)

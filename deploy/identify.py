@@ -177,6 +177,10 @@ def build_parser() -> argparse.ArgumentParser:
                                                                "N per VO unit/s")
     ap.add_argument("--gain-kp", type=float, default=0.6, help="vertical VO position gain: N (thrust) or 1/s "
                                                                "(velocity) per VO unit")
+    ap.add_argument("--profile-position-noise", choices=("measured", "velocity-equivalent"), default="measured",
+                    help="[vo_noise] position_sigma_m: the measured VO position noise (default), or the white noise "
+                         "whose VO-filter velocity noise is the measured VO velocity noise (the VO's position noise is "
+                         "correlated frame to frame, so the filter of the measured σ_p overstates the velocity noise)")
     ap.add_argument("--jobs", type=int, default=1, help="SITL flights in parallel (default 1)")
     # the vehicle / camera / SITL flags of deploy/fly.py, taken over from its parser
     for a in fly_parser()._actions:
@@ -514,14 +518,19 @@ def _closest_preset(mass_kg: float) -> str:
     return min(VEHICLE_PRESETS, key=lambda k: abs(math.log(VEHICLE_PRESETS[k].mass_kg / mass_kg)))
 
 
-def _noise_table(res: dict) -> dict:
+def _noise_table(res: dict, position_noise: str = "measured") -> dict:
     """``[vo_noise]`` columns: one row per distance (flights at the same distance averaged)."""
     by = {}
     for n in res["_noises"]:
         by.setdefault(round(n.distance_m, 6), []).append(n)
     d = sorted(by)
     col = lambda f: [float(np.mean([f(n) for n in by[x]])) for x in d]     # noqa: E731
-    return dict(distance_m=d, position_sigma_m=col(lambda n: n.position_sigma_m),
+    pos = (lambda n: n.position_sigma_m) if position_noise == "measured" else \
+        (lambda n: n.position_sigma_velocity_equiv_m)
+    return dict(distance_m=d, position_sigma_m=col(pos), position_sigma_measured_m=col(lambda n: n.position_sigma_m),
+                position_sigma_velocity_equiv_m=col(lambda n: n.position_sigma_velocity_equiv_m),
+                velocity_std_mps=col(lambda n: n.velocity_std_mps),
+                velocity_from_position_mps=col(lambda n: n.velocity_from_position_mps),
                 velocity_sigma_mps=col(lambda n: n.velocity_extra_sigma_mps),
                 overestimation_mps=col(lambda n: n.overestimation_mps),
                 dropout_rate_per_s=col(lambda n: n.dropout_rate_per_s),
@@ -542,10 +551,10 @@ def _toml_value(v) -> str:
     raise TypeError(f"no TOML for {v!r}")
 
 
-def profile_toml(res: dict, *, git_rev: str, created: str) -> str:
+def profile_toml(res: dict, *, git_rev: str, created: str, position_noise: str = "measured") -> str:
     """The vehicle profile: a scenario TOML (``[scenarios]``, ``[vehicle]``, ``[vo_noise]``)."""
     lat = res["latency"]
-    nt = _noise_table(res)
+    nt = _noise_table(res, position_noise)
     sc = [("control", res["control"]), ("rate_hz", float(res["rate_hz"])),
           ("vo_rate_hz", round(res["camera"]["rate_hz"], 2)),
           ("delay_steps", [int(x) for x in lat["delay_steps_range"]]),
@@ -585,11 +594,17 @@ def profile_toml(res: dict, *, git_rev: str, created: str) -> str:
     lines.append("[vo_noise]                        # per scene distance; metric (x identified scale)")
     for k in ("distance_m", "position_sigma_m", "velocity_sigma_mps", "overestimation_mps", "dropout_rate_per_s",
               "dropout_duration_s"):
-        note = {"position_sigma_m": "1-sigma VO position noise",
+        note = {"position_sigma_m": ("1-sigma VO position noise" if position_noise == "measured" else
+                                     "white-equivalent: gives the measured VO velocity noise through the filter"),
                 "velocity_sigma_mps": "extra velocity noise beyond what the filter makes of position noise",
                 "overestimation_mps": "one-sided tail mean (0: not significant)"}.get(k)
         lines.append(f"{k} = {_toml_value([float(x) for x in nt[k]])}" + (f"    # {note}" if note else ""))
     lines.append("latency_s = 0.0                   # the latency is in delay_steps")
+    fmt = lambda v: ", ".join(f"{x:.3g}" for x in v)       # noqa: E731
+    lines.append(f"# measured VO velocity noise, m/s: {fmt(nt['velocity_std_mps'])}; the filter of white "
+                 f"position_sigma_m gives {fmt(nt['velocity_from_position_mps'])}")
+    lines.append(f"# position noise: measured {fmt(nt['position_sigma_measured_m'])} m, white-equivalent for the "
+                 f"velocity {fmt(nt['position_sigma_velocity_equiv_m'])} m (--profile-position-noise)")
     return "\n".join(lines) + "\n"
 
 
@@ -600,7 +615,8 @@ def _jsonable(res: dict) -> dict:
 def write_outputs(res: dict, out: Path, *, config: dict, argv) -> dict:
     from diffscale.io import provenance, write_json_atomic, write_text_atomic
     prov = provenance(config, argv)
-    text = profile_toml(res, git_rev=prov["git_rev"], created=prov["created"])
+    text = profile_toml(res, git_rev=prov["git_rev"], created=prov["created"],
+                        position_noise=config.get("profile_position_noise", "measured"))
     import tomllib
     try:
         tomllib.loads(text)
@@ -617,7 +633,7 @@ def write_outputs(res: dict, out: Path, *, config: dict, argv) -> dict:
     doc = dict(_jsonable(res), config=config, provenance=prov, profile_toml=text)
     write_json_atomic(out / "identification.json", doc)
     from deploy import ident_report
-    ident_report.write_report(res, out, provenance=prov)
+    ident_report.write_report(res, out, provenance=prov, config=config)
     return prov
 
 
