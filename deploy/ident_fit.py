@@ -1,27 +1,39 @@
 """Vehicle identification from flight logs: pure numpy estimation functions (used by ``deploy.identify``).
 
-Nothing here reads a file or ground truth; every function takes arrays from one flight's log and
-returns numbers (unit-tested on synthetic signals with known latency, lag and noise in
+Nothing here reads a file or ground truth; every function takes arrays from one flight's log and returns
+numbers (tested on synthetic flights with known latency, lag, scale and noise in
 ``tests/deploy/test_deploy_identify.py``).
 
-Model of the vertical channel (one control tick ``dt``; ``u[k]`` is the command applied over
-``[t_k, t_k+1)``, the VO sample logged at tick ``k`` shows the position at ``t_a − L`` where ``t_a``
-is the arrival tick of the newest frame and ``L`` the camera-to-command latency):
+**Response model** (:func:`simulate`): the study's own vertical vehicle step as MuJoCo integrates it
+(``integrator="Euler"`` at ``sim_dt_s``: the force uses the activation at the start of the step, the
+``filter`` activation ``act += h (u − act)/τ``, then ``v += h a``, ``z += h v``): thrust mode ``m z'' = f``
+through the motor lag ``τ``; velocity mode the autopilot's loop ``τ_v z'' = u − z'`` through the motor lag.
+The latency found is therefore what the study's vehicle model lacks. ``u[k]`` is the command sent at tick
+``k`` (held over the tick).
 
-* thrust mode: ``m z'' = f``, ``τ f' = u − f`` (``u`` thrust offset from hover, N; ``τ`` motor lag),
-* velocity mode: ``τ_v z'' = u − z'`` (``u`` the commanded vertical velocity, m/s; ``τ_v`` the
-  autopilot's velocity loop),
+**Measurement model**: the VO position of the frame held at tick ``k`` is
 
-discretized exactly (zero-order hold, matrix exponential) and evaluated at any sub-tick delay.
-The VO position is ``y = g·z(t_a − L) + slow terms + noise`` with ``g = 1/λ`` (VO units per metre).
-:func:`fit_response` band-passes model and VO identically (zero-phase Butterworth; the cubic
-polynomial that absorbs the unknown initial state, thrust offset and battery drift is projected
-out after the same filter) and minimizes the residual over a grid of ``(τ, L)`` with ``g`` solved
-in closed form; the minimum is refined by a quadratic fit of the 3×3 neighbourhood, whose Hessian
-gives the uncertainty. Fitting in *position* keeps the VO's constant-velocity Kalman filter
-(``vo/velocity.py``) and its lag out of the latency. :func:`noise_from_fit` turns the residuals
-into metric noise (× λ̂): position σ_p, the velocity noise the VO filter makes of it and any extra,
-the one-sided over-estimation tail of the study's model ``v_meas = v + N(0, σ²) + sign(v)·Exp(μ)``.
+.. math:: y_k = g(t_k) z(t^{ref}_k - L) + q z_{u^2}(t^{ref}_k - L) + p_3(t^{ref}_k) + n_k
+
+with ``t_ref`` the frame's arrival tick corrected by its capture stamp's jitter (:func:`frame_ref_times`:
+the stamps' own offset never enters, so ``L`` stays a response estimate), ``g(t)`` a slowly varying gain
+(Legendre series in time; the chirp maps time to frequency, so it absorbs the VO's amplitude response and
+leaves the *phase* to ``L`` and ``τ``), ``z_{u²}`` the response to ``u²`` (a thrust curve quadratic in the
+command acts before the motor lag: ignoring it biases the phase), ``p_3`` a cubic of slow terms (initial
+state, hover-thrust offset, battery drift). :func:`fit_response` band-passes model and VO identically
+(zero-phase Butterworth) and minimizes the residual over a coarse then a fine grid of ``(τ, L)`` with the
+linear coefficients solved in closed form per grid point, jointly over flights (each its own ``g``, ``q``:
+each VO map has its own scale). Estimates and 1-sigma come from the profile likelihood of each parameter,
+the residual variance counted over the frames' integrated autocorrelation time. Fitting in *position*
+keeps the VO's constant-velocity Kalman filter (``vo/velocity.py``) and its lag out of the latency.
+
+**Scale**: ``g = s/λ`` with ``s`` the thrust slope at hover; for a curve quadratic through zero flown
+by a mixer linear through zero and hover (PX4 ``THR_MDL_FAC``-like) the slope follows from the fitted
+curvature ``q/g`` (:func:`thrust_slope_from_curvature`), giving the metric scale λ̂ = s/g.
+
+**Noise** (:func:`noise_from_fit`): metric (× λ̂) position residual, its robust σ; the VO velocity against
+the VO's own filter run on the model, what that filter makes of white σ_p and any extra; the one-sided
+tail of the study's model ``v_meas = v + N(0, σ²) + sign(v)·Exp(μ)``; dropouts.
 """
 from __future__ import annotations
 
@@ -660,8 +672,8 @@ def noise_from_fit(fl: FlightSeries, fit: ResponseFit, index: int, *, dt_s: floa
     robust σ. Velocity: the VO velocity against the VO's own filter run on the model positions; the
     part a white σ_p would give through that filter is subtracted (in variance) from the symmetric
     part, the rest is ``velocity_extra_sigma_mps``. Tail: ``μ = mean(r_v·sign(v))`` (``v`` the model's
-    metric velocity, noise-free; ticks with |v| > 0.1 σ), reported when above 2 standard errors. Dropouts: VO-lost events
-    per second of the window and their mean length.
+    metric velocity, noise-free; ticks with |v| > 0.1 σ), reported when above 2 standard errors.
+    Dropouts: VO-lost events per second of the window and their mean length.
     """
     rate = 1.0 / dt_s
     g = fit.gain[index]
@@ -809,19 +821,6 @@ def hover_offset(fl: FlightSeries, scale: float, *, dt_s: float, mass_kg: float,
     return dict(velocity_offset_mps=float(np.nanmean(vz) - np.mean(u)), mean_command=float(np.mean(u)))
 
 
-def dropouts(t_s, ok) -> tuple:
-    """``(events per second, mean duration s)`` of VO-lost runs."""
-    ok = np.asarray(ok, bool)
-    t = np.asarray(t_s, float)
-    lost = ~ok
-    starts = np.flatnonzero(lost & ~np.r_[False, lost[:-1]])
-    ends = np.flatnonzero(lost & ~np.r_[lost[1:], False])
-    dt = float(np.median(np.diff(t))) if t.size > 1 else 0.0
-    dur = (ends - starts + 1) * dt
-    T = t[-1] - t[0] + dt if t.size else float("nan")
-    return float(starts.size / T), float(dur.mean()) if dur.size else 0.0
-
-
 # --------------------------------------------------------------------------- controller safety
 
 def closed_loop_peak(kv: float, kp: float, scale: float, *, control: str, mass_kg: float, tau_s: float, dt_s: float,
@@ -838,7 +837,6 @@ def closed_loop_peak(kv: float, kp: float, scale: float, *, control: str, mass_k
     n = int(duration_s / dt_s)
     x = np.array([0.0, 0.0, 0.01])
     zhist = [0.01]
-    lag = int(round(latency_s / sim_dt_s))
     period = 1.0 / camera_rate_hz
     k_frame = 0
     p_hat = v_hat = 0.0
@@ -858,5 +856,4 @@ def closed_loop_peak(kv: float, kp: float, scale: float, *, control: str, mass_k
         zs[k] = x[2]
         if not np.isfinite(x).all() or abs(x[2]) > 100:
             return float("inf")
-    del lag
     return float(np.max(np.abs(zs[2 * n // 3:])) / 0.01)

@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import argparse
 import concurrent.futures as cf
-import datetime as _dt
 import json
 import logging
 import math
@@ -484,7 +483,8 @@ def analyse(dirs, *, envelope_distances=(2.0, 7.0), envelope_scale=(0.3, 5.0)) -
                      tick_wait_per_flight_s=waits, sigma_s=lat_unc, sigma_fit_s=lat_sig,
                      spread_across_flights_s=spread, delay_steps=steps, delay_steps_range=[max(lo, 0), hi],
                      on_grid_edge=fit.on_edge, band_hz=list(fit.band_hz),
-                     definition=("latency_s: camera latency (capture to arrival at the companion) = effective_latency_s "
+                     definition=("latency_s: camera latency (capture to arrival at the companion) = "
+                                 "effective_latency_s "
                                  "(fitted: capture to the tick whose command acts on the frame) - tick_wait_s (the "
                                  "mean wait for the next tick, which the study's frame model adds itself); "
                                  "delay_steps = round(latency_s * rate_hz)")),
