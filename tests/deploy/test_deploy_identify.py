@@ -116,6 +116,21 @@ def test_noise_and_tail_recovered():
     assert n0.overestimation_mps < 0.001
 
 
+def test_thrust_slope_from_curvature_matches_a_px4_like_curve():
+    """f = f_max ((1-κ) x + κ x²) flown by a mixer linear through zero and hover: the small-signal slope at hover
+    and the curvature of T(u) give back the slope (the metric scale's correction)."""
+    f_max, kappa, T_h = 2.5, 0.4, M * 9.81
+    x_h = (-(1 - kappa) + np.sqrt((1 - kappa) ** 2 + 4 * kappa * T_h / 4 / f_max)) / (2 * kappa)
+    T = lambda u: 4 * f_max * ((1 - kappa) * x_h * (1 + u / T_h) + kappa * (x_h * (1 + u / T_h)) ** 2)  # noqa: E731
+    du = 1e-3
+    slope = (T(du) - T(-du)) / (2 * du)
+    c2 = (T(du) - 2 * T(0.0) + T(-du)) / du ** 2 / 2 / slope
+    assert F.thrust_slope_from_curvature(c2, T_h) == pytest.approx(slope, rel=1e-6)
+    assert F.thrust_slope_from_curvature(0.0, T_h) == 1.0
+    with pytest.raises(F.IdentError, match="c2 = -0.1"):
+        F.thrust_slope_from_curvature(-0.1, T_h)
+
+
 def test_camera_rate_and_noise_law():
     t = np.arange(0, 10, DT)
     cap = np.arange(0, 10, 1 / 30.0)
