@@ -587,8 +587,8 @@ def profile_toml(res: dict, *, git_rev: str, created: str, position_noise: str =
         lines.append(f"{k} = {_toml_value(v)}{note}")
     if res["control"] == "thrust":
         hv = [h.get("thrust_offset_n") for h in res["hover"]]
-        lines.append(f"# thrust slope at hover {r['thrust_slope']:.3f} (thrust curve not linear; the study's vehicle "
-                     "has slope 1 and no field for it)")
+        lines.append(f"thrust_gain = {r['thrust_slope']:.4g}    # identified thrust slope at hover (actual / "
+                     "commanded thrust change; 1 = a linear thrust curve)")
         lines.append("# hover thrust offset per flight, N: " + ", ".join(f"{x:+.3g}" for x in hv if x is not None))
     lines.append("")
     lines.append("[vo_noise]                        # per scene distance; metric (x identified scale)")

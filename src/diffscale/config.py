@@ -112,6 +112,9 @@ class VehicleConfig:
     inertia_kgm2: tuple = (2.2e-3, 2.9e-3, 4.5e-3)
     max_thrust_per_rotor_n: float = 2.5
     motor_tau_s: float = 0.02             # first-order rotor thrust lag; 0 = ideal motors
+    # actual / commanded change of collective thrust at hover (a thrust curve that is not linear: the
+    # autopilot's mixer is exact at hover, its slope is not); identified by deploy.identify
+    thrust_gain: float = 1.0
     yaw_moment_per_thrust_m: float = 0.016
     air_density_kgpm3: float = 1.225
     drag_area_vertical_m2: float = 0.05   # C_D * A for eq. 9 (vertical)
@@ -127,7 +130,7 @@ class VehicleConfig:
 
     def __post_init__(self):
         w = f"vehicle[{self.name}]"
-        for k in ("mass_kg", "arm_length_m", "max_thrust_per_rotor_n", "air_density_kgpm3",
+        for k in ("mass_kg", "arm_length_m", "max_thrust_per_rotor_n", "air_density_kgpm3", "thrust_gain",
                   "attitude_kp_per_s2", "attitude_kd_per_s", "max_tilt_rad", "sim_dt_s", "ctrl_dt_s",
                   "hover_height_m", "crash_height_deviation_m", "yaw_moment_per_thrust_m"):
             _check_number(w, k, getattr(self, k), lo=0.0, lo_open=True)

@@ -168,9 +168,10 @@ def probe_growth(scenario: ScenarioConfig, gains, scales, delays, distances, *, 
 
 
 def critical_gain_ratio(scenario: ScenarioConfig, scales, delays, distances, *, noise: bool = False, seed: int = 0,
-                        vehicle: VehicleConfig | None = None, guess=None, coarse: int = 20, fine: int = 10) -> np.ndarray:
+                        vehicle: VehicleConfig | None = None, guess=None, coarse: int = 24, fine: int = 12) -> np.ndarray:
     """Fixed-gain ``K_cr / λ`` of the MJX closed loop for each (scale, delay, distance), by a coarse log grid
-    (0.2–4× ``guess``, default the free-body theory) and a fine one (±8 % around the coarse crossing)."""
+    (0.05–4× ``guess``, default the free-body theory without motor lag, filter or frame hold) and a fine
+    one (±12 % around the coarse crossing)."""
     from .theory import critical_gain
     scales, delays, distances = np.broadcast_arrays(np.asarray(scales, float), np.asarray(delays, int),
                                                     np.asarray(distances, float))
@@ -183,14 +184,14 @@ def critical_gain_ratio(scenario: ScenarioConfig, scales, delays, distances, *, 
                                         mode=scenario.control, tau_s=tau) for s, d in zip(scales, delays)])
     guess = np.broadcast_to(np.asarray(guess, float), scales.shape)
     out = np.full(len(scales), np.nan)
-    grid = np.exp(np.linspace(np.log(0.2), np.log(4.0), coarse))
+    grid = np.exp(np.linspace(np.log(0.05), np.log(4.0), coarse))
     k = guess[:, None] * grid[None]
     g = probe_growth(scenario, k, scales[:, None], delays[:, None], distances[:, None], noise=noise, seed=seed,
                      vehicle=vehicle)
     k1 = np.array([zero_crossing(k[i], g[i]) for i in range(len(scales))])
     ok = np.isfinite(k1)
     if ok.any():
-        fg = np.exp(np.linspace(np.log(0.92), np.log(1.08), fine))
+        fg = np.exp(np.linspace(np.log(0.88), np.log(1.12), fine))
         kk = np.where(ok, k1, guess)[:, None] * fg[None]
         gg = probe_growth(scenario, kk, scales[:, None], delays[:, None], distances[:, None], noise=noise,
                           seed=seed + 1, vehicle=vehicle)

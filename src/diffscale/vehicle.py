@@ -50,6 +50,7 @@ class VehicleStatic(NamedTuple):
     vel_tau: float
     sim_dt: float
     n_substeps: int
+    thrust_gain: float = 1.0  # actual / commanded thrust change at hover (VehicleConfig.thrust_gain)
 
 
 def mixer_matrix(cfg: VehicleConfig) -> np.ndarray:
@@ -66,7 +67,7 @@ def vehicle_static(cfg: VehicleConfig, control: str) -> VehicleStatic:
         kp=float(cfg.attitude_kp_per_s2), kd=float(cfg.attitude_kd_per_s), max_tilt=float(cfg.max_tilt_rad),
         rho=float(cfg.air_density_kgpm3), cda_v=float(cfg.drag_area_vertical_m2),
         cda_h=float(cfg.drag_area_horizontal_m2), vel_tau=float(cfg.velocity_loop_tau_s),
-        sim_dt=float(cfg.sim_dt_s), n_substeps=int(cfg.n_substeps))
+        sim_dt=float(cfg.sim_dt_s), n_substeps=int(cfg.n_substeps), thrust_gain=float(cfg.thrust_gain))
 
 
 def mjcf(cfg: VehicleConfig) -> str:
@@ -142,7 +143,7 @@ def autopilot(vs: VehicleStatic, qpos, qvel, u_z, a_xy, xp=np):
     tau_y = iy * (vs.kp * (pitch_des - pitch) - vs.kd * w[1])
     tau_z = iz * (0.5 * vs.kp * (0.0 - yaw) - 0.5 * vs.kd * w[2])
     if vs.control == 0:
-        fz = vs.mass_kg * G + u_z
+        fz = vs.mass_kg * G + vs.thrust_gain * u_z
     else:
         tau = vs.vel_tau if vs.vel_tau > 0 else vs.sim_dt
         fz = vs.mass_kg * (G + (u_z - qvel[2]) / tau)
