@@ -13,13 +13,15 @@ the flight through λ' (horizontal gains) and λ̂, not through ``K_cr``, so any
 k quantum in a single flight: the horizontal motion changes what the VO sees). The fit:
 ``α̂ = Σ K λ / Σ λ²`` with λ the realized VO map scale against ground truth (``summary.scale_true``:
 robust 3-axis fit, ``deploy.metrics``), and the centered ``R² = 1 − Σ(K − α̂λ)² / Σ(K − K̄)²``. Writes
-``calibration.json`` (every flight + the fit) and ``tuned_params.json`` (the base law with α̂,
-provenance naming this calibration, the calibration numbers as metrics).
+``calibration.json`` (every flight + the fit) and ``tuned_params.json`` (:mod:`diffscale.params`: the base
+law with α̂ as one constant α, the base artifact's control mode, rate, vehicle and camera, provenance naming
+this calibration, the calibration numbers as metrics).
 """
 from __future__ import annotations
 
 import argparse
 import concurrent.futures as cf
+import dataclasses
 import datetime as _dt
 import hashlib
 import itertools
@@ -30,6 +32,9 @@ import sys
 from pathlib import Path
 
 import numpy as np
+
+from diffscale.config import to_dict
+from diffscale.params import AlphaModel, TunedParams, write_tuned
 
 from deploy.artifact import canonical_json, load_artifact
 from deploy.freeze import git_rev
@@ -103,8 +108,7 @@ def main(argv=None) -> int:
         return 1
     alpha, r2 = fit_alpha([f["k_cr"] for f in good], [f["scale_true"] for f in good])
     base = load_artifact(args.artifact)
-    law = json.loads(json.dumps(base.to_json_obj()["law"]))
-    law["alpha"] = alpha
+    law = dataclasses.replace(base.law, alpha=alpha)
     flights.sort(key=lambda f: (f["scale_requested"], f["scene_distance_m"], f["seed"]))
     for f in flights:
         f["k_cr_over_scale"] = f["k_cr"] / f["scale_true"] if f in good else None
@@ -116,25 +120,28 @@ def main(argv=None) -> int:
                base_artifact=str(args.artifact), base_artifact_sha256=base.sha256, git_rev=git_rev(), flights=flights)
     out.mkdir(parents=True, exist_ok=True)
     (out / "calibration.json").write_text(json.dumps(cal, indent=2) + "\n")
-    tuned = {"law": law, "control": base.control, "rate_hz": base.rate_hz, "vehicle": base.vehicle["name"],
-             "hover_thrust_norm": base.vehicle["hover_thrust_norm"],
-             "metrics": {"calibration_alpha_fit": alpha, "calibration_r2_zero_intercept": r2,
-                         "calibration_flights": len(good),
-                         "calibration_scales": sorted({f["scale_requested"] for f in good}),
-                         "calibration_distances_m": sorted({f["scene_distance_m"] for f in good}),
-                         "calibration_seeds": sorted({f["seed"] for f in good})},
-             "provenance": {"git_rev": git_rev(), "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
-                            "config_hash": hashlib.sha256(canonical_json(law)).hexdigest()[:16],
-                            "provisional": True,
-                            "source": ("PROVISIONAL: law of the base artifact ("
-                                       + str(base.provenance.get("source", "?")).split(";")[0]
-                                       + "); alpha from SITL calibration flights "
-                                       f"(python -m deploy.calibrate_alpha {' '.join(argv or sys.argv[1:])}) "
-                                       "with the real VO, zero-intercept regression of k_cr on the realized "
-                                       "VO map scale vs ground truth (robust 3-axis fit, deploy.metrics); "
-                                       "the tuning job re-freezes the other parameters"),
-                            "base_artifact_sha256": base.sha256}}
-    (out / "tuned_params.json").write_text(json.dumps(tuned, indent=2, sort_keys=True) + "\n")
+    tuned = TunedParams(
+        law=law, control=base.control, rate_hz=base.rate_hz, vehicle=base.vehicle["name"],
+        hover_thrust_norm=base.vehicle["hover_thrust_norm"], camera=base.camera,
+        alpha_model=AlphaModel(mode="constant"), method="sitl_alpha_calibration",
+        metrics={"calibration_alpha_fit": alpha, "calibration_r2_zero_intercept": r2,
+                 "calibration_flights": len(good),
+                 "calibration_scales": sorted({f["scale_requested"] for f in good}),
+                 "calibration_distances_m": sorted({f["scene_distance_m"] for f in good}),
+                 "calibration_seeds": sorted({f["seed"] for f in good})},
+        provenance={"git_rev": git_rev(),
+                    "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+                    "config_hash": hashlib.sha256(canonical_json(to_dict(law))).hexdigest()[:16],
+                    "provisional": True,
+                    "source": ("PROVISIONAL: law of the base artifact ("
+                               + str(base.provenance.get("source", "?")).split(";")[0]
+                               + "); alpha from SITL calibration flights "
+                               f"(python -m deploy.calibrate_alpha {' '.join(argv or sys.argv[1:])}) "
+                               "with the real VO, zero-intercept regression of k_cr on the realized "
+                               "VO map scale vs ground truth (robust 3-axis fit, deploy.metrics); "
+                               "the tuning job re-freezes the other parameters"),
+                    "base_artifact_sha256": base.sha256})
+    write_tuned(out / "tuned_params.json", tuned)
     log.info("alpha = %.4g (R² %.3f, %d flights) -> %s", alpha, r2, len(good), out / "tuned_params.json")
     return 0
 

@@ -2,18 +2,18 @@
 
 Usage::
 
-    python -m deploy.freeze DIR/tuned_params.json --out estimator.json [--hover-thrust-norm 0.5]
+    python -m deploy.freeze DIR/tuned_params.json --out estimator.json [--hover-thrust-norm 0.5] [--delay-steps N]
     # provisional input until the tuning job exists: LawConfig defaults + α from diffscale.theory
     python -m deploy.freeze --write-provisional DIR/tuned_params.json [--delay-steps 4]
 
-``tuned_params.json``: ``{"law": {LawConfig fields}, "control": "thrust"|"velocity", "rate_hz": 100.0,
-"vehicle": "ardrone", "metrics": {...}, "provenance": {"git_rev", "config_hash", "created"},
-optional "limits": {...}, optional "hover_thrust_norm": 0.5, optional "camera": {"rate_hz", "latency_s"}}``. Missing law fields take the LawConfig
-defaults (the artifact lists every field explicitly).
+``tuned_params.json`` is the tuned-parameters document of :mod:`diffscale.params` (read with
+``read_tuned``, written with ``write_tuned``; its schema is in that module's docstring). Missing law fields
+take the LawConfig defaults (the artifact lists every field explicitly).
 """
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import datetime as _dt
 import hashlib
 import json
@@ -21,8 +21,9 @@ import logging
 import sys
 from pathlib import Path
 
-from diffscale.config import ConfigError, LawConfig, law_from_dict, to_dict
+from diffscale.config import ConfigError, LawConfig, to_dict
 from diffscale.io import git_rev
+from diffscale.params import AlphaModel, TunedParams, alpha_for_delay, read_tuned, write_tuned
 
 from deploy.artifact import ArtifactError, build_artifact, canonical_json, vehicle_block, write_artifact
 
@@ -31,61 +32,54 @@ log = logging.getLogger(__name__)
 
 def freeze(tuned_path: str | Path, out: str | Path, *, hover_thrust_norm: float | None = None,
            limits: dict | None = None, delay_steps: int | None = None):
-    """Read ``tuned_path``, validate, write the artifact to ``out``; returns the :class:`Artifact`.
+    """Read ``tuned_path`` (:func:`diffscale.params.read_tuned`), write the artifact to ``out``; returns the
+    :class:`Artifact`.
 
     A tuning output with a delay-aware calibration (``alpha_model.mode == "delay"``: α(N) per link delay
     N in control ticks) is frozen for ONE delay: ``delay_steps`` (the vehicle's measured camera-to-command
     delay; default the tuning's ``nominal_delay_steps``); the artifact's α is ``alpha_by_delay_steps[N]``
-    and its provenance records the table and the N used.
+    and its provenance records the table, the ``alpha_factor`` and the N used. The document's ``camera``
+    block (the camera the law was tuned for) goes into the artifact; frozen for another delay than the
+    nominal one, its ``latency_s`` becomes ``N / rate_hz`` (the tuned block is kept in the provenance).
+    The vehicle block's mass is the tuned scenario's (preset + ``vehicle_overrides``).
     """
     tuned_path = Path(tuned_path)
     try:
-        tuned = json.loads(tuned_path.read_text())
-    except FileNotFoundError:
-        raise ArtifactError(f"{tuned_path}: tuned params file does not exist") from None
-    except json.JSONDecodeError as e:
-        raise ArtifactError(f"{tuned_path}: not valid JSON ({e})") from None
-    if not isinstance(tuned, dict):
-        raise ArtifactError(f"{tuned_path}: expected a JSON object")
-    known = {"law", "control", "rate_hz", "vehicle", "metrics", "provenance", "limits", "hover_thrust_norm",
-             "alpha_model", "method", "objective", "camera"}
-    unknown = sorted(set(tuned) - known)
-    if unknown:
-        raise ArtifactError(f"{tuned_path}: key {unknown[0]!r} is unknown (known: {', '.join(sorted(known))})")
-    for k in ("law", "control", "rate_hz", "vehicle"):
-        if k not in tuned:
-            raise ArtifactError(f"{tuned_path}: key {k!r} is missing")
-    try:
-        law = law_from_dict(tuned["law"])
+        tp = read_tuned(tuned_path)
     except ConfigError as e:
-        raise ArtifactError(f"{tuned_path}: {e}") from None
-    am = tuned.get("alpha_model")
+        raise ArtifactError(str(e)) from None
+    law = tp.law
+    am = tp.alpha_model
     alpha_info = None
-    if isinstance(am, dict) and am.get("mode") == "delay":
-        table = [float(a) for a in am.get("alpha_by_delay_steps", [])]
-        n = int(am.get("nominal_delay_steps", 0)) if delay_steps is None else int(delay_steps)
-        if not 0 <= n < len(table):
-            raise ArtifactError(f"{tuned_path}: delay_steps = {n}: the alpha(N) table covers 0..{len(table) - 1}")
-        law = law_from_dict({"alpha": table[n]}, base=law)
-        alpha_info = {"mode": "delay", "c": am.get("c"), "delay_steps": n, "alpha_by_delay_steps": table}
+    camera = tp.camera
+    if am is not None and am.mode == "delay":
+        n = am.nominal_delay_steps if delay_steps is None else int(delay_steps)
+        try:
+            law = dataclasses.replace(law, alpha=alpha_for_delay(tp, n))
+        except ConfigError as e:
+            raise ArtifactError(f"{tuned_path}: {e}") from None
+        alpha_info = {"mode": "delay", "alpha_factor": am.alpha_factor, "delay_steps": n,
+                      "alpha_by_delay_steps": list(am.alpha_by_delay_steps)}
+        if camera is not None and n != am.nominal_delay_steps:
+            camera = {"rate_hz": camera["rate_hz"], "latency_s": n / tp.rate_hz}
     elif delay_steps is not None:
         raise ArtifactError(f"{tuned_path}: --delay-steps {delay_steps} given but the tuning used one constant alpha")
-    hover = hover_thrust_norm if hover_thrust_norm is not None else tuned.get("hover_thrust_norm", 0.5)
-    veh = vehicle_block(tuned["vehicle"], hover_thrust_norm=hover)
-    prov = dict(tuned.get("provenance") or {})
-    prov.setdefault("config_hash", hashlib.sha256(canonical_json(tuned["law"])).hexdigest()[:16])
-    prov.setdefault("git_rev", "unknown")
+    hover = hover_thrust_norm if hover_thrust_norm is not None else (tp.hover_thrust_norm or 0.5)
+    veh = vehicle_block(tp.vehicle, hover_thrust_norm=hover, mass_kg=tp.vehicle_config().mass_kg)
+    prov = dict(tp.provenance)
     prov["frozen_from"] = str(tuned_path)
     if alpha_info is not None:
         prov["alpha_model"] = alpha_info
-    if tuned.get("method"):
-        prov["tuning_method"] = tuned["method"]
+    if camera != tp.camera:
+        prov["camera_tuned"] = tp.camera
+    if tp.method:
+        prov["tuning_method"] = tp.method
     prov["frozen_git_rev"] = git_rev()
     prov["frozen_at"] = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
-    lim = dict(tuned.get("limits") or {})
+    lim = dict(tp.limits or {})
     lim.update(limits or {})
-    art = build_artifact(law, control=tuned["control"], rate_hz=tuned["rate_hz"], vehicle=veh, limits=lim,
-                         metrics=tuned.get("metrics") or {}, provenance=prov, camera=tuned.get("camera"))
+    art = build_artifact(law, control=tp.control, rate_hz=tp.rate_hz, vehicle=veh, limits=lim,
+                         metrics=tp.metrics, provenance=prov, camera=camera)
     write_artifact(art, out)
     log.info("froze %s -> %s (sha256 %s)", tuned_path, out, art.sha256[:12])
     return art
@@ -93,8 +87,9 @@ def freeze(tuned_path: str | Path, out: str | Path, *, hover_thrust_norm: float 
 
 def provisional_tuned(*, control: str = "thrust", rate_hz: float = 100.0, vehicle: str = "ardrone",
                       delay_steps: int = 4, drag_per_s: float = 0.0, alpha: float | None = None,
-                      note: str = "") -> dict:
-    """A ``tuned_params.json`` object from LawConfig defaults with α from :func:`diffscale.theory.alpha_prediction`.
+                      note: str = "", metrics: dict | None = None) -> TunedParams:
+    """A tuned-parameters document from LawConfig defaults with α from :func:`diffscale.theory.alpha_prediction`
+    (one constant α; write it with :func:`diffscale.params.write_tuned`).
 
     PROVISIONAL: stands in for the tuning job's output until it exists (its provenance says so).
     """
@@ -103,18 +98,19 @@ def provisional_tuned(*, control: str = "thrust", rate_hz: float = 100.0, vehicl
     m = VEHICLE_PRESETS[vehicle].mass_kg
     a_theory = float(alpha_prediction(mass_kg=m if control == "thrust" else 1.0, ts_s=1.0 / rate_hz,
                                       delay_steps=delay_steps, drag_per_s=drag_per_s, mode=control))
-    law = to_dict(LawConfig())
-    law["alpha"] = float(alpha) if alpha is not None else a_theory
-    return {"law": law, "control": control, "rate_hz": float(rate_hz), "vehicle": vehicle, "metrics": {},
-            "provenance": {"git_rev": git_rev(), "config_hash": hashlib.sha256(canonical_json(law)).hexdigest()[:16],
-                           "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
-                           "provisional": True,
-                           "source": ("PROVISIONAL: LawConfig defaults, alpha = "
-                                      + (f"{alpha} ({note})" if alpha is not None else
-                                         f"diffscale.theory.alpha_prediction(mass_kg={m}, ts_s={1.0 / rate_hz}, "
-                                         f"delay_steps={delay_steps}, drag_per_s={drag_per_s}, mode={control!r})")
-                                      + "; the tuning job (sweeps/tune_thresholds.py) re-freezes this"),
-                           "alpha_theory": a_theory}}
+    law = dataclasses.replace(LawConfig(), alpha=float(alpha) if alpha is not None else a_theory)
+    return TunedParams(
+        law=law, control=control, rate_hz=float(rate_hz), vehicle=vehicle, metrics=metrics or {},
+        alpha_model=AlphaModel(mode="constant", nominal_delay_steps=int(delay_steps)),
+        provenance={"git_rev": git_rev(), "config_hash": hashlib.sha256(canonical_json(to_dict(law))).hexdigest()[:16],
+                    "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+                    "provisional": True,
+                    "source": ("PROVISIONAL: LawConfig defaults, alpha = "
+                               + (f"{alpha} ({note})" if alpha is not None else
+                                  f"diffscale.theory.alpha_prediction(mass_kg={m}, ts_s={1.0 / rate_hz}, "
+                                  f"delay_steps={delay_steps}, drag_per_s={drag_per_s}, mode={control!r})")
+                               + "; the tuning job (sweeps/tune_thresholds.py) re-freezes this"),
+                    "alpha_theory": a_theory})
 
 
 def main(argv=None) -> int:
@@ -139,21 +135,18 @@ def main(argv=None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     try:
         if args.write_provisional:
-            obj = provisional_tuned(control=args.control, rate_hz=args.rate_hz, vehicle=args.vehicle,
+            tp = provisional_tuned(control=args.control, rate_hz=args.rate_hz, vehicle=args.vehicle,
                                     delay_steps=4 if args.delay_steps is None else args.delay_steps,
-                                    alpha=args.alpha, note=args.alpha_note)
-            if args.metrics:
-                obj["metrics"] = json.loads(Path(args.metrics).read_text())
-            p = Path(args.write_provisional)
-            p.parent.mkdir(parents=True, exist_ok=True)
-            p.write_text(json.dumps(obj, indent=2, sort_keys=True) + "\n")
-            log.info("wrote provisional %s (alpha %.4g)", p, obj["law"]["alpha"])
+                                    alpha=args.alpha, note=args.alpha_note,
+                                    metrics=json.loads(Path(args.metrics).read_text()) if args.metrics else None)
+            p = write_tuned(args.write_provisional, tp)
+            log.info("wrote provisional %s (alpha %.4g)", p, tp.law.alpha)
             return 0
         if not args.tuned or not args.out:
             ap.error("give TUNED_JSON and --out (or --write-provisional)")
         freeze(args.tuned, args.out, hover_thrust_norm=args.hover_thrust_norm,
                limits=json.loads(args.limits) if args.limits else None, delay_steps=args.delay_steps)
-    except (ArtifactError, json.JSONDecodeError) as e:
+    except (ArtifactError, ConfigError, json.JSONDecodeError) as e:
         log.error("%s", e)
         return 2
     return 0

@@ -18,7 +18,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--params", default="paper", help="tuned_params.json, a law TOML, or 'paper' (default)")
+    ap.add_argument("--params", default="paper",
+                    help="tuned_params.json (diffscale.params), a law TOML, or 'paper' (default)")
     ap.add_argument("--scenarios", default=None, help="scenario TOML (default: the embedded distribution)")
     ap.add_argument("--episodes", type=int, default=1024)
     ap.add_argument("--seed", type=int, default=0)
@@ -28,6 +29,7 @@ def main(argv=None) -> int:
                     help="episodes for the paper's alpha regression (--params paper)")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
+    from diffscale import montecarlo
     from diffscale.config import ConfigError, load_scenarios
     try:
         if args.episodes < 1:
@@ -35,17 +37,16 @@ def main(argv=None) -> int:
         if args.chunk_size < 1:
             raise ConfigError(f"--chunk-size = {args.chunk_size}: expected >= 1")
         scenario = load_scenarios(args.scenarios)
-        if args.params not in (None, "paper"):
-            from diffscale.config import load_law
-            load_law(args.params)            # validate before anything is computed or written
+        resolved = None
+        if args.params not in (None, "paper"):   # read + validate before anything is computed or written
+            resolved = montecarlo.resolve_law(args.params, scenario, args.seed)
     except ConfigError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     from tqdm import tqdm
-    from diffscale import montecarlo
     t0 = time.time()
-    law, info = montecarlo.resolve_law(args.params, scenario, args.seed,
-                                       calibration_episodes=args.calibration_episodes)
+    law, info = resolved or montecarlo.resolve_law(args.params, scenario, args.seed,
+                                                   calibration_episodes=args.calibration_episodes)
     if "alpha_fit" in info:
         logging.info("paper alpha calibration: alpha = %.4g (R2 %.3f) on %d episodes", info["alpha_fit"],
                      info["r2_zero_intercept"], info["calibration_episodes"])

@@ -4,9 +4,11 @@
                                      [--out DIR] [--resume] [--preset cpu|gpu] [--alpha-model constant|delay]
 
 Compares against the paper's defaults, random search and CMA-ES at the same rollout budget and evaluates
-every method with the hard law on the same held-out episodes. Writes ``DIR/tuned_params.json`` (loads with
-``diffscale.config.load_law`` and ``sweeps/monte_carlo.py --params``), ``history.csv``, ``report.html``,
-``summary.json``, ``timings.json``, ``config.json`` + ``provenance.json``; ``DIR/state/`` holds the
+every method with the hard law on the same held-out episodes. Writes ``DIR/tuned_params.json`` (the
+``diffscale.params`` document: ``read_tuned``; ``sweeps/monte_carlo.py --params``, ``python -m deploy.freeze``;
+with the delay model, the tuned multiplier is ``alpha_factor`` and α(N) = alpha_factor·α_0(N)),
+``history.csv``, ``report.html``, ``summary.json``, ``timings.json``, ``config.json`` + ``provenance.json``;
+``DIR/state/`` holds the
 checkpoints that ``--resume`` continues from. The embedded default (``--preset cpu``) finishes in about
 15 minutes on a 2-core CPU; ``--preset gpu`` runs thousands of episodes on one GPU.
 """
@@ -31,7 +33,8 @@ def parse_args(argv):
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default="runs/tune")
     p.add_argument("--resume", action="store_true", help="continue an interrupted run in --out")
-    p.add_argument("--alpha-model", choices=("constant", "delay"), help="α constant or α(N) = c·α_theory(N)")
+    p.add_argument("--alpha-model", choices=("constant", "delay"),
+                   help="α constant or α(N) = alpha_factor·α_0(N) (α_0: fixed-gain K_cr/λ)")
     p.add_argument("--mode", choices=("soft", "st"), help="surrogate: smooth or straight-through")
     p.add_argument("--no-compare-alpha", action="store_true", help="skip the α-model comparison")
     p.add_argument("--no-progress", action="store_true")
@@ -66,6 +69,8 @@ def main(argv=None) -> int:
                    progress=not a.no_progress)
     from diffscale.tune_report import markdown_table
     print(markdown_table(res["summaries"]))
+    # natural parameter names (diffscale.tune.Space.labels): the delay model's multiplier is alpha_factor
+    print("tuned (gradient): " + ", ".join(f"{k} = {v:.4g}" for k, v in res["summaries"]["gradient"]["params"].items()))
     t = res["timings"]
     print(f"wall {t['wall_s']:.0f} s (tuned params after {t['wall_to_tuned_params_s']:.0f} s), "
           f"{t['episodes_per_s']:.1f} episodes/s; wrote {out / 'tuned_params.json'}, {out / 'report.html'}")

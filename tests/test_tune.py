@@ -11,7 +11,7 @@ import pytest
 jax = pytest.importorskip("jax")
 import jax.numpy as jnp  # noqa: E402
 
-from diffscale import config, tune  # noqa: E402
+from diffscale import config, params, tune  # noqa: E402
 
 LAW = config.LawConfig(alpha=10.0, window_samples=10, n_windows=2, n_windows_stable=2, timeout_s=3.0)
 SC = config.ScenarioConfig(duration_s=3.0)
@@ -139,6 +139,10 @@ def test_resume_after_interrupt_gives_the_same_run(tmp_path):
     assert math.isclose(law.d_thr, float(np.exp(th[0])), rel_tol=1e-6)
     assert {"git_rev", "config_hash", "created"} <= set(doc["provenance"])
     assert doc["metrics"]["episodes"] == TC.test_episodes
+    tp = params.read_tuned(tmp_path / "cut" / "tuned_params.json")       # the one reader of the document
+    assert tp.law == law and tp.alpha_model.mode == "constant" and tp.scenario_config() == SC
+    assert tp.camera == {"rate_hz": SC.frame_rate_hz, "latency_s": tp.alpha_model.nominal_delay_steps / SC.rate_hz}
+    assert params.read_tuned(tmp_path / "cut" / "params_paper.json").method == "paper"
     assert (tmp_path / "cut" / "config.json").exists()
     # the baseline comparison carries paired bootstrap intervals (the same test episodes for all methods)
     summ = json.loads((tmp_path / "cut" / "summary.json").read_text())["methods"]
@@ -148,17 +152,22 @@ def test_resume_after_interrupt_gives_the_same_run(tmp_path):
     assert "gradient_minus_this_median_ci95" in summ["paper"] and "gradient_minus_this_median_ci95" not in g
 
 
-def test_tuned_params_doc_carries_the_delay_model(tmp_path):
+def test_tuned_params_carry_the_delay_model(tmp_path):
     sc = config.ScenarioConfig()
     sp = tune.make_space(sc, LAW, dataclasses.replace(TC, alpha_model="delay"))
     th = np.log([2.0, 0.25, 1.1, 1.5, 0.07])
-    doc = tune.tuned_params_doc(sc, sp, th, {"median_abs_scale_error": 0.05},
-                                {"git_rev": "abc", "config_hash": "def", "created": "now"})
-    p = tmp_path / "tuned_params.json"
-    p.write_text(json.dumps(doc))
+    assert sp.natural(th)["alpha_factor"] == pytest.approx(1.1) and "alpha" not in sp.natural(th)
+    tp = tune.make_tuned_params(sc, sp, th, {"median_abs_scale_error": 0.05},
+                                {"git_rev": "abc", "config_hash": "def", "created": "now"}, method="gradient")
+    p = params.write_tuned(tmp_path / "tuned_params.json", tp)
+    assert params.read_tuned(p) == tp
     law = config.load_law(p)                 # a constant-α runtime gets α at the nominal delay
     tab = tune.alpha_table(sc, 12)
     assert math.isclose(law.alpha, 1.1 * tab[4], rel_tol=1e-9) and math.isclose(law.d_thr, 2.0, rel_tol=1e-9)
-    lp = tune.law_params_for(json.loads(p.read_text()), [3, 5])
+    doc = json.loads(p.read_text())
+    assert doc["alpha_model"]["alpha_factor"] == pytest.approx(1.1) and "c" not in doc["alpha_model"]
+    assert doc["camera"] == {"rate_hz": sc.frame_rate_hz, "latency_s": pytest.approx(4 / sc.rate_hz)}
+    assert params.read_tuned(p).scenario_config() == sc
+    lp = params.law_params(params.read_tuned(p), [3, 5])
     np.testing.assert_allclose(lp.alpha, 1.1 * tab[[3, 5]], rtol=1e-9)
     np.testing.assert_allclose(lp.d_thr, [2.0, 2.0], rtol=1e-9)

@@ -135,19 +135,25 @@ def bootstrap_median(a: np.ndarray, b: np.ndarray | None = None, *, n_boot: int 
 
 def resolve_law(spec: str | None, scenario: ScenarioConfig, seed: int, *, calibration_episodes: int = 256,
                 chunk_size: int | None = None, progress=None) -> tuple[LawConfig, dict]:
-    """``spec`` = ``"paper"`` (or None), or a path to ``tuned_params.json`` / a law TOML."""
-    import json
-    from pathlib import Path
-    from .config import load_law
+    """``spec`` = ``"paper"`` (or None), a ``tuned_params.json`` (:func:`diffscale.params.read_tuned`; its
+    control mode and rate must be the scenario's) or a law TOML (:func:`diffscale.config.load_law`).
+    Returns (law, info); a delay-aware document puts its α(N) table in ``info["alpha_by_delay"]``."""
+    from .config import ConfigError, load_law
+    from .params import read_tuned
     if spec in (None, "paper"):
         return paper_law(scenario, seed, calibration_episodes=calibration_episodes, chunk_size=chunk_size,
                          progress=progress)
     info = {"params_file": str(spec)}
-    if str(spec).endswith(".json"):
-        am = json.loads(Path(spec).read_text()).get("alpha_model")
-        if isinstance(am, dict) and am.get("mode") == "delay":
-            info["alpha_by_delay"] = [float(a) for a in am["alpha_by_delay_steps"]]
-    return load_law(spec), info
+    if not str(spec).endswith(".json"):
+        return load_law(spec), info
+    tp = read_tuned(spec)
+    for k in ("control", "rate_hz"):
+        if getattr(tp, k) != getattr(scenario, k):
+            raise ConfigError(f"{spec}: {k} = {getattr(tp, k)!r} but the scenario has {k} = "
+                              f"{getattr(scenario, k)!r}")
+    if tp.alpha_model is not None and tp.alpha_model.mode == "delay":
+        info["alpha_by_delay"] = list(tp.alpha_model.alpha_by_delay_steps)
+    return tp.law, info
 
 
 def run_to_dir(out, scenario: ScenarioConfig, law: LawConfig, *, episodes: int, seed: int, chunk_size: int = 512,

@@ -3,12 +3,14 @@ r"""Tuning the estimator law: objective, gradient descent through MJX rollouts, 
 **Parameters and reparametrization.** The tuned parameters are a subset of
 ``config.TUNABLE = (d_thr, p_gain, alpha, k0, decrease_rate_per_s)``; all are positive, so the optimizer
 works on ``θ = log x`` (``x = exp θ``), projected onto a box ``[log lo, log hi]`` per parameter
-(:data:`BOUNDS`) after each step. With ``alpha_model="delay"`` the ``alpha`` slot holds a
-dimensionless factor ``c`` and each episode uses ``α(N) = c · α_0(N)`` (:func:`alpha_table`): ``α_0(N)``
+(:data:`BOUNDS`) after each step. With ``alpha_model="delay"`` the ``alpha`` slot holds the
+dimensionless multiplier ``alpha_factor`` (:data:`ALPHA_FACTOR_BOUNDS`; named so in ``Space.natural``, the
+history, ``summary.json`` and ``tuned_params.json``) and each episode uses
+``α(N) = alpha_factor · α_0(N)`` (:func:`alpha_table`): ``α_0(N)``
 is the *fixed-gain* critical gain per unit scale of this scenario's closed loop (vehicle, motor lag,
 camera rate, the VO's velocity filter) at a camera-to-command delay of ``N`` control ticks, measured in
-MJX by :mod:`diffscale.twin`; ``c`` absorbs only where the detector fires relative to it. ``N`` is the
-vehicle's identified latency (``deploy.identify``). An earlier closed form, ``α_theory(N + τ_motor/T_s)``,
+MJX by :mod:`diffscale.twin`; ``alpha_factor`` absorbs only where the detector fires relative to it. ``N`` is
+the vehicle's identified latency (``deploy.identify``). An earlier closed form, ``α_theory(N + τ_motor/T_s)``,
 counted the motor lag as dead time and was 1.45–2.3× low at N = 0–1 (README, twin agreement).
 
 **Objective** (per episode ``i``, averaged over the scenario distribution):
@@ -56,13 +58,14 @@ from . import law as L
 from .config import TUNABLE, LawConfig, ScenarioConfig, to_dict
 from .montecarlo import (CALIBRATION_SEED_OFFSET, PAPER_D_THR, abs_errors_with_failures, bootstrap_median,
                          fit_alpha, valid_estimates)
+from .params import AlphaModel, TunedParams, write_tuned
 
 # the alpha(N) table covers the tuned delay range plus this many ticks (freeze refuses delays beyond it)
 ALPHA_TABLE_MARGIN = 8
 # box of each parameter (natural units; thrust-mode D_thr in m/s²); alpha's box is for "constant"
 BOUNDS = {"d_thr": (0.1, 20.0), "p_gain": (0.02, 3.0), "alpha": (0.3, 1000.0), "k0": (0.05, 100.0),
           "decrease_rate_per_s": (0.002, 2.0)}
-C_BOUNDS = (0.1, 10.0)    # the delay model's factor c
+ALPHA_FACTOR_BOUNDS = (0.1, 10.0)    # the delay model's alpha_factor
 
 
 @dataclass(frozen=True)
@@ -88,7 +91,7 @@ class TuneConfig:
     calibration_episodes: int = 256    # the paper's α regression batch
     eval_chunk: int = 128              # episodes per compiled hard-evaluation call
     tuned: tuple = TUNABLE
-    alpha_model: str = "delay"         # α(N) = c α_theory(N + N_lag), or "constant" (the paper's)
+    alpha_model: str = "delay"         # α(N) = alpha_factor α_0(N) (alpha_table), or "constant" (the paper's)
     surrogate_mode: str = "soft"       # or "st"
     temp_start: float = 0.1
     temp_end: float = 0.02
@@ -198,31 +201,35 @@ class Space:
 
     @property
     def lo(self) -> np.ndarray:
-        return np.log([C_BOUNDS[0] if (n == "alpha" and self.alpha_model == "delay") else BOUNDS[n][0]
+        return np.log([ALPHA_FACTOR_BOUNDS[0] if (n == "alpha" and self.alpha_model == "delay") else BOUNDS[n][0]
                        for n in self.names])
 
     @property
     def hi(self) -> np.ndarray:
-        return np.log([C_BOUNDS[1] if (n == "alpha" and self.alpha_model == "delay") else BOUNDS[n][1]
+        return np.log([ALPHA_FACTOR_BOUNDS[1] if (n == "alpha" and self.alpha_model == "delay") else BOUNDS[n][1]
                        for n in self.names])
 
+    @property
+    def labels(self) -> tuple:
+        """What each θ entry is: ``names``, with the delay model's ``alpha`` slot as ``alpha_factor``."""
+        return tuple("alpha_factor" if (n == "alpha" and self.alpha_model == "delay") else n for n in self.names)
+
     def natural(self, theta) -> dict:
-        """θ → {name: value} (``alpha`` is ``c`` in the delay model)."""
-        return {n: float(np.exp(t)) for n, t in zip(self.names, np.asarray(theta, float))}
+        """θ → {label: value} (:attr:`labels`: the delay model's multiplier is ``alpha_factor``, never ``alpha``)."""
+        return {n: float(np.exp(t)) for n, t in zip(self.labels, np.asarray(theta, float))}
 
     def law_config(self, theta) -> LawConfig:
         """The LawConfig of θ. Delay model: ``alpha`` = α at the table's middle delay (the JSON also
-        carries ``alpha_model`` with ``c`` and the table)."""
+        carries ``alpha_model`` with ``alpha_factor`` and the table)."""
         nat = self.natural(theta)
-        if self.alpha_model == "delay" and "alpha" in nat:
-            c = nat.pop("alpha")
-            nat["alpha"] = c * float(self.table[self.n_nominal])
+        if "alpha_factor" in nat:
+            nat["alpha"] = nat.pop("alpha_factor") * float(self.table[self.n_nominal])
         return dataclasses.replace(self.base, **nat)
 
-    def theta0(self, law: LawConfig, c: float = 1.0) -> np.ndarray:
+    def theta0(self, law: LawConfig, alpha_factor: float = 1.0) -> np.ndarray:
         vals = []
         for n in self.names:
-            v = c if (n == "alpha" and self.alpha_model == "delay") else getattr(law, n)
+            v = alpha_factor if (n == "alpha" and self.alpha_model == "delay") else getattr(law, n)
             vals.append(math.log(v))
         return np.clip(np.array(vals), self.lo, self.hi)
 
@@ -235,8 +242,8 @@ class Space:
             vals[name] = xp.exp(theta[i])
         out = {k: xp.zeros(n) + v for k, v in vals.items()}
         if self.alpha_model == "delay":
-            c = vals["alpha"] if "alpha" in self.names else 1.0
-            out["alpha"] = c * xp.asarray(np.asarray(self.table))[delay_steps]
+            factor = vals["alpha"] if "alpha" in self.names else 1.0     # the θ slot "alpha" is alpha_factor here
+            out["alpha"] = factor * xp.asarray(np.asarray(self.table))[delay_steps]
         return L.LawParams(**out)
 
 
@@ -423,11 +430,12 @@ def paper_stage(r: Runner, stages: Stages) -> dict:
     if not np.isfinite(alpha) or alpha <= 0:
         raise RuntimeError(f"paper α calibration failed: {int(ok.sum())} of {len(ok)} episodes estimated")
     law = dataclasses.replace(law, alpha=alpha)
-    c = 1.0
-    if r.space.alpha_model == "delay":   # the same regression for c on α_theory(N) λ
+    factor = 1.0
+    if r.space.alpha_model == "delay":   # the same regression for alpha_factor on α_0(N) λ
         tab = np.asarray(r.space.table)[np.asarray(m["delay_steps"], int)]
-        c, _ = fit_alpha(m["k_cr_est"][ok], (tab * m["scale"])[ok])
-    res = {"law": law, "theta": r.space.theta0(law, c), "alpha_fit": alpha, "r2_zero_intercept": r2, "c_fit": c}
+        factor, _ = fit_alpha(m["k_cr_est"][ok], (tab * m["scale"])[ok])
+    res = {"law": law, "theta": r.space.theta0(law, factor), "alpha_fit": alpha, "r2_zero_intercept": r2,
+           "alpha_factor_fit": factor}
     stages.put("paper", res)
     return res
 
@@ -501,7 +509,7 @@ def gradient_stage(r: Runner, stages: Stages, theta0, *, progress=True, stop_aft
                "fail_soft": float(aux["fail"]), "temperature": temp, "lr": float(sched(it)),
                "grad_norm": float(jnp.linalg.norm(g)), "val_hard": val if val is not None else float("nan"),
                "episodes_seen": st["it"] * tc.episodes, "wall_s": st["wall_s"]}
-        row.update({f"theta_{n}": float(v) for n, v in zip(r.space.names, np.asarray(theta))})
+        row.update({f"theta_{n}": float(v) for n, v in zip(r.space.labels, np.asarray(theta))})
         row.update({n: v for n, v in r.space.natural(np.asarray(theta)).items()})
         st["history"].append(row)
         st["theta"], st["opt"] = np.asarray(theta), jax.tree.map(np.asarray, opt_state)
@@ -609,11 +617,13 @@ def test_stage(r: Runner, stages: Stages, name: str, theta, space: Space | None 
 
 
 def alpha_model_stage(r: Runner, stages: Stages, law: LawConfig) -> dict:
-    """Constant α vs delay-aware α(N) = c α_theory(N) on a wide-delay distribution, each calibrated by the
-    paper's zero-intercept regression on a calibration batch, evaluated on held-out episodes."""
+    """Constant α vs delay-aware α(N) = alpha_factor α_0(N) on a wide-delay distribution, each calibrated by
+    the paper's zero-intercept regression on a calibration batch, evaluated on held-out episodes."""
     from . import rollout
     got = stages.get("alpha_models")
     if got is not None:
+        if "c" in got:                    # a checkpoint from before the alpha_factor name
+            got["alpha_factor"] = got.pop("c")
         return got
     tc = r.tc
     sc = dataclasses.replace(r.sc, delay_steps=tuple(tc.compare_delay_steps))
@@ -624,38 +634,35 @@ def alpha_model_stage(r: Runner, stages: Stages, law: LawConfig) -> dict:
     ok = m["estimated"].astype(bool) & ~m["crashed"].astype(bool)
     alpha, r2 = fit_alpha(m["k_cr_est"][ok], m["scale"][ok])
     tab = alpha_table(sc, int(sc.delay_steps[1]))
-    c, r2c = fit_alpha(m["k_cr_est"][ok], (tab[np.asarray(m["delay_steps"], int)] * m["scale"])[ok])
+    factor, r2c = fit_alpha(m["k_cr_est"][ok], (tab[np.asarray(m["delay_steps"], int)] * m["scale"])[ok])
     test = r.episodes("test", tc.compare_episodes, start=5_000_000, scenario=sc)
-    out = {"delay_steps": list(sc.delay_steps), "alpha_const": alpha, "r2_const": r2, "c": c, "r2_delay": r2c,
-           "table": tab.tolist()}
+    out = {"delay_steps": list(sc.delay_steps), "alpha_const": alpha, "r2_const": r2, "alpha_factor": factor,
+           "r2_delay": r2c, "table": tab.tolist()}
     law_c = dataclasses.replace(law, alpha=alpha)
     sp_c = Space(base=law_c, names=("d_thr",), alpha_model="constant", table=())
     out["constant"] = r.hard_eval(sp_c.theta0(law_c), test, env=env, space=sp_c)
     sp_d = Space(base=law, names=("alpha",), alpha_model="delay", table=tuple(tab.tolist()))
-    out["delay"] = r.hard_eval(np.log([c]), test, env=env, space=sp_d)
+    out["delay"] = r.hard_eval(np.log([factor]), test, env=env, space=sp_d)
     stages.put("alpha_models", out)
     return out
 
 
-def tuned_params_doc(scenario: ScenarioConfig, space: Space, theta, metrics: dict, prov: dict, extra=None) -> dict:
-    """The ``tuned_params.json`` document (loads with ``config.load_law``)."""
-    law = space.law_config(theta)
-    doc = {"law": to_dict(law), "control": scenario.control, "rate_hz": scenario.rate_hz,
-           "vehicle": scenario.vehicle, "metrics": metrics,
-           "provenance": {k: prov[k] for k in ("git_rev", "config_hash", "created")}}
+def make_tuned_params(scenario: ScenarioConfig, space: Space, theta, metrics: dict, prov: dict, *,
+                      method: str, objective: str | None = None) -> TunedParams:
+    """The ``tuned_params.json`` document of θ (:class:`diffscale.params.TunedParams`; written by
+    :func:`diffscale.params.write_tuned`): the law (``alpha`` = α at ``space.n_nominal``), the α model
+    (delay: ``alpha_factor`` and the tables; constant: one α), the camera it was tuned for (frame rate,
+    latency = nominal delay / rate), the resolved scenario, held-out metrics and provenance."""
     if space.alpha_model == "delay":
-        nat = space.natural(theta)
-        doc["alpha_model"] = {"mode": "delay", "c": nat.get("alpha", 1.0),
-                              "alpha_by_delay_steps": [nat.get("alpha", 1.0) * a for a in space.table],
-                              "fixed_gain_alpha_by_delay_steps": list(space.table),
-                              "nominal_delay_steps": space.n_nominal,
-                              "note": "alpha(N) = c * alpha_0(N) for a measured delay of N control ticks "
-                                      "(alpha_by_delay_steps[N]); alpha_0(N) = fixed-gain K_cr/lambda of the "
-                                      "tuned scenario's closed loop (diffscale.twin); law.alpha is "
-                                      "alpha(nominal_delay_steps), for a runtime with one constant alpha"}
-    if extra:
-        doc.update(extra)
-    return doc
+        factor = space.natural(theta).get("alpha_factor", 1.0)
+        am = AlphaModel.delay(factor, space.table, space.n_nominal)
+    else:
+        am = AlphaModel(mode="constant", nominal_delay_steps=space.n_nominal)
+    return TunedParams(law=space.law_config(theta), control=scenario.control, rate_hz=scenario.rate_hz,
+                       vehicle=scenario.vehicle, metrics=metrics,
+                       provenance={k: prov[k] for k in ("git_rev", "config_hash", "created")},
+                       camera={"rate_hz": scenario.frame_rate_hz, "latency_s": space.n_nominal / scenario.rate_hz},
+                       alpha_model=am, scenario=scenario.to_dict(), method=method, objective=objective)
 
 
 # =========================================================================== orchestration
@@ -711,7 +718,8 @@ def run(scenario: ScenarioConfig, tc: TuneConfig, out, *, base: LawConfig | None
         log(f"[4/6] CMA-ES, {budget} episodes")
         res["cma"] = cma_stage(r, stages, theta0, budget)
     log(f"[5/6] hard-law test on {tc.test_episodes} held-out episodes")
-    paper_space = Space(base=paper["law"], names=("d_thr",), alpha_model="constant", table=())
+    paper_space = Space(base=paper["law"], names=("d_thr",), alpha_model="constant", table=(),
+                        n_nominal=r.space.n_nominal)
     tests = {"paper": test_stage(r, stages, "paper", paper_space.theta0(paper["law"]), paper_space)}
     if r.space.alpha_model == "delay":   # separates the α model's share of the gain from the tuning's
         tests["paper_delay"] = test_stage(r, stages, "paper_delay", paper["theta"])
@@ -753,17 +761,15 @@ def run(scenario: ScenarioConfig, tc: TuneConfig, out, *, base: LawConfig | None
     paper_med = summaries["paper"]["median_abs_scale_error"]
     metrics["reduction_vs_paper"] = 1.0 - metrics["median_abs_scale_error"] / paper_med if paper_med else None
     metrics["test_episodes"] = tc.test_episodes
-    doc = tuned_params_doc(scenario, r.space, grad["theta"], metrics, prov,
-                           extra={"method": "gradient", "objective": "see diffscale.tune"})
-    dio.write_json_atomic(out / "tuned_params.json", doc)
+    write_tuned(out / "tuned_params.json", make_tuned_params(scenario, r.space, grad["theta"], metrics, prov,
+                                                             method="gradient", objective="see diffscale.tune"))
     for k in ("random", "cma"):
         if k in res:
-            dio.write_json_atomic(out / f"params_{k}.json", tuned_params_doc(scenario, r.space, res[k]["theta"],
-                                                                             summaries[k], prov, {"method": k}))
-    dio.write_json_atomic(out / "params_paper.json", {
-        "law": to_dict(paper["law"]), "control": scenario.control, "rate_hz": scenario.rate_hz,
-        "vehicle": scenario.vehicle, "metrics": summaries["paper"], "method": "paper",
-        "provenance": {k: prov[k] for k in ("git_rev", "config_hash", "created")}})
+            write_tuned(out / f"params_{k}.json", make_tuned_params(scenario, r.space, res[k]["theta"],
+                                                                    summaries[k], prov, method=k))
+    write_tuned(out / "params_paper.json", make_tuned_params(scenario, paper_space,
+                                                             paper_space.theta0(paper["law"]), summaries["paper"],
+                                                             prov, method="paper"))
     hist = grad["history"]
     if hist:
         dio.write_csv_atomic(out / "history.csv", {k: np.array([h[k] for h in hist]) for k in hist[0]})
@@ -784,7 +790,7 @@ def run(scenario: ScenarioConfig, tc: TuneConfig, out, *, base: LawConfig | None
 def _alpha_cmp_summary(a: dict) -> dict:
     from .montecarlo import summarize
     return {"delay_steps": a["delay_steps"], "alpha_const": a["alpha_const"], "r2_const": a["r2_const"],
-            "c": a["c"], "r2_delay": a["r2_delay"],
+            "alpha_factor": a["alpha_factor"], "r2_delay": a["r2_delay"],
             "constant": summarize(a["constant"]), "delay": summarize(a["delay"])}
 
 
@@ -800,19 +806,3 @@ def _peak_bytes():
 def _devices() -> list[str]:
     import jax
     return [str(d.device_kind) for d in jax.local_devices()]
-
-
-def law_params_for(doc: dict, delay_steps, xp=np) -> L.LawParams:
-    """Per-episode LawParams of a ``tuned_params.json`` document for episodes with these delays:
-    ``alpha = alpha_by_delay_steps[N]`` when the document has a delay-aware ``alpha_model``, else the
-    constant ``law.alpha``. For ``rollout.run_batch`` (the Monte-Carlo harness) and runtimes."""
-    law = LawConfig(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in doc["law"].items()})
-    d = np.asarray(delay_steps, int)
-    vals = {k: np.full(d.shape, float(getattr(law, k))) for k in TUNABLE}
-    am = doc.get("alpha_model")
-    if am and am.get("mode") == "delay":
-        tab = np.asarray(am["alpha_by_delay_steps"], float)
-        if d.size and d.max() >= len(tab):
-            raise ValueError(f"delay_steps up to {int(d.max())}: the alpha(N) table covers 0..{len(tab) - 1}")
-        vals["alpha"] = tab[d]
-    return L.LawParams(**{k: xp.asarray(v) for k, v in vals.items()})

@@ -16,7 +16,7 @@ import numpy as np
 from . import io as dio
 
 METHOD_LABEL = {"paper": "paper defaults (D_thr 1.5, α regression)",
-                "paper_delay": "paper defaults + α(N) (c by regression)", "random": "random search",
+                "paper_delay": "paper defaults + α(N) (alpha_factor by regression)", "random": "random search",
                 "cma": "CMA-ES", "gradient": "gradient (surrogate, optax)"}
 
 
@@ -59,19 +59,17 @@ def loss_figure(result: dict):
 def params_figure(result: dict):
     import matplotlib.pyplot as plt
     h = result["res"]["gradient"]["history"]
-    names = list(result["space"].names)
+    names = list(result["space"].labels)           # the delay model's multiplier is alpha_factor, not alpha
     fig, axs = plt.subplots(1, len(names), figsize=(3.0 * len(names), 2.8))
     axs = np.atleast_1d(axs)
-    for ax, n in zip(axs, names):
+    for i, (ax, n) in enumerate(zip(axs, names)):
         its = [0] + [r["iteration"] for r in h]
-        th0 = result["res"]["gradient"]["candidates"][0]["theta"][names.index(n)]
+        th0 = result["res"]["gradient"]["candidates"][0]["theta"][i]
         ax.plot(its, [float(np.exp(th0))] + [r[n] for r in h], "o-", ms=3)
         for k, sty in (("cma", "r--"), ("random", "g:")):
             if k in result["res"]:
-                ax.axhline(float(np.exp(result["res"][k]["theta"][names.index(n)])), color=sty[0],
-                           ls=sty[1:], label=k)
-        label = "c (α(N) factor)" if (n == "alpha" and result["space"].alpha_model == "delay") else n
-        ax.set_title(label, fontsize=9)
+                ax.axhline(float(np.exp(result["res"][k]["theta"][i])), color=sty[0], ls=sty[1:], label=k)
+        ax.set_title("alpha_factor (α(N) = alpha_factor·α_0(N))" if n == "alpha_factor" else n, fontsize=9)
         ax.set_xlabel("iteration")
         ax.set_yscale("log")
     axs[0].legend(fontsize=7)
@@ -222,8 +220,10 @@ def write_report(out, result: dict) -> Path:
         sc, sd = summarize(a["constant"]), summarize(a["delay"])
         parts += [f"<h2>Delay-aware α(N) vs constant α, delay_steps = {a['delay_steps']}</h2>",
                   f"<p>Both calibrated by the zero-intercept regression on the same calibration batch "
-                  f"(constant α = {a['alpha_const']:.3g}, R² {a['r2_const']:.3f}; α(N) = c·α_theory(N + N_lag), "
-                  f"c = {a['c']:.3g}, R² {a['r2_delay']:.3f}), tuned D_thr/P/K0/decrease, held-out episodes.</p>",
+                  f"(constant α = {a['alpha_const']:.3g}, R² {a['r2_const']:.3f}; α(N) = alpha_factor·α_0(N) "
+                  f"with α_0 the fixed-gain K_cr/λ, alpha_factor = {a['alpha_factor']:.3g}, "
+                  f"R² {a['r2_delay']:.3f}), "
+                  "tuned D_thr/P/K0/decrease, held-out episodes.</p>",
                   "<table border=1 cellspacing=0 cellpadding=3><tr><th>α model</th><th>median |err|</th>"
                   "<th>p90 |err|</th><th>failure</th></tr>"
                   f"<tr><td>constant</td><td>{_fmt(sc['median_abs_scale_error'], True)}</td>"

@@ -8,6 +8,7 @@ import pytest
 
 from deploy.artifact import ArtifactError, check_matches, load_artifact, mass_class
 from deploy.freeze import freeze, provisional_tuned
+from diffscale.params import write_tuned
 
 ROOT = Path(__file__).resolve().parents[2]
 DEFAULT = ROOT / "deploy" / "estimator_default.json"
@@ -15,9 +16,7 @@ DEFAULT = ROOT / "deploy" / "estimator_default.json"
 
 @pytest.fixture()
 def frozen(tmp_path):
-    tuned = provisional_tuned()
-    tp = tmp_path / "tuned_params.json"
-    tp.write_text(json.dumps(tuned))
+    tp = write_tuned(tmp_path / "tuned_params.json", provisional_tuned())
     out = tmp_path / "estimator.json"
     freeze(tp, out)
     return out
