@@ -228,3 +228,17 @@ def test_calibrate_alpha_writes_a_document_that_freezes(tmp_path, monkeypatch):
     assert tp.metrics["calibration_flights"] == 4 and tp.method == "sitl_alpha_calibration"
     freeze(tmp_path / "cal" / "tuned_params.json", tmp_path / "cal.json")
     assert load_artifact(tmp_path / "cal.json").camera == tp.camera
+
+
+def test_load_law_reads_tuned_documents_through_the_contract(tmp_path):
+    from diffscale.config import load_law
+    tp = _tuned()
+    p = P.write_tuned(tmp_path / "tuned_params.json", tp)
+    assert load_law(p) == tp.law
+    bad = tp.to_json()
+    bad["alpha_model"]["alpha_factor"] = -1.0
+    p.write_text(json.dumps(bad))
+    with pytest.raises(ConfigError, match=r"tuned_params\.json: alpha_model\.alpha_factor = -1\.0"):
+        load_law(p)
+    (tmp_path / "law.json").write_text(json.dumps({"law": {"d_thr": 2.0}}))       # a bare law file still loads
+    assert load_law(tmp_path / "law.json") == LawConfig(d_thr=2.0)

@@ -429,5 +429,11 @@ def law_from_dict(data: Mapping[str, Any], base: LawConfig | None = None) -> Law
 
 
 def load_law(path: str | Path) -> LawConfig:
-    """Load law parameters from JSON (``tuned_params.json``) or TOML."""
-    return law_from_dict(_load_file(path))
+    """Load law parameters from a TOML / JSON law file (``[law]`` or bare LawConfig fields) or from the law
+    of a tuned-parameters document (``tuned_params.json``, read and validated by
+    :func:`diffscale.params.read_tuned`: for a delay-aware α model, ``alpha`` is α at the nominal delay)."""
+    data = _load_file(path)
+    if isinstance(data, Mapping) and "law" in data and ({"control", "rate_hz", "vehicle", "schema"} & set(data)):
+        from .params import read_tuned
+        return read_tuned(path).law
+    return law_from_dict(data)
