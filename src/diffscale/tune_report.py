@@ -59,7 +59,9 @@ def loss_figure(result: dict):
 def params_figure(result: dict):
     import matplotlib.pyplot as plt
     h = result["res"]["gradient"]["history"]
-    names = list(result["space"].labels)           # the delay model's multiplier is alpha_factor, not alpha
+    sp = result["space"]
+    # the delay model's multiplier is alpha_factor, not alpha (a run that started before that name: names)
+    names = list(getattr(sp, "labels", sp.names))
     fig, axs = plt.subplots(1, len(names), figsize=(3.0 * len(names), 2.8))
     axs = np.atleast_1d(axs)
     for i, (ax, n) in enumerate(zip(axs, names)):
@@ -69,7 +71,8 @@ def params_figure(result: dict):
         for k, sty in (("cma", "r--"), ("random", "g:")):
             if k in result["res"]:
                 ax.axhline(float(np.exp(result["res"][k]["theta"][i])), color=sty[0], ls=sty[1:], label=k)
-        ax.set_title("alpha_factor (α(N) = alpha_factor·α_0(N))" if n == "alpha_factor" else n, fontsize=9)
+        factor = n == "alpha_factor" or (n == "alpha" and sp.alpha_model == "delay")
+        ax.set_title("alpha_factor (α(N) = alpha_factor·α_0(N))" if factor else n, fontsize=9)
         ax.set_xlabel("iteration")
         ax.set_yscale("log")
     axs[0].legend(fontsize=7)
@@ -221,7 +224,7 @@ def write_report(out, result: dict) -> Path:
         parts += [f"<h2>Delay-aware α(N) vs constant α, delay_steps = {a['delay_steps']}</h2>",
                   f"<p>Both calibrated by the zero-intercept regression on the same calibration batch "
                   f"(constant α = {a['alpha_const']:.3g}, R² {a['r2_const']:.3f}; α(N) = alpha_factor·α_0(N) "
-                  f"with α_0 the fixed-gain K_cr/λ, alpha_factor = {a['alpha_factor']:.3g}, "
+                  f"with α_0 the fixed-gain K_cr/λ, alpha_factor = {a.get('alpha_factor', a.get('c')):.3g}, "
                   f"R² {a['r2_delay']:.3f}), "
                   "tuned D_thr/P/K0/decrease, held-out episodes.</p>",
                   "<table border=1 cellspacing=0 cellpadding=3><tr><th>α model</th><th>median |err|</th>"
