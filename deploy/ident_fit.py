@@ -659,7 +659,7 @@ def thrust_slope_from_curvature(c2_per_n: float, hover_thrust_n: float) -> float
 
 def noise_from_fit(fl: FlightSeries, fit: ResponseFit, index: int, *, dt_s: float, control: str, mass_kg: float,
                    accel_density: float, meas_sigma: float, hover_from_s: float | None = None,
-                   hp_hz: float = 0.3, trim_s: float = 1.0, thrust_slope: float = 1.0,
+                   hp_hz: float = 0.3, trim_s: float = 1.0, trim_start_s: float = 2.5, thrust_slope: float = 1.0,
                    chirp_window_s: tuple | None = None) -> NoiseEstimate:
     """Metric VO noise of flight ``index`` of ``fit`` from its residuals (× λ̂ = s/g, ``s`` = ``thrust_slope``).
 
@@ -693,7 +693,8 @@ def noise_from_fit(fl: FlightSeries, fit: ResponseFit, index: int, *, dt_s: floa
     t_ref = frame_ref_times(fl)
     v = delayed(velocity_of(zs, model["sim_dt_s"]), dt_s, fit.latency_s, u.size, sim_dt_s=model["sim_dt_s"],
                 t_ref_s=t_ref)                       # metric model velocity of the held frame
-    sel = np.asarray(fl.new_frame, bool) & ok & (t >= t[0] + trim_s) & (t <= t[-1] - trim_s)
+    # the first seconds carry the unknown initial state and the filters' edge transients
+    sel = np.asarray(fl.new_frame, bool) & ok & (t >= t[0] + trim_start_s) & (t <= t[-1] - trim_s)
     N = _nuisance(frame_ref_times(fl))
     # nuisance coefficients from the high-passed data, applied unfiltered to rebuild the full model
     # the fitted model with one constant gain (g at low frequency) and the u² term, VO units, held: the VO's

@@ -184,7 +184,7 @@ def _truth_noise(flight_dir: Path) -> tuple:
     fps = (cap.size - 1) / (cap[-1] - cap[0])
     zt = np.interp(cap, fl.t_s, L["true_z_m"][m])
     sos = F._butter_sos(fps, 0.3, None)
-    keep = (cap > cap[0] + 1) & (cap < cap[-1] - 1)
+    keep = (cap > cap[0] + 2.5) & (cap < cap[-1] - 1)
     e = F.zero_phase(lam * fl.y[nf] - zt, sos)[keep]
     ev = F.zero_phase(lam * fl.vz[nf] - lam * F._kf_velocity(zt / lam, cap, 10.0, 0.002), sos)[keep]
     return F.robust_sigma(e), float(np.std(ev))
