@@ -437,6 +437,15 @@ def fit_response(flights: list, *, dt_s: float, control: str, mass_kg: float,
     total = (sse / s2[:, None, None]).sum(axis=0)
     i, j = np.unravel_index(np.argmin(total), total.shape)
     tau_hat, lat_hat, cov = _refine(total, ft, fl_, i, j)
+    # each flight's own estimate from its own surface on the same fine grid (the spread checks the joint sigma)
+    per_flight = []
+    for fi in range(len(flights)):
+        Sf = sse[fi] / s2[fi]
+        a, b = np.unravel_index(np.argmin(Sf), Sf.shape)
+        tf, lf, cf = _refine(Sf, ft, fl_, a, b)
+        per_flight.append(dict(latency_s=lf, latency_sigma_s=float(math.sqrt(cf[1, 1])), tau_s=tf,
+                               tau_sigma_s=float(math.sqrt(cf[0, 0])),
+                               on_fine_grid_edge=bool(b in (0, fl_.size - 1) or (ft.size > 1 and a in (0, ft.size - 1)))))
     # χ² surface: Δχ² = 1 is one sigma; the flight residuals are correlated over ~1/bw_frac frames,
     # which n_eff accounts for in s2
     g_hat, g_sig, rmse, curves, gts, quad, zmodel, zconst = [], [], [], [], [], [], [], []
@@ -480,6 +489,7 @@ def fit_response(flights: list, *, dt_s: float, control: str, mass_kg: float,
                        extra=dict(per_flight_sse=sse_c, per_flight_s2=s2, grid_min=(int(ic), int(jc)), fine_sse=total,
                                   fine_tau_grid=ft, fine_latency_grid=fl_, model=model, gain_curves=curves, gain_t=gts,
                                   quadratic=quad, model_vo=zmodel, model_vo_const_gain=zconst,
+                                  per_flight=per_flight,
                                   gain_terms=gain_terms))
 
 

@@ -417,15 +417,8 @@ def analyse(dirs, *, envelope_distances=(2.0, 7.0), envelope_scale=(0.3, 5.0)) -
     fit_kw = dict(dt_s=dt, control=control, mass_kg=mass, camera_rate_hz=cam_rate, gain_ref_window_s=ref,
                   sim_dt_s=sim_dt, motor_tau_s=_preset_tau(preset) if control == "velocity" else None)
     fit = F.fit_response(flights, **fit_kw)
-    # per-flight fits (their spread is the honest check of the joint uncertainty)
-    per = []
-    for f in flights:
-        try:
-            pf = F.fit_response([f], **fit_kw)
-            per.append(dict(latency_s=pf.latency_s, latency_sigma_s=pf.latency_sigma_s, tau_s=pf.tau_s,
-                            tau_sigma_s=pf.tau_sigma_s, vo_gain=pf.gain[0], on_edge=pf.on_edge))
-        except F.IdentError as e:
-            per.append(dict(error=str(e)))
+    # per-flight estimates (each flight's own surface): their spread is the honest check of the joint sigma
+    per = [dict(p, vo_gain=g) for p, g in zip(fit.extra["per_flight"], fit.gain)]
     lat_sig = fit.latency_sigma_s
     spread = float(np.std([p["latency_s"] for p in per if "latency_s" in p], ddof=1)) if len(per) > 1 else 0.0
     lat_unc = float(max(lat_sig, spread / math.sqrt(max(len(per), 1))))
