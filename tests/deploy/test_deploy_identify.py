@@ -210,6 +210,13 @@ def test_sitl_identification_recovers_latency_and_noise(tmp_path):
     from diffscale.config import scenarios_from_dict
     sc = scenarios_from_dict(prof)
     assert sc.vo_velocity == "filter" and sc.vo_noise.position_sigma_m
+    # the SITL's thrust slope at hover (realism thrust curve; test-only truth): the metric scale's correction
+    from deploy.vehicles.realism import RealismConfig, rotor_forces
+    f_max, f_h = 2.5, M * 9.81 / 4
+    k = RealismConfig().thrust_curve_kappa
+    slope = float(rotor_forces(f_h + 1e-4, f_max_n=f_max, f_hover_n=f_h, kappa=k, thrust_scale=1.0)
+                  - rotor_forces(f_h - 1e-4, f_max_n=f_max, f_hover_n=f_h, kappa=k, thrust_scale=1.0)) / 2e-4
+    assert abs(prof["vehicle"]["thrust_gain"] / slope - 1) < 0.06, (prof["vehicle"]["thrust_gain"], slope)
     flight = Path(ident["per_flight"][0]["dir"])
     truth_p, truth_v = _truth_noise(flight)
     noise = ident["per_flight"][0]["noise"]
