@@ -214,7 +214,7 @@ img{{max-width:100%}} pre{{background:#f4f4f4;padding:8px}}</style></head><body>
 {res['rate_hz']:g} Hz, mass {res['mass_kg']:.3g} kg (preset {res['vehicle_preset']}).</p>
 <ul>
 <li><b>camera</b>: {res['camera']['rate_hz']:.2f} frames/s</li>
-<li><b>latency</b> (camera to command): {lat['latency_s'] * 1e3:.1f} ± {lat['sigma_s'] * 1e3:.1f} ms
+<li><b>camera latency</b> (capture to the companion): {lat['latency_s'] * 1e3:.1f} ± {lat['sigma_s'] * 1e3:.1f} ms
  = <b>{lat['delay_steps']} ticks</b> (profile delay_steps {lat['delay_steps_range']}; fit σ {lat['sigma_fit_s'] * 1e3:.1f} ms,
  spread over flights {lat['spread_across_flights_s'] * 1e3:.1f} ms; band {lat['band_hz'][0]:.2g}–{lat['band_hz'][1]:.3g} Hz)</li>
 <li><b>{html.escape(r['lag'])}</b>: {r['tau_s'] * 1e3:.1f} ± {r['sigma_s'] * 1e3:.1f} ms
