@@ -6,7 +6,11 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test venv clean
+.PHONY: demo test venv clean sitl-artifact sitl-artifact-velocity twin
+
+# The SITL artifacts, made by the pipeline a real vehicle goes through (README "Fly a new vehicle"):
+# identify the SITL vehicle -> tune on its profile -> freeze. CAMERA sets the SITL camera it is made for.
+CAMERA ?= --sim-camera-fps 30 --sim-camera-latency-ms 50
 
 $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -22,6 +26,23 @@ demo: $(STAMP)
 test: $(STAMP)
 	@$(BIN)/python -m pytest -q tests; rc=$$?; \
 	if [ $$rc -eq 5 ]; then echo "pytest collected no tests: failing on purpose"; exit 1; fi; exit $$rc
+
+sitl-artifact: $(STAMP)
+	$(BIN)/python -m deploy.identify --vehicle sim $(CAMERA) --out runs/sitl_ident
+	$(BIN)/python sweeps/tune_thresholds.py --scenarios runs/sitl_ident/vehicle_profile.toml --out runs/sitl_tune
+	$(BIN)/python -m deploy.freeze runs/sitl_tune/tuned_params.json --out deploy/estimator_sitl.json
+
+sitl-artifact-velocity: $(STAMP)
+	$(BIN)/python -m deploy.freeze --write-provisional runs/sitl_ident_v_base.json --control velocity
+	$(BIN)/python -m deploy.freeze runs/sitl_ident_v_base.json --out runs/sitl_ident_v_base_artifact.json
+	$(BIN)/python -m deploy.identify --vehicle sim --vehicle-control velocity --artifact runs/sitl_ident_v_base_artifact.json $(CAMERA) --out runs/sitl_ident_v
+	$(BIN)/python sweeps/tune_thresholds.py --scenarios runs/sitl_ident_v/vehicle_profile.toml --out runs/sitl_tune_v
+	$(BIN)/python -m deploy.freeze runs/sitl_tune_v/tuned_params.json --out deploy/estimator_sitl_velocity.json
+
+# twin agreement tables (fixed-gain K_cr/λ, SITL vs study): realism off, then on with the identified profile
+twin: $(STAMP)
+	$(BIN)/python -m deploy.twin $(CAMERA) --sim-realism off --out runs/twin_off
+	$(BIN)/python -m deploy.twin $(CAMERA) --sim-realism on --profile runs/sitl_ident/vehicle_profile.toml --out runs/twin_on
 
 clean:
 	rm -rf $(VENV) runs

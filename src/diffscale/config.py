@@ -391,7 +391,10 @@ class LawConfig:
     window_samples: int = 50
     n_windows: int = 4
     n_windows_stable: int = 2               # step 2: a window this many sub-windows long with D < D_thr ends it
-    max_step_ratio: float = 1.0             # eq. 29 step limited to K <- K * (1 + max_step_ratio)
+    # eq. 29 step limited to K <- K * (1 + max_step_ratio). 0.3, not 1.0: doubling steps overshoot K_cr by up to 2x,
+    # so K_cr = (k_up + k_down) / 2 is read off a wide bracket. Measured on the identified SITL profile (30 fps,
+    # 50 ms; 256 episodes, the tuned law with only this changed, bias removed): median |err| 9.8 % -> 3.7 %
+    max_step_ratio: float = 0.3
     k_max: float = 1e4
     timeout_s: float = 45.0                 # no estimate by then -> failure
     # horizontal PID on unscaled X, Y (metric gains, scaled by the pseudo-scale, eq. 30)
