@@ -47,6 +47,8 @@ G = 9.81
 
 #: high-pass (Hz) of the model response before it is delayed and gain-modulated (below the fit band)
 PRE_HP_HZ = 0.1
+#: low edge (Hz) of the fit band: below the chirp's 1 Hz, where unmodelled slow forces (gusts, drift) live
+BAND_LO_HZ = 0.8
 
 
 class IdentError(ValueError):
@@ -380,7 +382,7 @@ def fit_response(flights: list, *, dt_s: float, control: str, mass_kg: float,
         tau_grid_s, latency_grid_s: coarse search grids (defaults: τ 0–60 ms by 5 ms (thrust) or 0–0.4 s
             by 20 ms (velocity); L 0–250 ms by 5 ms); a grid of a quarter of their steps around the
             coarse minimum is searched next, and a quadratic fit of its 3×3 neighbourhood refines it.
-        band_hz: ``(lo, hi)`` of the zero-phase band-pass (default 0.3 Hz to min(12, 0.4·camera rate)).
+        band_hz: ``(lo, hi)`` of the zero-phase band-pass (default :data:`BAND_LO_HZ` to min(12 Hz, 0.4·camera rate)).
         sim_dt_s, motor_tau_s: the study's physics step (the response model is its MuJoCo Euler step,
             so the latency found is what the study's vehicle model lacks); velocity mode: the motor
             lag inside the autopilot's loop (``τ`` is then the loop's).
@@ -409,7 +411,7 @@ def fit_response(flights: list, *, dt_s: float, control: str, mass_kg: float,
     if camera_rate_hz is None:
         camera_rate_hz = min(camera_rate(f.t_s, f.new_frame)["rate_hz"] for f in flights)
     if band_hz is None:
-        band_hz = (0.3, float(min(12.0, 0.4 * camera_rate_hz, 0.45 * rate)))
+        band_hz = (BAND_LO_HZ, float(min(12.0, 0.4 * camera_rate_hz, 0.45 * rate)))
     if not (0 < band_hz[0] < band_hz[1] < 0.5 * rate):
         raise IdentError(f"band_hz = {band_hz!r}: expected 0 < lo < hi < {0.5 * rate} Hz")
     preps = [_prep(f, rate, band_hz, trim_s) for f in flights]
@@ -669,7 +671,7 @@ def thrust_slope_from_curvature(c2_per_n: float, hover_thrust_n: float) -> float
 
 def noise_from_fit(fl: FlightSeries, fit: ResponseFit, index: int, *, dt_s: float, control: str, mass_kg: float,
                    accel_density: float, meas_sigma: float, hover_from_s: float | None = None,
-                   hp_hz: float = 0.3, trim_s: float = 1.0, trim_start_s: float = 2.5, thrust_slope: float = 1.0,
+                   hp_hz: float = BAND_LO_HZ, trim_s: float = 1.0, trim_start_s: float = 2.5, thrust_slope: float = 1.0,
                    chirp_window_s: tuple | None = None) -> NoiseEstimate:
     """Metric VO noise of flight ``index`` of ``fit`` from its residuals (× λ̂ = s/g, ``s`` = ``thrust_slope``).
 
@@ -678,8 +680,9 @@ def noise_from_fit(fl: FlightSeries, fit: ResponseFit, index: int, *, dt_s: floa
     error there, as it is against ground truth; outside it (plain damping, hover) the fitted ``g(t)``.
 
     Position: residual of the VO position against the fitted model, high-passed at ``hp_hz`` only
-    (white noise keeps ~all its power; the same filter on white noise gives the correction), its
-    robust σ. Velocity: the VO velocity against the VO's own filter run on the model positions; the
+    (default the fit band's low edge: slower VO wander and unmodelled slow forces such as gusts are not
+    counted; white noise keeps ~all its power, the same filter on white noise gives the correction),
+    its robust σ. Velocity: the VO velocity against the VO's own filter run on the model positions; the
     part a white σ_p would give through that filter is subtracted (in variance) from the symmetric
     part, the rest is ``velocity_extra_sigma_mps``. Tail: ``μ = mean(r_v·sign(v))`` (``v`` the model's
     metric velocity, noise-free; ticks with |v| > 0.1 σ), reported when above 2 standard errors.

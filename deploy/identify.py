@@ -58,19 +58,21 @@ class IdentController:
 
     Vertical (VO units; ``exc`` the chirp of ``spec``): thrust mode ``u = −k_v v_z − k_p (z − z_0) + exc``
     (N), velocity mode ``u = −k_p (z − z_0) + exc`` (m/s). Horizontal: ``a = xy_kp (xy_0 − xy) − xy_kd v_xy``
-    (m/s² per VO unit). ``finished`` turns True after ``spec.total_s``: Flight then lands. ``scale``
+    (m/s² per VO unit, clipped at ``a_xy_max``). ``finished`` turns True after ``spec.total_s``: Flight then lands. ``scale``
     (used by the safety monitor's oscillation guard) is 1: VO units are taken as metres there.
     """
 
-    def __init__(self, art, spec: F.Excitation, *, kv: float = 0.3, kp: float = 0.6, xy_kp: float = 0.4,
-                 xy_kd: float = 0.6):
+    def __init__(self, art, spec: F.Excitation, *, kv: float = 0.3, kp: float = 0.6, xy_kp: float = 0.2,
+                 xy_kd: float = 0.4, a_xy_max: float = 1.0):
         self.art = art
         self.spec = spec
         self.control = art.control
         self.kv, self.kp, self.xy_kp, self.xy_kd = float(kv), float(kp), float(xy_kp), float(xy_kd)
         self.static = law_static(art)
         self.dt_s = art.dt_s
-        self.a_max = float(9.81 * math.tan(art.limits["max_tilt_rad"]))
+        # gentle: the VO's depth (x, towards the wall) is its noisiest axis, and at small λ the VO-unit gains are
+        # large in metres (λ = 0.3 with 0.4/0.6 went unstable in x)
+        self.a_max = float(min(a_xy_max, 9.81 * math.tan(art.limits["max_tilt_rad"])))
         self.state = None           # no law state: the log's law columns stay empty
         self.in_rtf = False
         self.estimated = False
@@ -176,6 +178,8 @@ def build_parser() -> argparse.ArgumentParser:
                                                                "N per VO unit/s")
     ap.add_argument("--gain-kp", type=float, default=0.6, help="vertical VO position gain: N (thrust) or 1/s "
                                                                "(velocity) per VO unit")
+    ap.add_argument("--gain-xy", type=_floats, default=[0.2, 0.4],
+                    help="horizontal hold 'kp,kd' on VO position/velocity, m/s² per VO unit (and per VO unit/s)")
     ap.add_argument("--profile-position-noise", choices=("measured", "velocity-equivalent"), default="measured",
                     help="[vo_noise] position_sigma_m: the measured VO position noise (default), or the white noise "
                          "whose VO-filter velocity noise is the measured VO velocity noise (the VO's position noise is "
@@ -232,7 +236,7 @@ def _fly_sim(argv_ns: dict, distance: float, seed: int, out: str) -> dict:
     if args.sim_vo_blackout:
         veh.camera.blackout(*args.sim_vo_blackout)
     vo = VOAdapter(veh.camera.camera, sim_scale=args.sim_scale, truth_center=veh.camera.true_center)
-    ctrl = IdentController(art, spec, kv=args.gain_kv, kp=args.gain_kp)
+    ctrl = IdentController(art, spec, kv=args.gain_kv, kp=args.gain_kp, xy_kp=args.gain_xy[0], xy_kd=args.gain_xy[1])
     meta = dict(seed=seed, vehicle="sim", scene_distance_m=distance, scale_requested=args.sim_scale,
                 camera=camera, realism=realism.as_dict(), image_px=list(args.sim_image_px),
                 gust_mps=args.sim_gust_mps, wind_mps=list(args.sim_wind_mps),
@@ -302,7 +306,8 @@ def _fly_mavlink(args, distance: float, out: str) -> dict:
     closers.append(veh.close)
     try:
         veh.connect(timeout_s=10.0)
-        ctrl = IdentController(art, spec, kv=args.gain_kv, kp=args.gain_kp)
+        ctrl = IdentController(art, spec, kv=args.gain_kv, kp=args.gain_kp, xy_kp=args.gain_xy[0],
+                               xy_kd=args.gain_xy[1])
         meta = dict(seed=args.seed, vehicle="mavlink", scene_distance_m=distance, camera=camera,
                     identification=_ident_meta(art, spec, ctrl, control))
         if sim_cam:
@@ -375,7 +380,18 @@ def _flight_dirs(paths) -> list:
 
 def analyse(dirs, *, envelope_distances=(2.0, 7.0), envelope_scale=(0.3, 5.0)) -> dict:
     """Every estimate from the flight logs in ``dirs`` (see the module docstring); a JSON-able dict."""
-    loaded = [load_flight(d) for d in dirs]
+    loaded, skipped = [], []
+    for d in dirs:
+        try:
+            fl, info = load_flight(d)
+            F._prep(fl, float(info["summary"].get("rate_hz") or 100.0), (0.8, 5.0), 1.0)   # enough frames?
+            loaded.append((fl, info))
+        except F.IdentError as e:
+            log.warning("flight %s skipped: %s", d, e)
+            skipped.append(dict(dir=str(d), reason=str(e)))
+    if not loaded:
+        raise F.IdentError(f"no usable identification flight among {[str(d) for d in dirs]}: "
+                           + "; ".join(x["reason"] for x in skipped))
     flights = [f for f, _ in loaded]
     infos = [i for _, i in loaded]
     idents = [i["ident"] or {} for i in infos]
@@ -503,6 +519,7 @@ def analyse(dirs, *, envelope_distances=(2.0, 7.0), envelope_scale=(0.3, 5.0)) -
         noise_law=dict(position=law_p, velocity=law_v),
         vehicle_overrides=veh_over,
         envelope=dict(scene_distance_m=list(envelope_distances), scale=list(envelope_scale)),
+        skipped_flights=skipped,
         _fit=fit, _noises=noises, _flights=flights, _infos=infos)
 
 
@@ -641,6 +658,8 @@ def main(argv=None) -> int:
         for k in ("chirp_s", "hover_s", "gain_kv", "gain_kp"):
             if not getattr(args, k) >= 0 or not math.isfinite(getattr(args, k)):
                 raise F.IdentError(f"--{k.replace('_', '-')} {getattr(args, k)!r}: expected a finite number >= 0")
+        if len(args.gain_xy) != 2 or min(args.gain_xy) < 0:
+            raise F.IdentError(f"--gain-xy {args.gain_xy!r}: expected 'kp,kd' >= 0")
         if args.jobs < 1:
             raise F.IdentError(f"--jobs {args.jobs!r}: expected >= 1")
         if any(not d > 0.5 for d in args.distances):

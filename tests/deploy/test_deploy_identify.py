@@ -80,7 +80,7 @@ def test_fit_recovers_latency_lag_and_scale(latency_s, fps):
     fl, eff = synthetic_flight(latency_s=latency_s, fps=fps, c2=0.05, gain_hf=5e-5, seed=int(fps))
     fit = F.fit_response([fl], dt_s=DT, control="thrust", mass_kg=M, gain_ref_window_s=REF)
     assert abs(fit.latency_s - eff) < 0.006, (fit.latency_s, eff)           # sub-tick
-    assert abs(fit.tau_s - 0.02) < max(0.006, 2.5 * fit.tau_sigma_s), (fit.tau_s, fit.tau_sigma_s)
+    assert abs(fit.tau_s - 0.02) < (0.008 if fps < 25 else 0.006), (fit.tau_s, fit.tau_sigma_s)   # 20 fps: band to 8 Hz
     assert abs(1.0 / fit.gain[0] / 1.5 - 1.0) < 0.03, 1.0 / fit.gain[0]
     assert abs(fit.extra["quadratic"][0]["c2"] - 0.05) < 0.02
     assert abs(int(round(fit.latency_s / DT)) - int(round(eff / DT))) <= 1
@@ -171,8 +171,8 @@ def test_bad_input_names_the_value(tmp_path):
 
 def _truth_noise(flight_dir: Path) -> tuple:
     """Ground-truth metric VO noise of a SITL flight (test only): ``e = λ_map × VO − true height`` at each
-    frame's capture (0.3 Hz high-pass): ``(robust σ of e, std of the VO velocity against the VO's own
-    filter run on the true heights)``, over the window less 1 s at each end, like the estimate."""
+    frame's capture, high-passed like the estimate (the fit band's low edge): ``(robust σ of e, std of the VO
+    velocity against the VO's own filter run on the true heights)``, over the window the estimate uses."""
     from deploy.identify import load_flight
     from deploy.log import read_log
     fl, info = load_flight(flight_dir)
@@ -183,7 +183,7 @@ def _truth_noise(flight_dir: Path) -> tuple:
     lam = info["summary"]["scale_true"]
     fps = (cap.size - 1) / (cap[-1] - cap[0])
     zt = np.interp(cap, fl.t_s, L["true_z_m"][m])
-    sos = F._butter_sos(fps, 0.3, None)
+    sos = F._butter_sos(fps, F.BAND_LO_HZ, None)
     keep = (cap > cap[0] + 2.5) & (cap < cap[-1] - 1)
     e = F.zero_phase(lam * fl.y[nf] - zt, sos)[keep]
     ev = F.zero_phase(lam * fl.vz[nf] - lam * F._kf_velocity(zt / lam, cap, 10.0, 0.002), sos)[keep]
@@ -221,6 +221,6 @@ def test_sitl_identification_recovers_latency_and_noise(tmp_path):
     truth_p, truth_v = _truth_noise(flight)
     noise = ident["per_flight"][0]["noise"]
     assert abs(noise["velocity_std_mps"] / truth_v - 1) < 0.25, (noise["velocity_std_mps"], truth_v)
-    assert abs(noise["position_sigma_m"] / truth_p - 1) < 0.5, (noise["position_sigma_m"], truth_p)
+    assert abs(noise["position_sigma_m"] / truth_p - 1) < 0.35, (noise["position_sigma_m"], truth_p)
     assert (out / "report.html").stat().st_size > 10000
     assert ident["provenance"]["git_rev"] and ident["config"]["sim_camera_latency_ms"] == 70.0
