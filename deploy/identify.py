@@ -438,16 +438,20 @@ def analyse(dirs, *, envelope_distances=(2.0, 7.0), envelope_scale=(0.3, 5.0)) -
     lat_sig = fit.latency_sigma_s
     spread = float(np.std([p["latency_s"] for p in per if "latency_s" in p], ddof=1)) if len(per) > 1 else 0.0
     lat_unc = float(max(lat_sig, spread / math.sqrt(max(len(per), 1))))
-    # thrust slope at hover from the fitted curvature (thrust mode): the metric scale is λ̂ = s / g
-    slopes = []
-    for q in fit.extra["quadratic"]:
-        s_ = 1.0
-        if control == "thrust" and q["c2"] > 2 * q["c2_sigma"]:
+    # thrust slope at hover from the fitted curvature (thrust mode): the metric scale is λ̂ = s / g. One vehicle,
+    # one curve: the flights' curvatures are combined by inverse variance (a noisy flight counts little)
+    quads = fit.extra["quadratic"]
+    slopes = [1.0] * len(quads)
+    c2_comb = c2_sig = float("nan")
+    if control == "thrust":
+        w = np.array([1.0 / max(q["c2_sigma"], 1e-12) ** 2 for q in quads])
+        c2_comb = float(np.sum(w * np.array([q["c2"] for q in quads])) / np.sum(w))
+        c2_sig = float(1.0 / math.sqrt(np.sum(w)))
+        if c2_comb > 2 * c2_sig:
             try:
-                s_ = F.thrust_slope_from_curvature(q["c2"], mass * F.G)
+                slopes = [F.thrust_slope_from_curvature(c2_comb, mass * F.G)] * len(quads)
             except F.IdentError as e:
                 log.warning("thrust slope: %s; taking 1", e)
-        slopes.append(s_)
     thrust_slope = float(np.mean(slopes))
     noises = []
     for k, (f, i) in enumerate(zip(flights, infos)):
@@ -504,7 +508,7 @@ def analyse(dirs, *, envelope_distances=(2.0, 7.0), envelope_scale=(0.3, 5.0)) -
                       gain_terms=fit.extra["gain_terms"], gain_ref_window_s=ref,
                       vo_amplitude_response=fit.extra["gain_curves"],
                       vo_gain=fit.gain, gain_sigma=fit.gain_sigma, rmse_vo=fit.rmse,
-                      thrust_curvature=fit.extra["quadratic"], thrust_slope_per_flight=slopes,
+                      thrust_curvature=fit.extra["quadratic"], thrust_curvature_combined=[c2_comb, c2_sig],
                       thrust_slope=thrust_slope,
                       thrust_slope_model=("thrust = T_h + s u + (s - 1) u^2 / T_h: a curve quadratic through zero, "
                                           "mixer linear through zero and hover (PX4 THR_MDL_FAC-like); the metric "
