@@ -714,9 +714,13 @@ def noise_from_fit(fl: FlightSeries, fit: ResponseFit, index: int, *, dt_s: floa
     # amplitude response (the fitted g(t)) is part of its error, as it is against ground truth
     zmod = np.asarray(fit.extra["model_vo"][index], float).copy()
     if chirp_window_s is not None:
+        # blend into the constant-gain model with 1-s raised-cosine edges: a step between the two models at the
+        # window's edges would ring through the filters (the VO filter differentiates it)
         tr_ = np.asarray(fl.t_s, float) - fl.t_s[0]
-        inside = (tr_ >= chirp_window_s[0]) & (tr_ <= chirp_window_s[1])
-        zmod[inside] = np.asarray(fit.extra["model_vo_const_gain"][index], float)[inside]
+        a, b = chirp_window_s
+        w = np.clip(np.minimum(tr_ - a, b - tr_) / 1.0, 0.0, 1.0)
+        w = 0.5 * (1.0 - np.cos(np.pi * w))
+        zmod = zmod + w * (np.asarray(fit.extra["model_vo_const_gain"][index], float) - zmod)
     yf = zero_phase(yh, sos)
     zf = zero_phase(zmod, sos)
     Nf = zero_phase(N, sos, axis=0)
