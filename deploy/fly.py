@@ -32,7 +32,10 @@ if __package__ in (None, ""):                         # `python deploy/fly.py`: 
 from deploy.vehicles.realism import EFFECTS, RealismError, parse_realism_flags      # noqa: E402  (numpy only)
 
 DEFAULT_ARTIFACT = Path(__file__).resolve().parent / "estimator_default.json"
-SITL_ARTIFACT = Path(__file__).resolve().parent / "estimator_sitl.json"     # α calibrated for the SITL + real VO
+SITL_ARTIFACT = Path(__file__).resolve().parent / "estimator_sitl.json"     # identify -> tune -> freeze for the SITL
+# the earlier hand-set SITL law (100 fps camera, no latency, no realism; α from 18 flights): a comparison row, and
+# the plumbing artifact of identification and twin flights (no camera block, so any camera may fly it)
+HANDSET_SITL_ARTIFACT = Path(__file__).resolve().parent / "estimator_sitl_handset.json"
 log = logging.getLogger("deploy.fly")
 
 

@@ -217,7 +217,7 @@ def _fly_sim(argv_ns: dict, distance: float, seed: int, out: str) -> dict:
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     from deploy.artifact import load_artifact
     from deploy.flight import Flight, FlightConfig
-    from deploy.fly import SITL_ARTIFACT
+    from deploy.fly import HANDSET_SITL_ARTIFACT as SITL_ARTIFACT
     from deploy.log import FlightLog
     from deploy.vehicles.realism import EFFECTS, parse_realism_flags
     from deploy.vehicles.sim import SimVehicle
@@ -270,7 +270,8 @@ def _fly_mavlink(args, distance: float, out: str) -> dict:
     loopback autopilot)."""
     from deploy.artifact import load_artifact
     from deploy.flight import Flight, FlightConfig
-    from deploy.fly import DEFAULT_ARTIFACT, SITL_ARTIFACT
+    from deploy.fly import DEFAULT_ARTIFACT
+    from deploy.fly import HANDSET_SITL_ARTIFACT as SITL_ARTIFACT
     from deploy.log import FlightLog
     from deploy.vehicles.mavlink import MavlinkVehicle
     from deploy.vo_adapter import VOAdapter
@@ -696,7 +697,8 @@ def main(argv=None) -> int:
 def _fly(args, out: Path) -> list:
     from deploy.artifact import ArtifactError, load_artifact
     from deploy.flight import PreflightError
-    from deploy.fly import DEFAULT_ARTIFACT, SITL_ARTIFACT
+    from deploy.fly import DEFAULT_ARTIFACT
+    from deploy.fly import HANDSET_SITL_ARTIFACT as SITL_ARTIFACT
     try:
         art = load_artifact(args.artifact or str(SITL_ARTIFACT if args.vehicle == "sim" else DEFAULT_ARTIFACT))
     except ArtifactError as e:

@@ -178,7 +178,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--profile", default=None, help="the study side from this scenario TOML (identified profile) "
                                                     "instead of the SITL's nominal description")
     ap.add_argument("--study-noise", action="store_true", help="run the study's probes with its VO noise model")
-    ap.add_argument("--artifact", default=str(Path(__file__).resolve().parent / "estimator_sitl.json"),
+    ap.add_argument("--artifact", default=str(Path(__file__).resolve().parent / "estimator_sitl_handset.json"),
                     help="artifact for the flight plumbing (limits, vehicle block); its law is not used")
     ap.add_argument("--seed", type=int, default=300)
     ap.add_argument("--jobs", type=int, default=2)

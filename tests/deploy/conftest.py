@@ -16,11 +16,17 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[2]
 FLY = ROOT / "deploy" / "fly.py"
-SITL_ARTIFACT = ROOT / "deploy" / "estimator_sitl.json"
+SITL_ARTIFACT = ROOT / "deploy" / "estimator_sitl_handset.json"       # the hand-set law, for the plumbing flights
+PIPELINE_ARTIFACT = ROOT / "deploy" / "estimator_sitl.json"            # identify -> tune -> freeze (make sitl-artifact)
 MAX_PARALLEL = int(os.environ.get("DEPLOY_TEST_PARALLEL", "3"))
-# what the shipped SITL artifact was made for: one camera frame per 100 Hz tick, no latency, no realism
-# effects (the SITL defaults are a 30 fps / 50 ms camera with realism on; the artifact is re-made for those)
+# what the hand-set SITL artifact was made for: one camera frame per 100 Hz tick, no latency, no realism
+# effects (the SITL defaults are a 30 fps / 50 ms camera with realism on: the pipeline artifact's camera)
 ARTIFACT_CAMERA = ["--sim-camera-fps", "100", "--sim-camera-latency-ms", "0", "--sim-realism", "off"]
+
+
+# later flags win (argparse): the pipeline flights replace the artifact and the camera
+PIPELINE = ["--artifact", str(PIPELINE_ARTIFACT), "--sim-camera-fps", "30", "--sim-camera-latency-ms", "50",
+            "--sim-realism", "on"]
 
 
 def free_udp_port() -> int:
@@ -38,6 +44,14 @@ FLIGHTS = {
     "sitl_lam2_d5.5": (["--vehicle", "sim", "--sim-scale", "2", "--sim-scene-distance-m", "5.5", "--seed", "22"], None),
     "mav_lam2_d5.5": (["--vehicle", "mavlink", "--lockstep", "--camera", "sim", "--sim-scale", "2",
                        "--sim-scene-distance-m", "5.5", "--seed", "22", "--send-vision"], []),
+    # the pipeline artifact on the default SITL (30 fps, 50 ms, realism on); seeds, scales and walls not used by
+    # the identification (λ 1 at 2/4/6 m) nor the evaluation table (README); picked before they were first flown
+    "pipe_lam0.9_d3": (["--vehicle", "sim", "--sim-scale", "0.9", "--sim-scene-distance-m", "3.0", "--seed", "31",
+                        *PIPELINE], None),
+    "pipe_lam2.6_d4": (["--vehicle", "sim", "--sim-scale", "2.6", "--sim-scene-distance-m", "4.0", "--seed", "32",
+                        *PIPELINE], None),
+    "pipe_lam1.4_d6.5": (["--vehicle", "sim", "--sim-scale", "1.4", "--sim-scene-distance-m", "6.5", "--seed", "33",
+                          *PIPELINE], None),
     "vo_lost": (["--vehicle", "sim", "--sim-scale", "1", "--sim-scene-distance-m", "4", "--seed", "13",
                  "--sim-vo-blackout", "14,100"], None),
     "link_lost": (["--vehicle", "mavlink", "--lockstep", "--camera", "sim", "--sim-scale", "1",

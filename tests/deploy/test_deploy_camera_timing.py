@@ -15,7 +15,7 @@ from deploy.vehicles.realism import RealismConfig
 from deploy.vehicles.sim import SimVehicle
 
 ROOT = Path(__file__).resolve().parents[2]
-SITL_ARTIFACT = ROOT / "deploy" / "estimator_sitl.json"
+SITL_ARTIFACT = ROOT / "deploy" / "estimator_sitl_handset.json"     # frozen before the camera block existed
 TICK_S = 0.01
 
 

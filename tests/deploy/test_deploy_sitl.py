@@ -84,3 +84,27 @@ def test_link_lost_lands(flights):
     ap = res["autopilot"]
     assert ap["landed"] and ap["land_reason"] == "offboard_loss" and not ap["link_up"]
     assert ap["touchdown_speed_mps"] < 1.0
+
+
+def _check_pipeline_estimate(s):
+    assert s["estimated"] and s["failsafes"] == [], s
+    assert s["camera"] == {"rate_hz": 30.0, "latency_s": 0.05}, s["camera"]
+    assert abs(s["scale_true"] / s["scale_requested"] - 1.0) <= 0.02, (s["scale_true"], s["scale_requested"])
+    # issue 12: every held-out flight within 10 % of the VO map scale, an estimate within 30 s
+    assert abs(s["scale_error"]) <= 0.10, (s["scale_est"], s["scale_true"], s["scale_error"])
+    assert s["t_est_s"] <= 30.0
+    assert s["landed"] and s["ended_by"] == "plan_complete"
+
+
+@pytest.mark.parametrize("name", ["pipe_lam0.9_d3", "pipe_lam2.6_d4"])
+def test_pipeline_artifact_flies_the_default_sitl(flights, name):
+    """The study's own artifact (identify -> tune -> freeze, no flight-fitted α) on the SITL with a 30 fps /
+    50 ms camera and every realism effect on."""
+    _check_pipeline_estimate(_ok(flights.get(name)))
+
+
+@pytest.mark.xfail(strict=True, reason="issue 12 open: beyond ~6 m the rolling shutter makes the VO over-read the "
+                                        "vertical oscillation (λ̂ 25-35 % low; the same flights without rolling "
+                                        "shutter are within 1 %), which the study does not model")
+def test_pipeline_artifact_far_wall(flights):
+    _check_pipeline_estimate(_ok(flights.get("pipe_lam1.4_d6.5")))
