@@ -43,6 +43,8 @@ from deploy import ident_fit as F      # noqa: E402
 from deploy.runtime import RuntimeCommand, law_static      # noqa: E402
 
 log = logging.getLogger("deploy.identify")
+#: the eq. 29 step limit written into the profile's [law] table (see the profile's comment)
+LAW_STEP_RATIO = 0.3
 #: the scale range the identification gains must be safe for (m per VO unit)
 SAFE_SCALE = (0.2, 10.0)
 # fly.py flags identify takes over as they are (the vehicle, camera and SITL ones)
@@ -620,6 +622,10 @@ def profile_toml(res: dict, *, git_rev: str, created: str, position_noise: str =
                  f"position_sigma_m gives {fmt(nt['velocity_from_position_mps'])}")
     lines.append(f"# position noise: measured {fmt(nt['position_sigma_measured_m'])} m, white-equivalent for the "
                  f"velocity {fmt(nt['position_sigma_velocity_equiv_m'])} m (--profile-position-noise)")
+    lines.append("")
+    lines.append("[law]                             # the law's structure for this vehicle (base of the tuning)")
+    lines.append(f"max_step_ratio = {LAW_STEP_RATIO}    # eq. 29 rise limited to x{1 + LAW_STEP_RATIO:g} per window: doubling "
+                 "steps read K_cr off a bracket up to 2x wide (SITL profile, 30 fps: median |err| 9.8 % vs 3.8 %)")
     return "\n".join(lines) + "\n"
 
 

@@ -24,7 +24,8 @@ from pathlib import Path
 def parse_args(argv):
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--scenarios", help="scenario TOML (default: the embedded default distribution)")
-    p.add_argument("--law", help="base law parameters (JSON/TOML; structural W, n, timeout... come from here)")
+    p.add_argument("--law", help="base law parameters (JSON/TOML; structural W, n, timeout... come from here); "
+                                 "default: the [law] table of --scenarios, else LawConfig's defaults")
     p.add_argument("--preset", choices=("cpu", "gpu"), default="cpu")
     p.add_argument("--episodes", type=int, help="training episodes per gradient iteration")
     p.add_argument("--iterations", type=int, help="gradient iterations")
@@ -53,7 +54,8 @@ def main(argv=None) -> int:
     from diffscale import config, tune
     try:
         scenario = config.load_scenarios(a.scenarios)
-        base = config.load_law(a.law) if a.law else config.LawConfig()
+        # base law: --law, else the scenario file's [law] table (a vehicle profile's law structure), else defaults
+        base = config.load_law(a.law) if a.law else (config.load_profile_law(a.scenarios) or config.LawConfig())
         over = {k: v for k, v in (("episodes", a.episodes), ("iterations", a.iterations),
                                    ("test_episodes", a.test_episodes), ("val_episodes", a.val_episodes),
                                    ("alpha_model", a.alpha_model), ("surrogate_mode", a.mode)) if v is not None}

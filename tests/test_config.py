@@ -6,6 +6,7 @@ from pathlib import Path
 
 import pytest
 
+from diffscale import config
 from diffscale.config import ConfigError, LawConfig, ScenarioConfig, load_law, load_scenarios, scenarios_from_dict
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -96,3 +97,19 @@ def test_monte_carlo_cli_refuses_bad_input_and_writes_nothing(tmp_path, args, ne
     assert needle in r.stderr, r.stderr
     assert "Traceback" not in r.stderr
     assert not out.exists()
+
+
+def test_profile_law_table(tmp_path):
+    """A vehicle profile's [law] table is the tuning's base law (validated like any law file); the scenario
+    loader accepts the table and leaves it to the tuning."""
+    p = tmp_path / "profile.toml"
+    p.write_text('[scenarios]\nvo_rate_hz = 30.0\n[vehicle]\nthrust_gain = 1.2\n[law]\nmax_step_ratio = 0.3\n')
+    assert config.load_scenarios(p).vehicle_config().thrust_gain == 1.2
+    assert config.load_profile_law(p).max_step_ratio == 0.3
+    assert config.load_profile_law(None) is None
+    p.write_text('[law]\nmax_step_ratio = -1\n')
+    with pytest.raises(ConfigError, match="max_step_ratio = -1"):
+        config.load_profile_law(p)
+    p.write_text('[vehicle]\nthrust_gain = 0\n')
+    with pytest.raises(ConfigError, match="thrust_gain = 0"):
+        config.load_scenarios(p)

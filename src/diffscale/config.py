@@ -349,10 +349,10 @@ def scenarios_from_dict(data: Mapping[str, Any]) -> ScenarioConfig:
     """Build a :class:`ScenarioConfig` from a parsed TOML document (``[scenarios]``, ``[vo_noise]``)."""
     if not isinstance(data, Mapping):
         raise ConfigError(f"scenario file: expected a table, got {data!r}")
-    unknown = sorted(set(data) - {"scenarios", "vo_noise", "vehicle"})
+    unknown = sorted(set(data) - {"scenarios", "vo_noise", "vehicle", "law"})
     if unknown:
         raise ConfigError(f"{unknown[0]} = {data[unknown[0]]!r}: unknown table (expected [scenarios], [vo_noise], "
-                          "[vehicle])")
+                          "[vehicle], [law])")
     sc = dict(data.get("scenarios", {}))
     if "vo_noise" in sc:
         raise ConfigError("scenarios.vo_noise: give the calibrated table as its own [vo_noise] section")
@@ -363,6 +363,18 @@ def scenarios_from_dict(data: Mapping[str, Any]) -> ScenarioConfig:
             raise ConfigError(f"vehicle = {data['vehicle']!r}: expected a table of VehicleConfig fields")
         sc["vehicle_overrides"] = tuple(sorted(data["vehicle"].items()))
     return _apply(ScenarioConfig, "scenarios", sc)
+
+
+def load_profile_law(path: str | Path | None) -> "LawConfig | None":
+    """The ``[law]`` table of a scenario/vehicle-profile file (the law's structure for that vehicle, e.g. the
+    ``max_step_ratio`` ``deploy.identify`` recommends), validated as LawConfig fields; None if it has none.
+    ``sweeps/tune_thresholds.py`` takes it as the base law when ``--law`` is not given."""
+    if path is None:
+        return None
+    data = _load_file(path)
+    if "law" not in data:
+        return None
+    return law_from_dict(data["law"])
 
 
 def load_scenarios(path: str | Path | None) -> ScenarioConfig:
@@ -391,10 +403,7 @@ class LawConfig:
     window_samples: int = 50
     n_windows: int = 4
     n_windows_stable: int = 2               # step 2: a window this many sub-windows long with D < D_thr ends it
-    # eq. 29 step limited to K <- K * (1 + max_step_ratio). 0.3, not 1.0: doubling steps overshoot K_cr by up to 2x,
-    # so K_cr = (k_up + k_down) / 2 is read off a wide bracket. Measured on the identified SITL profile (30 fps,
-    # 50 ms; 256 episodes, the tuned law with only this changed, bias removed): median |err| 9.8 % -> 3.7 %
-    max_step_ratio: float = 0.3
+    max_step_ratio: float = 1.0             # eq. 29 step limited to K <- K * (1 + max_step_ratio)
     k_max: float = 1e4
     timeout_s: float = 45.0                 # no estimate by then -> failure
     # horizontal PID on unscaled X, Y (metric gains, scaled by the pseudo-scale, eq. 30)
