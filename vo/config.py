@@ -43,7 +43,36 @@ class VOConfig:
         tri_min_parallax_deg: a candidate track is promoted to a map point above this angle.
         ba_window_keyframes: keyframes in the windowed bundle adjustment (0 disables BA).
         ba_max_nfev: function evaluations per BA call.
-        lost_reinit: re-initialize automatically after a loss (starts a new scale).
+        kf_max_rotation_deg: new keyframe when the camera has turned this much since the last
+            keyframe (new corners are detected in the part of the view that rotated in).
+        kf_min_live_tracks_ratio: new keyframe (and corner re-detection) when the live tracks,
+            map points and candidates together, fall below this fraction of those alive right
+            after the last keyframe (relative, so a poorly textured scene does not insert a
+            keyframe every frame).
+        klt_rescue_levels: when too few map points survive KLT, the frame is tracked again with
+            this many extra pyramid levels and a 1.5x window (large unpredicted motion: a jerk,
+            a fast turn); 0 disables the retry.
+    Relocalization (see :mod:`vo.relocalize`)
+        reloc_timeout_s: after a loss, relocalization into the existing map is tried for this
+            long before a new map (a new scale) is started; 0 = never relocalize (a loss starts
+            a new map at once). The default exceeds the flight failsafe budget (``vo_lost_s`` +
+            ``level_hold_s`` = 2.3 s in deploy/estimator_default.json), so in flight a loss that
+            relocalization cannot fix ends in a landing, never in a silent scale change.
+        reloc_keyframes: recent keyframes kept in the relocalization database (count).
+        reloc_orb_features: ORB features detected in a frame being relocalized (count).
+        reloc_min_inliers: PnP-RANSAC inliers needed to accept a relocalized pose (count).
+        reloc_reproj_px: PnP-RANSAC inlier threshold of relocalization (pixels; ORB corners are
+            less precise than KLT tracks).
+        lost_reinit: start a new map when relocalization has failed for ``reloc_timeout_s``;
+            False = keep trying to relocalize for ever (the map, and its scale, are never given up).
+    Attitude prior (when ``MonocularVO.process`` is given ``attitude``)
+        attitude_sigma_deg: 1-sigma error of the given attitude per axis (degrees). > 0: the
+            tracked pose is the maximum a-posteriori fusion of the image and this prior
+            (:func:`vo.geometry.refine_pose_rotation_prior`); 0: the attitude is taken as exact
+            and only the translation is solved (simulation with true attitude).
+        attitude_window_frames: the prior of a frame averages the attitudes of this many recent
+            tracked frames (carried to it by the tracked relative rotation), so its 1-sigma is
+            ``attitude_sigma_deg / sqrt(n)`` (1 = this frame's attitude only).
     Velocity (see :mod:`vo.velocity`)
         velocity_process_accel: white-acceleration spectral density of the constant-velocity
             Kalman filter (VO units / s^2, 1-sigma per sqrt(Hz)).
@@ -73,6 +102,16 @@ class VOConfig:
     tri_min_parallax_deg: float = 1.0
     ba_window_keyframes: int = 6
     ba_max_nfev: int = 8
+    kf_max_rotation_deg: float = 15.0
+    kf_min_live_tracks_ratio: float = 0.5
+    klt_rescue_levels: int = 2
+    reloc_timeout_s: float = 2.5
+    reloc_keyframes: int = 20
+    reloc_orb_features: int = 1000
+    reloc_min_inliers: int = 30
+    reloc_reproj_px: float = 4.0
+    attitude_sigma_deg: float = 0.5
+    attitude_window_frames: int = 8
     lost_reinit: bool = True
     velocity_process_accel: float = 10.0
     velocity_meas_sigma: float = 0.002
@@ -82,22 +121,34 @@ class VOConfig:
         positive = ["max_features", "min_corner_distance_px", "corner_quality", "klt_window_px",
                     "init_min_flow_px", "init_good_flow_px", "init_depth_units", "pnp_reproj_px",
                     "min_tracked_points", "tri_min_parallax_deg", "ba_max_nfev",
-                    "velocity_process_accel", "velocity_meas_sigma", "kf_baseline_ratio"]
+                    "velocity_process_accel", "velocity_meas_sigma", "kf_baseline_ratio",
+                    "kf_max_rotation_deg", "reloc_keyframes", "reloc_orb_features", "reloc_min_inliers",
+                    "reloc_reproj_px", "attitude_window_frames"]
         for key in positive:
             v = getattr(self, key)
             if not isinstance(v, (int, float)) or not np.isfinite(v) or v <= 0:
                 raise ValueError(f"VOConfig.{key}={v!r}: expected a positive number")
-        nonneg = ["klt_fb_max_px", "init_patience_s", "init_min_parallax_deg", "init_min_parallax_px", "ba_window_keyframes", "klt_levels"]
+        nonneg = ["klt_fb_max_px", "init_patience_s", "init_min_parallax_deg", "init_min_parallax_px", "ba_window_keyframes", "klt_levels",
+                  "klt_rescue_levels", "reloc_timeout_s", "attitude_sigma_deg"]
         for key in nonneg:
             v = getattr(self, key)
             if not isinstance(v, (int, float)) or not np.isfinite(v) or v < 0:
                 raise ValueError(f"VOConfig.{key}={v!r}: expected a non-negative number")
-        for key in ("homography_ratio", "kf_min_tracked_ratio"):
+        for key in ("homography_ratio", "kf_min_tracked_ratio", "kf_min_live_tracks_ratio"):
             v = getattr(self, key)
             if not 0 < v < 1:
                 raise ValueError(f"VOConfig.{key}={v!r}: expected a fraction in (0, 1)")
         if self.klt_window_px % 2 == 0:
             raise ValueError(f"VOConfig.klt_window_px={self.klt_window_px}: expected an odd window size")
+        for key in ("max_features", "klt_window_px", "klt_levels", "klt_rescue_levels", "min_tracked_points",
+                    "ba_window_keyframes", "ba_max_nfev", "reloc_keyframes", "reloc_orb_features", "reloc_min_inliers",
+                    "attitude_window_frames"):
+            v = getattr(self, key)
+            if isinstance(v, bool) or int(v) != v:
+                raise ValueError(f"VOConfig.{key}={v!r}: expected an integer count")
+        if not isinstance(self.lost_reinit, bool) or not isinstance(self.anchor_refine, bool):
+            raise ValueError(f"VOConfig.lost_reinit={self.lost_reinit!r}, anchor_refine={self.anchor_refine!r}: "
+                             "expected True or False")
         if self.ba_window_keyframes == 1:
             raise ValueError("VOConfig.ba_window_keyframes=1: expected 0 (off) or >= 2")
         R = np.asarray(self.R_body_cam, float)

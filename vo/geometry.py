@@ -116,3 +116,66 @@ def umeyama_sim3(src: np.ndarray, dst: np.ndarray):
     s = float(np.trace(np.diag(D) @ S) / var_s) if var_s > 0 else 1.0
     t = mu_d - s * R @ mu_s
     return s, R, t
+
+
+def refine_pose_rotation_prior(X: np.ndarray, px: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarray,
+                               R_prior: np.ndarray, sigma_rot_rad: float, sigma_px: float = 1.0,
+                               huber_px: float = 2.0, iters: int = 5):
+    """Camera pose from 3-D/2-D matches and a rotation prior (maximum a posteriori, Gauss-Newton).
+
+    Minimizes ``sum_i rho(|pi(R X_i + t) - px_i|^2) / sigma_px^2 + |Log(R R_prior^T)|^2 / sigma_rot^2``
+    (``rho``: Huber at ``huber_px``; ``R <- Exp(d) R`` left perturbation, the prior residual
+    linearized as ``Log(R R_prior^T) + d``). Why: over a distant or shallow scene a small rotation
+    and a small sideways translation move the image almost alike (the bas-relief ambiguity), so
+    PnP alone splits the motion between them with a bias that shrinks or inflates the translation,
+    i.e. the scale; an attitude measurement of a few tenths of a degree removes the ambiguity
+    without overriding the directions in which vision is more precise.
+
+    Args:
+        X: (N, 3) world points; px: (N, 2) undistorted pixels; K: intrinsics.
+        R, t: initial pose (``X_c = R X_w + t``), e.g. from PnP.
+        R_prior: measured rotation (world to camera, same convention as R).
+        sigma_rot_rad: 1-sigma of the prior per axis, rad (> 0).
+        sigma_px: 1-sigma of the pixel measurements.
+    Returns:
+        (R, t) refined.
+    """
+    if not sigma_rot_rad > 0:
+        raise ValueError(f"refine_pose_rotation_prior sigma_rot_rad={sigma_rot_rad!r}: expected > 0")
+    X = np.asarray(X, float)
+    px = np.asarray(px, float)
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    R = np.asarray(R, float).copy()
+    t = np.asarray(t, float).ravel().copy()
+    w_prior = 1.0 / sigma_rot_rad ** 2
+    for _ in range(iters):
+        Xr = X @ R.T
+        Xc = Xr + t
+        z = Xc[:, 2]
+        front = z > 1e-9
+        if front.sum() < 3:
+            break
+        Xr, Xc, z, p = Xr[front], Xc[front], z[front], px[front]
+        ru = fx * Xc[:, 0] / z + cx - p[:, 0]
+        rv = fy * Xc[:, 1] / z + cy - p[:, 1]
+        e = np.hypot(ru, rv)
+        w = np.where(e <= huber_px, 1.0, huber_px / np.maximum(e, 1e-12)) / sigma_px ** 2
+        zero = np.zeros_like(z)
+        du = np.column_stack([fx / z, zero, -fx * Xc[:, 0] / z ** 2])
+        dv = np.column_stack([zero, fy / z, -fy * Xc[:, 1] / z ** 2])
+        Ju = np.hstack([np.cross(Xr, du), du])
+        Jv = np.hstack([np.cross(Xr, dv), dv])
+        H = (Ju * w[:, None]).T @ Ju + (Jv * w[:, None]).T @ Jv
+        g = Ju.T @ (w * ru) + Jv.T @ (w * rv)
+        phi = rotvec(R @ R_prior.T)
+        H[:3, :3] += w_prior * np.eye(3)
+        g[:3] += w_prior * phi
+        try:
+            d = -np.linalg.solve(H, g)
+        except np.linalg.LinAlgError:
+            break
+        R = rodrigues(d[:3]) @ R
+        t = t + d[3:]
+        if np.linalg.norm(d) < 1e-10:
+            break
+    return R, t

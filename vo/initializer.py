@@ -60,8 +60,8 @@ def _f_score(F, x1, x2, sigma):
     return float(np.sum(np.where(d1 < CHI2_1D, CHI2_2D - d1, 0) + np.where(d2 < CHI2_1D, CHI2_2D - d2, 0))), ok
 
 
-def _evaluate_pose(R, t, K, x1, x2, idx, reproj_px):
-    """Triangulate correspondences idx for pose (R, t); return (good mask over idx, points)."""
+def _evaluate_pose(R, t, K, x1, x2, idx, reproj_px, return_err=False):
+    """Triangulate correspondences idx for pose (R, t); return (good mask over idx, points[, max(e1, e2) px])."""
     Kinv = np.linalg.inv(K)
     n1 = (np.hstack([x1[idx], np.ones((len(idx), 1))]) @ Kinv.T)[:, :2]
     n2 = (np.hstack([x2[idx], np.ones((len(idx), 1))]) @ Kinv.T)[:, :2]
@@ -74,6 +74,8 @@ def _evaluate_pose(R, t, K, x1, x2, idx, reproj_px):
         e1 = np.hypot(n1[:, 0] - X[:, 0] / X[:, 2], n1[:, 1] - X[:, 1] / X[:, 2]) * K[0, 0]
         e2 = np.hypot(n2[:, 0] - X2[:, 0] / X2[:, 2], n2[:, 1] - X2[:, 1] / X2[:, 2]) * K[0, 0]
     good &= (e1 < reproj_px) & (e2 < reproj_px)
+    if return_err:
+        return good, X, np.maximum(e1, e2)
     return good, X
 
 
@@ -175,11 +177,17 @@ def initialize_two_view(px1: np.ndarray, px2: np.ndarray, K: np.ndarray, *, homo
         tp = _translation_given_rotation(Rp, K, x1, x2, idx, reproj_px)
         best_p = None
         for sgn in (1.0, -1.0):
-            g, Xp = _evaluate_pose(Rp, sgn * tp, K, x1, x2, idx, reproj_px)
+            g, Xp, ep = _evaluate_pose(Rp, sgn * tp, K, x1, x2, idx, reproj_px, return_err=True)
             if best_p is None or g.sum() > best_p[0].sum():
-                best_p = (g, Xp, sgn * tp)
-        if best_p[0].sum() >= max(min_points, 0.8 * good.sum()):
-            good, X, t = best_p
+                best_p = (g, Xp, sgn * tp, ep)
+        _, _, e_vis = _evaluate_pose(R, t, K, x1, x2, idx, reproj_px, return_err=True)
+        # the prior must explain the flow as well as the vision solution does: a prior with an error
+        # comparable to the parallax (a noisy attitude) fits visibly worse and is not used
+        med_p = float(np.median(best_p[3][best_p[0]])) if best_p[0].any() else np.inf
+        med_v = float(np.median(e_vis[good])) if good.any() else np.inf
+        consistent = med_p <= max(1.25 * med_v, med_v + 0.2 * sigma_px)
+        if best_p[0].sum() >= max(min_points, 0.8 * good.sum()) and consistent:
+            good, X, t = best_p[:3]
             R = Rp
     sel = idx[good]
     X = X[good]

@@ -25,13 +25,23 @@ initialization image, the output is rotated into the world frame (``R_world_body
 so the output z axis is the world vertical; the origin stays the first camera centre. The
 camera-body lever arm is ignored (the camera centre is reported).
 
-A loss of tracking (``TrackingState.LOST``) and each new initialization are reported as events;
-every initialization starts a new map with a new, unrelated scale and increments ``map_id``.
+Relocalization: after a loss of tracking (``TrackingState.LOST``, event ``"lost"``) the map is
+kept and every frame is relocalized against the recent keyframes (ORB + PnP-RANSAC against their
+map points, :mod:`vo.relocalize`); on success tracking resumes in the same map, with the same
+``map_id`` and scale (event ``"relocalized"``). Only when relocalization has failed for
+``reloc_timeout_s`` is a new map started: every initialization starts a new map with a new,
+unrelated scale and increments ``map_id`` (event ``"initialized"``).
+
+With attitude, the KLT search of each frame is seeded with the rotation the attitude predicts
+(rotation-compensated prediction: fast turns move every pixel, KLT only has to find the residual).
+A frame on which too few map points survive KLT is tracked again with a deeper pyramid and a
+larger window before tracking is declared lost.
 """
 from __future__ import annotations
 
 import enum
 import logging
+from collections import deque
 from dataclasses import dataclass, field
 
 import cv2
@@ -40,9 +50,10 @@ import numpy as np
 from vo.camera import PinholeCamera
 from vo.config import VOConfig
 from vo.frontend import build_pyramid, detect_corners, normalize_exposure, to_gray, track_klt
-from vo.geometry import as_rotation, rot_to_quat
+from vo.geometry import as_rotation, refine_pose_rotation_prior, rot_to_quat
 from vo.initializer import initialize_two_view
 from vo.refine import bundle_adjust
+from vo.relocalize import KeyframeDatabase
 from vo.velocity import ConstantVelocityFilter
 
 log = logging.getLogger(__name__)
@@ -68,7 +79,7 @@ class VOEstimate:
         quaternion: the same as (w, x, y, z).
         map_id: increments at every (re-)initialization: a new map has a new scale.
         n_tracked: PnP inliers this frame; n_features: live tracks; n_map_points; n_keyframes.
-        events: e.g. ["initialized"], ["keyframe"], ["lost"].
+        events: e.g. ["initialized"], ["keyframe"], ["lost"], ["relocalized"] (back in the same map).
         reprojection_rms_px: RMS of PnP inlier reprojection errors, pixels.
         init_baseline_units: length of the first two-view baseline of this map, VO units.
     """
@@ -136,6 +147,8 @@ class MonocularVO:
         self.map_id = -1
         self.frame_index = 0
         self._vel = ConstantVelocityFilter(self.cfg.velocity_process_accel, self.cfg.velocity_meas_sigma)
+        self._kfdb = KeyframeDatabase(self.cfg.reloc_keyframes, self.cfg.reloc_orb_features)
+        self._prev_R_att = None
         self._start_new_map()
 
     # ------------------------------------------------------------------ state
@@ -156,6 +169,10 @@ class MonocularVO:
         self._vel.reset()
         self._prev_pyr = None
         self._median_depth = 1.0
+        self._lost_since_s = None
+        self._kf_live_tracks = 0
+        self._att_hist = deque(maxlen=max(self.cfg.attitude_window_frames - 1, 0))
+        self._kfdb.clear()
 
     def rescale_map(self, factor: float):
         """Multiply all map points, poses and the velocity state by ``factor`` (simulation only).
@@ -211,13 +228,17 @@ class MonocularVO:
         R_att = as_rotation(attitude) if attitude is not None else None
         events: list[str] = []
         rms = float("nan")
-        if self.state == TrackingState.LOST:
+        if self.state == TrackingState.LOST and not self._may_relocalize(t_s):
+            log.info("relocalization failed for %.2f s: starting a new map", t_s - self._lost_since_s)
             self._start_new_map()
         if self.state == TrackingState.INITIALIZING:
             self._initializing(gray, pyr, t_s, R_att, events)
+        elif self.state == TrackingState.LOST:
+            rms = self._relocalize(gray, pyr, t_s, events)
         else:
             rms = self._track(gray, pyr, t_s, events, R_att)
         self._prev_pyr = pyr
+        self._prev_R_att = R_att
         self.frame_index += 1
         return self._estimate(t_s, events, rms)
 
@@ -237,14 +258,16 @@ class MonocularVO:
         if self._ref is None or self._prev_pyr is None:
             self._set_reference(gray, pyr, t_s, R_att)
             return
-        self._klt_step(pyr, gray.shape, guess=None)
+        guess = None
+        if R_att is not None and self._prev_R_att is not None:
+            guess = self._rotate_px(self._relative_rotation(self._prev_R_att, R_att), self._trk_px, gray.shape)
+        self._klt_step(pyr, gray.shape, guess=guess)
         if len(self._trk_px) < max(40, c.min_tracked_points):
             self._set_reference(gray, pyr, t_s, R_att)
             return
         R_prior = None
         if R_att is not None and self._ref["R_att"] is not None:
-            # X_c2 = R_c2c1 X_c1 with R_c2c1 = R_cb R_b2w R_wb1 R_bc
-            R_prior = self.R_body_cam.T @ R_att.T @ self._ref["R_att"] @ self.R_body_cam
+            R_prior = self._relative_rotation(self._ref["R_att"], R_att)
         anchor = self._trk_anchor
         if R_prior is not None:
             # translational flow only: attitude changes (the roll of a sideways sway) move every
@@ -292,6 +315,9 @@ class MonocularVO:
         self._vel.reset()
         self._vel.update(self._R_out_c0 @ (-res.R.T @ t), t_s)
         self._add_candidates(gray, 1)
+        self._kf_live_tracks = len(self._trk_px)
+        self._kfdb.add(self.kfs[0], self._pyr[0])
+        self._kfdb.add(self.kfs[1], gray)
         events.append("initialized")
         log.info("map %d initialized at t=%.3f s (%s, ratio %.2f, %d points, parallax %.2f deg)", self.map_id, t_s,
                  res.model, res.score_ratio, n, res.median_parallax_deg)
@@ -309,9 +335,26 @@ class MonocularVO:
         td = t1 - Rd @ t0
         return Rd @ R1, Rd @ t1 + td
 
-    def _klt_step(self, pyr, shape, guess):
+    def _relative_rotation(self, R_wb_a, R_wb_b):
+        """Camera rotation ``R_ba`` (``X_b = R_ba X_a``) between two attitudes (body-to-world)."""
+        return self.R_body_cam.T @ R_wb_b.T @ R_wb_a @ self.R_body_cam
+
+    def _rotate_px(self, R_ba, px, shape):
+        """Where pixels of image a appear in image b after a pure rotation ``R_ba`` (infinite homography)."""
+        H = self.K @ R_ba @ np.linalg.inv(self.K)
+        h = np.hstack([px, np.ones((len(px), 1))]) @ H.T
+        with np.errstate(divide="ignore", invalid="ignore"):
+            out = h[:, :2] / h[:, 2:3]
+        out = np.where(np.isfinite(out) & (h[:, 2:3] > 0), out, px)
+        out[:, 0] = np.clip(out[:, 0], 0, shape[1] - 1)
+        out[:, 1] = np.clip(out[:, 1], 0, shape[0] - 1)
+        return out.astype(np.float32)
+
+    def _klt_step(self, pyr, shape, guess, extra_levels: int = 0):
         c = self.cfg
-        px, ok = track_klt(self._prev_pyr, pyr, self._trk_px, guess, c.klt_window_px, c.klt_levels, shape, c.klt_fb_max_px)
+        win = c.klt_window_px if extra_levels == 0 else int(1.5 * c.klt_window_px) | 1
+        px, ok = track_klt(self._prev_pyr, pyr, self._trk_px, guess, win, c.klt_levels + extra_levels, shape,
+                           c.klt_fb_max_px)
         if c.anchor_refine and ok.any():
             for k in np.unique(self._trk_kf[ok]):
                 a_pyr = self._pyr.get(int(k))
@@ -382,38 +425,86 @@ class MonocularVO:
             t = np.linalg.lstsq(A, b, rcond=None)[0]
         return t
 
-    def _track(self, gray, pyr, t_s, events, R_att=None):
-        c = self.cfg
-        R_pred, t_pred = self._predict_pose()
+    def _predict_guess(self, R_pred, t_pred, shape):
+        """KLT seeds: map points projected with the predicted pose; candidates moved by the
+        predicted rotation (infinite homography) plus the median residual shift of the map points."""
         is_map = self._trk_pid >= 0
-        guess = self._trk_px.copy()
+        guess = self._rotate_px(R_pred @ self._pose[0].T, self._trk_px, shape)
         if is_map.any():
             Xc = self.map_X[self._trk_pid[is_map]] @ R_pred.T + t_pred
             front = Xc[:, 2] > 1e-6
             uv = np.column_stack([self.K[0, 0] * Xc[:, 0] / np.maximum(Xc[:, 2], 1e-6) + self.K[0, 2],
                                   self.K[1, 1] * Xc[:, 1] / np.maximum(Xc[:, 2], 1e-6) + self.K[1, 2]])
             g = guess[is_map]
+            shift = np.median(uv[front] - g[front], axis=0) if front.any() else np.zeros(2)
             g[front] = uv[front]
             guess[is_map] = g
-            shift = np.median(g - self._trk_px[is_map], axis=0)
             guess[~is_map] += shift
-        guess[:, 0] = np.clip(guess[:, 0], 0, gray.shape[1] - 1)
-        guess[:, 1] = np.clip(guess[:, 1], 0, gray.shape[0] - 1)
+        guess[:, 0] = np.clip(guess[:, 0], 0, shape[1] - 1)
+        guess[:, 1] = np.clip(guess[:, 1], 0, shape[0] - 1)
+        return guess
+
+    def _windowed_attitude(self, R_vis, R_a):
+        """Rotation prior of this frame from the attitudes of the last ``attitude_window_frames``
+        tracked frames, each carried to this frame by the tracked relative rotation
+        (``R_k R_j^T R_a_j``), chordal mean with this frame's own ``R_a``.
+
+        Why: an attitude measurement has (nearly) independent errors from frame to frame, while
+        the tracked rotation between frames a fraction of a second apart is far more precise;
+        averaging ``n`` carried attitudes divides the prior's error by ``sqrt(n)`` and leaves the
+        slowly accumulating vision rotation error, which the prior is there to remove, corrected.
+        Returns (prior rotation, n)."""
+        acc = R_a.copy()
+        n = 1
+        for R_j, R_a_j in self._att_hist:
+            acc += R_vis @ R_j.T @ R_a_j
+            n += 1
+        U, _, Vt = np.linalg.svd(acc)
+        return U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt, n
+
+    def _track(self, gray, pyr, t_s, events, R_att=None):
+        c = self.cfg
+        R_pred, t_pred = self._predict_pose()
+        R_a = None
+        if R_att is not None and self._ref is not None and self._ref.get("R_att") is not None:
+            R_a = self._relative_rotation(self._ref["R_att"], R_att)
+        if R_att is not None and self._prev_R_att is not None:
+            # rotation-compensated prediction: the attitude change since the previous frame (a gyro
+            # increment) applied to the previous pose, the constant-velocity model only moves the
+            # camera centre. Increments, not the absolute attitude: the map's frame drifts slowly
+            # against the world, and an absolute rotation would put the prediction off by that drift.
+            R_inc = self._relative_rotation(self._prev_R_att, R_att)
+            R_pred, t_pred = R_inc @ self._pose[0], -R_inc @ self._pose[0] @ (-R_pred.T @ t_pred)
+        guess = self._predict_guess(R_pred, t_pred, gray.shape)
+        saved = (self._trk_px, self._trk_pid, self._trk_kf, self._trk_anchor)
         self._klt_step(pyr, gray.shape, guess)
         is_map = self._trk_pid >= 0
+        if is_map.sum() < c.min_tracked_points and c.klt_rescue_levels > 0:
+            n_first = int(is_map.sum())
+            self._trk_px, self._trk_pid, self._trk_kf, self._trk_anchor = saved
+            self._klt_step(pyr, gray.shape, guess, extra_levels=c.klt_rescue_levels)
+            is_map = self._trk_pid >= 0
+            log.debug("frame %d: KLT retried with %d extra levels: %d -> %d map points", self.frame_index,
+                      c.klt_rescue_levels, n_first, is_map.sum())
         if is_map.sum() < c.min_tracked_points:
-            return self._lose(events, "too few tracked map points (%d)" % is_map.sum())
+            return self._lose(gray, pyr, t_s, events, "too few tracked map points (%d)" % is_map.sum())
         X = self.map_X[self._trk_pid[is_map]]
         px = self._trk_px[is_map]
         R, t, inl = self._solve_pnp(X, px, R_pred, t_pred)
         if inl.sum() < c.min_tracked_points:
-            return self._lose(events, "too few PnP inliers (%d)" % inl.sum())
-        if R_att is not None and self._ref is not None and self._ref.get("R_att") is not None:
-            R_a = self.R_body_cam.T @ R_att.T @ self._ref["R_att"] @ self.R_body_cam
-            t_a = self._translation_given_rotation(R_a, X[inl], px[inl], t)
-            inl_a = self._reproj_err(R_a, t_a, X, px) < c.pnp_reproj_px
-            if inl_a.sum() >= 0.9 * inl.sum():
-                R, t, inl = R_a, t_a, inl_a
+            return self._lose(gray, pyr, t_s, events, "too few PnP inliers (%d)" % inl.sum())
+        if R_a is not None:
+            if c.attitude_sigma_deg > 0:
+                R_p, n_p = self._windowed_attitude(R, R_a)
+                R_f, t_f = refine_pose_rotation_prior(X[inl], px[inl], self.K, R, t, R_p,
+                                                      np.radians(c.attitude_sigma_deg) / np.sqrt(n_p))
+            else:
+                R_f, t_f = R_a, self._translation_given_rotation(R_a, X[inl], px[inl], t)
+            inl_f = self._reproj_err(R_f, t_f, X, px) < c.pnp_reproj_px
+            if inl_f.sum() >= 0.9 * inl.sum():
+                R, t, inl = R_f, t_f, inl_f
+        if R_a is not None:
+            self._att_hist.append((R.copy(), R_a))
         err = self._reproj_err(R, t, X[inl], px[inl])
         rms = float(np.sqrt(np.mean(err ** 2)))
         keep = np.ones(len(self._trk_px), bool)
@@ -429,12 +520,60 @@ class MonocularVO:
         self._vel.update(self._R_out_c0 @ (-self._pose[0].T @ self._pose[1]), t_s)
         return rms
 
-    def _lose(self, events, why):
-        log.info("tracking lost at frame %d: %s", self.frame_index, why)
+    def _lose(self, gray, pyr, t_s, events, why):
+        """Declare the loss, then try to relocalize on this very frame (the map is kept)."""
+        log.info("tracking lost at frame %d (t=%.3f s): %s", self.frame_index, t_s, why)
         events.append("lost")
         self.state = TrackingState.LOST
+        self._lost_since_s = t_s
         self._pose = None
-        return float("nan")
+        if not self._may_relocalize(t_s):
+            return float("nan")
+        return self._relocalize(gray, pyr, t_s, events)
+
+    # ------------------------------------------------------------------ relocalization
+    def _may_relocalize(self, t_s) -> bool:
+        c = self.cfg
+        if c.reloc_timeout_s <= 0 or not self.kfs or self._lost_since_s is None:
+            return False
+        return (not c.lost_reinit) or (t_s - self._lost_since_s) <= c.reloc_timeout_s
+
+    def _relocalize(self, gray, pyr, t_s, events) -> float:
+        """Find the pose in the existing map (:mod:`vo.relocalize`); on success resume tracking there:
+        the inlier features become the tracks of a new keyframe at this frame. Returns the RMS
+        reprojection error of the inliers (pixels; NaN while still lost)."""
+        c = self.cfg
+        res = self._kfdb.relocalize(gray, self.map_X, self.K, reproj_px=c.reloc_reproj_px,
+                                    min_inliers=c.reloc_min_inliers)
+        if res is None:
+            return float("nan")
+        R, t = res.R_cw, res.t_cw
+        px = res.px.astype(np.float32)
+        n = len(res.point_ids)
+        kf_id = self.kfs[-1].kf_id + 1
+        self._trk_px, self._trk_anchor = px.copy(), px.copy()
+        self._trk_pid = res.point_ids.astype(int).copy()
+        self._trk_kf = np.full(n, kf_id)
+        self._pose, self._pose_prev, self._n_inliers = (R, t), None, n
+        rms = float(np.sqrt(np.mean(self._reproj_err(R, t, self.map_X[self._trk_pid], px) ** 2)))
+        depths = (self.map_X[self._trk_pid] @ R.T + t)[:, 2]
+        self._median_depth = float(np.median(depths))
+        kf = _Keyframe(kf_id, t_s, R.copy(), t.copy(), self._trk_pid.copy(), px.copy(), n)
+        self.kfs.append(kf)
+        self._pyr = {kf_id: pyr}
+        self._add_candidates(gray, kf_id)
+        self._kf_live_tracks = len(self._trk_px)
+        self._kfdb.add(kf, gray)
+        self.state = TrackingState.TRACKING
+        lost_s = t_s - self._lost_since_s
+        self._lost_since_s = None
+        C = self._R_out_c0 @ (-R.T @ t)
+        self._vel.reset()
+        self._vel.update(C, t_s)
+        events.append("relocalized")
+        log.info("relocalized in map %d at t=%.3f s after %.3f s lost (%d inliers, keyframe %d matched)", self.map_id,
+                 t_s, lost_s, n, res.kf_id)
+        return rms
 
     # ------------------------------------------------------------------ mapping
     def _promote_candidates(self, R, t):
@@ -486,6 +625,11 @@ class MonocularVO:
         last = self.kfs[-1]
         if self._n_inliers < c.kf_min_tracked_ratio * last.n_inliers:
             return True
+        if len(self._trk_px) < c.kf_min_live_tracks_ratio * self._kf_live_tracks:
+            return True
+        cos_turn = (np.trace(R @ last.R_cw.T) - 1) / 2
+        if cos_turn < np.cos(np.radians(c.kf_max_rotation_deg)):
+            return True
         C = -R.T @ t
         window = self.kfs[-max(c.ba_window_keyframes, 2):]
         dmin = min(np.linalg.norm(C - kf.center) for kf in window)
@@ -497,7 +641,9 @@ class MonocularVO:
         self.kfs.append(_Keyframe(kf_id, t_s, R.copy(), t.copy(), self._trk_pid[is_map].copy(),
                                   self._trk_px[is_map].copy(), self._n_inliers))
         self._pyr[kf_id] = pyr
+        self._kfdb.add(self.kfs[-1], gray)
         self._add_candidates(gray, kf_id)
+        self._kf_live_tracks = len(self._trk_px)
         live = set(np.unique(self._trk_kf).tolist())
         for k in list(self._pyr):
             if k not in live:
