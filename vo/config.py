@@ -66,13 +66,19 @@ class VOConfig:
         lost_reinit: start a new map when relocalization has failed for ``reloc_timeout_s``;
             False = keep trying to relocalize for ever (the map, and its scale, are never given up).
     Attitude prior (when ``MonocularVO.process`` is given ``attitude``)
-        attitude_sigma_deg: 1-sigma error of the given attitude per axis (degrees). > 0: the
-            tracked pose is the maximum a-posteriori fusion of the image and this prior
-            (:func:`vo.geometry.refine_pose_rotation_prior`); 0: the attitude is taken as exact
-            and only the translation is solved (simulation with true attitude).
+        attitude_sigma_deg: error of a real (not exact) attitude per axis, 1-sigma (degrees): the
+            tracked pose is the maximum a-posteriori fusion of the image and the attitude prior
+            (:mod:`vo.attitude`, :func:`vo.geometry.refine_pose_rotation_prior`). Deliberately
+            conservative (1 deg per axis, 1.7 deg RMS, for autopilots good to about 1 deg): the
+            image side of the fusion treats the map points as exact, so it is over-confident, and
+            a prior weighted as if it were exact at 0.6 deg made the scale drift more (issue 14).
+        attitude_exact_below_deg: an attitude whose measured noise (online, :mod:`vo.attitude`)
+            is at or below this is exact: the rotation is taken from it and only the translation
+            is solved (a simulator's true attitude; over a distant plane in hover even 0.1 deg of
+            rotation error moves the image like the oscillation being measured).
         attitude_window_frames: the prior of a frame averages the attitudes of this many recent
             tracked frames (carried to it by the tracked relative rotation), so its 1-sigma is
-            ``attitude_sigma_deg / sqrt(n)`` (1 = this frame's attitude only).
+            ``attitude_sigma / sqrt(n)`` (1 = this frame's attitude only).
     Velocity (see :mod:`vo.velocity`)
         velocity_process_accel: white-acceleration spectral density of the constant-velocity
             Kalman filter (VO units / s^2, 1-sigma per sqrt(Hz)).
@@ -110,7 +116,8 @@ class VOConfig:
     reloc_orb_features: int = 1000
     reloc_min_inliers: int = 30
     reloc_reproj_px: float = 4.0
-    attitude_sigma_deg: float = 0.5
+    attitude_sigma_deg: float = 1.0
+    attitude_exact_below_deg: float = 0.05
     attitude_window_frames: int = 8
     lost_reinit: bool = True
     velocity_process_accel: float = 10.0
@@ -123,13 +130,13 @@ class VOConfig:
                     "min_tracked_points", "tri_min_parallax_deg", "ba_max_nfev",
                     "velocity_process_accel", "velocity_meas_sigma", "kf_baseline_ratio",
                     "kf_max_rotation_deg", "reloc_keyframes", "reloc_orb_features", "reloc_min_inliers",
-                    "reloc_reproj_px", "attitude_window_frames"]
+                    "reloc_reproj_px", "attitude_window_frames", "attitude_sigma_deg"]
         for key in positive:
             v = getattr(self, key)
             if not isinstance(v, (int, float)) or not np.isfinite(v) or v <= 0:
                 raise ValueError(f"VOConfig.{key}={v!r}: expected a positive number")
         nonneg = ["klt_fb_max_px", "init_patience_s", "init_min_parallax_deg", "init_min_parallax_px", "ba_window_keyframes", "klt_levels",
-                  "klt_rescue_levels", "reloc_timeout_s", "attitude_sigma_deg"]
+                  "klt_rescue_levels", "reloc_timeout_s", "attitude_exact_below_deg"]
         for key in nonneg:
             v = getattr(self, key)
             if not isinstance(v, (int, float)) or not np.isfinite(v) or v < 0:

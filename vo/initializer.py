@@ -103,7 +103,7 @@ def _translation_given_rotation(R, K, x1, x2, idx, reproj_px, iters=5):
 def initialize_two_view(px1: np.ndarray, px2: np.ndarray, K: np.ndarray, *, homography_ratio: float = 0.45,
                         reproj_px: float = 2.0, min_parallax_deg: float = 0.2, min_points: int = 40,
                         R_prior: np.ndarray | None = None, sigma_px: float = 1.0,
-                        min_parallax_px: float = 0.0) -> InitResult | None:
+                        min_parallax_px: float = 0.0, prior_is_exact: bool = True) -> InitResult | None:
     """Relative pose and structure from Nx2 pixel correspondences (undistorted), or None.
 
     Args:
@@ -115,6 +115,9 @@ def initialize_two_view(px1: np.ndarray, px2: np.ndarray, K: np.ndarray, *, homo
         min_parallax_px: required median triangulation angle times the focal length (pixels).
         min_points: required triangulated inliers.
         R_prior: expected rotation camera1->camera2 (``X_2 = R X_1 + t``), e.g. from attitude.
+        prior_is_exact: the prior may replace the fitted rotation (an exact attitude); False: it
+            only breaks ties between decompositions (a noisy attitude's error is comparable to
+            the parallax of a first pair, and a map triangulated with it has wrong depths).
     Returns:
         InitResult with |t| = 1 (the caller fixes the scale) or None when the geometry is weak.
     """
@@ -168,7 +171,7 @@ def initialize_two_view(px1: np.ndarray, px2: np.ndarray, K: np.ndarray, *, homo
         Rp = np.eye(3) if R_prior is None else R_prior
         tied.sort(key=lambda c: np.linalg.norm(rotvec(c[1] @ Rp.T)))
     _, R, t, good, X = tied[0]
-    if R_prior is not None:
+    if R_prior is not None and prior_is_exact:
         # A known rotation (autopilot attitude) resolves the rotation/translation ambiguity of a
         # low-parallax pair: over a distant plane a small sideways translation and a small rotation
         # produce almost the same flow, and the homography/essential split of the two sets the
@@ -185,7 +188,9 @@ def initialize_two_view(px1: np.ndarray, px2: np.ndarray, K: np.ndarray, *, homo
         # comparable to the parallax (a noisy attitude) fits visibly worse and is not used
         med_p = float(np.median(best_p[3][best_p[0]])) if best_p[0].any() else np.inf
         med_v = float(np.median(e_vis[good])) if good.any() else np.inf
-        consistent = med_p <= max(1.25 * med_v, med_v + 0.2 * sigma_px)
+        consistent = med_p <= 1.1 * med_v + 0.01 * sigma_px
+        log.debug("init: rotation prior %s (median reprojection error %.3f px vs %.3f px without it)",
+                  "used" if consistent else "refused", med_p, med_v)
         if best_p[0].sum() >= max(min_points, 0.8 * good.sum()) and consistent:
             good, X, t = best_p[:3]
             R = Rp

@@ -41,12 +41,12 @@ from __future__ import annotations
 
 import enum
 import logging
-from collections import deque
 from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
 
+from vo.attitude import AttitudePrior
 from vo.camera import PinholeCamera
 from vo.config import VOConfig
 from vo.frontend import build_pyramid, detect_corners, normalize_exposure, to_gray, track_klt
@@ -148,6 +148,8 @@ class MonocularVO:
         self.frame_index = 0
         self._vel = ConstantVelocityFilter(self.cfg.velocity_process_accel, self.cfg.velocity_meas_sigma)
         self._kfdb = KeyframeDatabase(self.cfg.reloc_keyframes, self.cfg.reloc_orb_features)
+        self._att = AttitudePrior(self.cfg.attitude_window_frames, self.cfg.attitude_sigma_deg,
+                                  self.cfg.attitude_exact_below_deg)
         self._prev_R_att = None
         self._start_new_map()
 
@@ -171,7 +173,7 @@ class MonocularVO:
         self._median_depth = 1.0
         self._lost_since_s = None
         self._kf_live_tracks = 0
-        self._att_hist = deque(maxlen=max(self.cfg.attitude_window_frames - 1, 0))
+        self._att.reset()
         self._kfdb.clear()
 
     def rescale_map(self, factor: float):
@@ -261,7 +263,11 @@ class MonocularVO:
         guess = None
         if R_att is not None and self._prev_R_att is not None:
             guess = self._rotate_px(self._relative_rotation(self._prev_R_att, R_att), self._trk_px, gray.shape)
-        self._klt_step(pyr, gray.shape, guess=guess)
+        ok = self._klt_step(pyr, gray.shape, guess=guess)
+        if guess is not None and ok.sum() >= 10:
+            self._att.observe_derotated_flow(np.median(self._trk_px - guess[ok], axis=0), self.K[0, 0])
+        elif R_att is not None:
+            self._att.break_sequence()
         if len(self._trk_px) < max(40, c.min_tracked_points):
             self._set_reference(gray, pyr, t_s, R_att)
             return
@@ -286,6 +292,7 @@ class MonocularVO:
         res = initialize_two_view(self._trk_anchor, self._trk_px, self.K, homography_ratio=c.homography_ratio,
                                   reproj_px=c.pnp_reproj_px, min_parallax_deg=c.init_min_parallax_deg,
                                   min_points=max(40, c.min_tracked_points), R_prior=R_prior,
+                                  prior_is_exact=R_prior is not None and self._att.is_exact(),
                                   min_parallax_px=c.init_min_parallax_px)
         if res is None:
             if elapsed > 10 * max(c.init_patience_s, 0.5):
@@ -365,6 +372,7 @@ class MonocularVO:
                 close = okr & (np.linalg.norm(ref - px[sel], axis=1) < 2.0)
                 px[sel[close]] = ref[close]
         self._keep_tracks(ok, px)
+        return ok
 
     def _keep_tracks(self, ok, px=None):
         if px is not None:
@@ -444,24 +452,6 @@ class MonocularVO:
         guess[:, 1] = np.clip(guess[:, 1], 0, shape[0] - 1)
         return guess
 
-    def _windowed_attitude(self, R_vis, R_a):
-        """Rotation prior of this frame from the attitudes of the last ``attitude_window_frames``
-        tracked frames, each carried to this frame by the tracked relative rotation
-        (``R_k R_j^T R_a_j``), chordal mean with this frame's own ``R_a``.
-
-        Why: an attitude measurement has (nearly) independent errors from frame to frame, while
-        the tracked rotation between frames a fraction of a second apart is far more precise;
-        averaging ``n`` carried attitudes divides the prior's error by ``sqrt(n)`` and leaves the
-        slowly accumulating vision rotation error, which the prior is there to remove, corrected.
-        Returns (prior rotation, n)."""
-        acc = R_a.copy()
-        n = 1
-        for R_j, R_a_j in self._att_hist:
-            acc += R_vis @ R_j.T @ R_a_j
-            n += 1
-        U, _, Vt = np.linalg.svd(acc)
-        return U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt, n
-
     def _track(self, gray, pyr, t_s, events, R_att=None):
         c = self.cfg
         R_pred, t_pred = self._predict_pose()
@@ -494,17 +484,22 @@ class MonocularVO:
         if inl.sum() < c.min_tracked_points:
             return self._lose(gray, pyr, t_s, events, "too few PnP inliers (%d)" % inl.sum())
         if R_a is not None:
-            if c.attitude_sigma_deg > 0:
-                R_p, n_p = self._windowed_attitude(R, R_a)
-                R_f, t_f = refine_pose_rotation_prior(X[inl], px[inl], self.K, R, t, R_p,
-                                                      np.radians(c.attitude_sigma_deg) / np.sqrt(n_p))
-            else:
-                R_f, t_f = R_a, self._translation_given_rotation(R_a, X[inl], px[inl], t)
-            inl_f = self._reproj_err(R_f, t_f, X, px) < c.pnp_reproj_px
-            if inl_f.sum() >= 0.9 * inl.sum():
-                R, t, inl = R_f, t_f, inl_f
-        if R_a is not None:
-            self._att_hist.append((R.copy(), R_a))
+            # the prior counts as much as the image allows: a pose that loses more than 10 % of the
+            # PnP inliers is refused and the prior loosened (x4, x16) rather than dropped, so one
+            # inconsistent frame does not hand the rotation back to vision for good
+            R_vis = R
+            R_p, sigma_rad = self._att.prior(R, R_a)
+            tries = [None] if self._att.is_exact() else []
+            for sig in tries + [sigma_rad, 4 * sigma_rad, 16 * sigma_rad]:
+                if sig is None:
+                    R_f, t_f = R_a, self._translation_given_rotation(R_a, X[inl], px[inl], t)
+                else:
+                    R_f, t_f = refine_pose_rotation_prior(X[inl], px[inl], self.K, R_vis, t, R_p, sig)
+                inl_f = self._reproj_err(R_f, t_f, X, px) < c.pnp_reproj_px
+                if inl_f.sum() >= 0.9 * inl.sum():
+                    R, t, inl = R_f, t_f, inl_f
+                    break
+            self._att.observe(R_vis, R_a)
         err = self._reproj_err(R, t, X[inl], px[inl])
         rms = float(np.sqrt(np.mean(err ** 2)))
         keep = np.ones(len(self._trk_px), bool)
@@ -527,6 +522,7 @@ class MonocularVO:
         self.state = TrackingState.LOST
         self._lost_since_s = t_s
         self._pose = None
+        self._att.break_sequence()
         if not self._may_relocalize(t_s):
             return float("nan")
         return self._relocalize(gray, pyr, t_s, events)
@@ -570,6 +566,7 @@ class MonocularVO:
         C = self._R_out_c0 @ (-R.T @ t)
         self._vel.reset()
         self._vel.update(C, t_s)
+        self._att.reset()
         events.append("relocalized")
         log.info("relocalized in map %d at t=%.3f s after %.3f s lost (%d inliers, keyframe %d matched)", self.map_id,
                  t_s, lost_s, n, res.kf_id)

@@ -61,7 +61,9 @@ def test_loss_is_reported_and_reinit_starts_new_map():
     cam = PinholeCamera.default(320, 240)
     traj = hover_trajectory(3.0, 30.0, 0.15, 1.5, seed=1)
     r = Renderer(cam, wall_scene(3.0, seed=1), seed=1)
-    vo = MonocularVO(cam, VOConfig())
+    # relocalization off: a loss starts a new map at once (the default relocalizes into the same
+    # map, see tests/vo/test_vo_real_tracking.py)
+    vo = MonocularVO(cam, VOConfig(reloc_timeout_s=0.0))
     states, events = [], []
     for i in range(len(traj)):
         R, C = traj.camera_pose(i)

@@ -1,0 +1,209 @@
+"""Tracking on real imagery (issue 14): one map through real motion, relocalization after a loss.
+
+Sequences: ``../shared/data/`` (TUM fr3_teddy hand-held 640x480, KITTI 07 car 1226x370, EuRoC
+MH_01 hand-moved MAV camera 752x480 with radial-tangential distortion; see their README.md).
+They are examples, not the yardstick: the bounds are the goals of issue 14, not measured values
+plus a margin. The attitude prior is the ground-truth orientation perturbed per frame by a
+Gaussian rotation of 1 deg RMS (what ``vo.evaluate --attitude-noise-deg 1`` emulates).
+Ground truth is associated to the image stamps here (linear / slerp interpolation).
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from vo.camera import PinholeCamera
+from vo.config import R_BODY_CAM_FORWARD, VOConfig
+from vo.geometry import quat_to_rot, rodrigues, rotvec, umeyama_sim3
+from vo.metrics import ate_rmse, scale_drift
+from vo.odometry import MonocularVO
+
+DATA = Path(__file__).resolve().parents[2] / ".." / "shared" / "data"
+
+
+def _need(name: str) -> Path:
+    d = DATA / name
+    if not (d / "images").is_dir():
+        pytest.skip(f"real sequence {d} not found (tests use ../shared/data relative to the project root)")
+    return d
+
+
+def _load(name: str, max_frames: int | None = None):
+    """(images, times, camera, gt positions, gt R_wc) with ground truth interpolated at the image stamps."""
+    import yaml
+    d = _need(name)
+    files = sorted((d / "images").glob("*.jpg"))[:max_frames]
+    t = np.loadtxt(d / "times.txt")[:len(files)]
+    c = yaml.safe_load((d / "camera.yaml").read_text())
+    dist = tuple(float(x) for x in c["dist"]) if any(c["dist"]) else ()
+    cam = PinholeCamera(c["fx"], c["fy"], c["cx"], c["cy"], c["width"], c["height"], dist)
+    g = np.loadtxt(d / "groundtruth_tum.txt")
+    pos, Rs = [], []
+    for ti in t:
+        j = int(np.clip(np.searchsorted(g[:, 0], ti), 1, len(g) - 1))
+        a = float(np.clip((ti - g[j - 1, 0]) / max(g[j, 0] - g[j - 1, 0], 1e-12), 0, 1))
+        pos.append((1 - a) * g[j - 1, 1:4] + a * g[j, 1:4])
+        R0, R1 = quat_to_rot(g[j - 1, [7, 4, 5, 6]]), quat_to_rot(g[j, [7, 4, 5, 6]])
+        Rs.append(R0 @ rodrigues(a * rotvec(R0.T @ R1)))
+    images = [cv2.imread(str(f), cv2.IMREAD_GRAYSCALE) for f in files]
+    return images, t, cam, np.array(pos), np.array(Rs)
+
+
+def _run(images, t, cam, R_wc=None, noise_deg=1.0, seed=0, config=None, blank=()):
+    """Run the VO; per frame: ok, map_id, position, events. ``blank``: frame indices replaced by grey."""
+    cv2.setNumThreads(1)
+    vo = MonocularVO(cam, config or VOConfig())
+    rng = np.random.default_rng(seed)
+    ok, mid, pos, events = [], [], [], []
+    for i, (img, ti) in enumerate(zip(images, t)):
+        att = None
+        if R_wc is not None:
+            w = rng.normal(0.0, np.radians(noise_deg) / np.sqrt(3), 3)      # RMS angle = noise_deg
+            att = rodrigues(w) @ R_wc[i] @ R_BODY_CAM_FORWARD.T             # body-to-world for the VO
+        if i in blank:
+            img = np.full_like(img, 128)                                   # lens covered / camera dropout
+        e = vo.process(img, ti, attitude=att)
+        ok.append(e.ok)
+        mid.append(e.map_id)
+        pos.append(e.position)
+        events += [(i, name) for name in e.events if name != "keyframe"]
+    return np.array(ok), np.array(mid), np.array(pos), events
+
+
+def _main_map(ok, mid):
+    ids = mid[ok]
+    best = np.bincount(ids - ids.min()).argmax() + ids.min()
+    return ok & (mid == best)
+
+
+def _path_length(p):
+    return float(np.sum(np.linalg.norm(np.diff(p, axis=0), axis=1)))
+
+
+@pytest.fixture(scope="module")
+def teddy():
+    return _load("tum_fr3_teddy")
+
+
+@pytest.fixture(scope="module")
+def teddy_with_attitude(teddy):
+    images, t, cam, gp, gR = teddy
+    return _run(images, t, cam, gR, noise_deg=1.0, seed=0)
+
+
+def test_handheld_with_attitude_prior_one_map_and_ate(teddy, teddy_with_attitude):
+    """Goal: with the attitude prior (<= 1 deg noise) one map covers >= 90 % of the frames and the
+    ATE is <= 3 % of the path length."""
+    _, _, _, gp, _ = teddy
+    ok, mid, pos, events = teddy_with_attitude
+    main = _main_map(ok, mid)
+    assert main.mean() >= 0.90, (main.mean(), events)
+    assert ate_rmse(pos[main], gp[main]) <= 0.03 * _path_length(gp[main])
+
+
+@pytest.mark.xfail(strict=True, reason="issue 14 goal |drift| <= 5 % not reached on fr3_teddy with a 1-deg-noise "
+                                       "attitude: measured 12-15 % over 6 noise seeds (see the branch report)")
+def test_handheld_with_attitude_prior_scale_drift(teddy, teddy_with_attitude):
+    _, _, _, gp, _ = teddy
+    ok, mid, pos, _ = teddy_with_attitude
+    main = _main_map(ok, mid)
+    assert abs(scale_drift(pos[main], gp[main])) <= 0.05
+
+
+def test_blank_frames_relocalize_into_the_same_map(teddy):
+    """Six grey frames mid-sequence (0.2 s camera dropout while the camera keeps moving): tracking is
+    lost, then relocalized into the same map (same map_id, so the same scale) with the position
+    continuous: the Sim(3) alignment fitted on the frames *before* the loss predicts the positions
+    after it to within the ATE goal (3 % of the path length). With relocalization off the same input
+    starts a second map, which is what every loss did before."""
+    images, t, cam, gp, gR = teddy
+    blank = set(range(50, 56))
+    ok, mid, pos, events = _run(images, t, cam, gR, noise_deg=1.0, seed=1, blank=blank)
+    names = [e[1] for e in events]
+    assert "lost" in names and "relocalized" in names, events
+    i_lost = next(i for i, n in events if n == "lost")
+    i_reloc = next(i for i, n in events if n == "relocalized" and i > i_lost)
+    assert 50 <= i_lost <= 51 and i_reloc <= 56 + 5, events    # back within 5 frames of the view returning
+    assert len(np.unique(mid[ok])) == 1 and names.count("initialized") == 1, events
+    before = ok & (np.arange(len(ok)) < i_lost)
+    s, R, tr = umeyama_sim3(pos[before], gp[before])
+    after = np.flatnonzero(ok & (np.arange(len(ok)) >= i_reloc))[:15]
+    err = np.linalg.norm(s * pos[after] @ R.T + tr - gp[after], axis=1)
+    assert np.max(err) <= 0.03 * _path_length(gp), err
+    # the same input without relocalization: a new map (a new scale)
+    ok0, mid0, _, ev0 = _run(images, t, cam, gR, noise_deg=1.0, seed=1, blank=blank,
+                             config=VOConfig(reloc_timeout_s=0.0))
+    assert len(np.unique(mid0[ok0])) >= 2, ev0
+
+
+def test_fast_rotation_without_attitude_keeps_one_map(teddy):
+    """Every 3rd frame, played forward then backward: up to ~220 deg/s at 10 Hz and an instant reversal
+    of the motion (the constant-velocity prediction is wrong at the turn). Without attitude; main at
+    fd80c81 makes 3 maps of it. Goal: far fewer map restarts; here none, and >= 90 % tracked."""
+    images, t, cam, gp, _ = teddy
+    idx = list(range(0, len(images), 3))
+    idx = idx + idx[::-1][1:]
+    tt = t[0] + np.cumsum(np.r_[0.0, np.abs(np.diff(t[idx]))])
+    ok, mid, _, events = _run([images[i] for i in idx], tt, cam)
+    assert len(np.unique(mid[ok])) == 1, events
+    assert _main_map(ok, mid).mean() >= 0.90, events
+
+
+def test_kitti_excerpt_one_map():
+    """KITTI-style excerpt, 50 frames at 10 Hz, no attitude. Goals: one map, ATE <= 0.4 m, |drift| <= 10 %.
+    (The goal of >= 95 % of the frames in that map is not asserted: the two-view initialization needs
+    the parallax of the fourth frame on forward motion, so 47 of 50 frames = 94 % is the most one map
+    can cover here; see the branch report.)"""
+    images, t, cam, gp, _ = _load("kitti_07", 50)
+    ok, mid, pos, events = _run(images, t, cam)
+    assert len(np.unique(mid[ok])) == 1, events
+    first = int(np.argmax(ok))
+    assert ok[first:].all() and first <= 4, events
+    assert ate_rmse(pos[ok], gp[ok]) <= 0.4
+    assert abs(scale_drift(pos[ok], gp[ok])) <= 0.10
+
+
+def test_distorted_mav_camera_with_attitude_prior():
+    """EuRoC MH_01 (hand-moved MAV camera, radial-tangential distortion undistorted by the VO, 20-50 deg/s):
+    with the attitude prior one map over >= 90 % of the frames and ATE <= 3 % of the path length."""
+    images, t, cam, gp, gR = _load("euroc_mh01")
+    ok, mid, pos, events = _run(images, t, cam, gR, noise_deg=1.0, seed=0)
+    main = _main_map(ok, mid)
+    assert main.mean() >= 0.90, events
+    assert ate_rmse(pos[main], gp[main]) <= 0.03 * _path_length(gp[main])
+
+
+def test_synthetic_lens_covered_relocalizes_same_map():
+    """Rendered hover, lens covered for 5 frames: relocalized into map 0 (the counterpart of
+    tests/vo/test_vo_hover.py::test_loss_is_reported_and_reinit_starts_new_map, which turns
+    relocalization off)."""
+    from vo.render import Renderer, wall_scene
+    from vo.sequences import hover_trajectory
+    cam = PinholeCamera.default(320, 240)
+    traj = hover_trajectory(3.0, 30.0, 0.15, 1.5, seed=1)
+    r = Renderer(cam, wall_scene(3.0, seed=1), seed=1)
+    vo = MonocularVO(cam, VOConfig())
+    events, maps, ok = [], set(), []
+    for i in range(len(traj)):
+        R, C = traj.camera_pose(i)
+        img = r.render(R, C, i)
+        if 45 <= i < 50:
+            img = np.full_like(img, 128)
+        e = vo.process(img, traj.t_s[i])
+        events += e.events
+        ok.append(e.ok)
+        if e.ok:
+            maps.add(e.map_id)
+    assert "lost" in events and "relocalized" in events and events.count("initialized") == 1
+    assert maps == {0} and all(ok[55:])
+
+
+@pytest.mark.parametrize("key,value", [("reloc_timeout_s", -1.0), ("reloc_min_inliers", 0), ("reloc_keyframes", 2.5),
+                                       ("kf_min_live_tracks_ratio", 1.5), ("attitude_sigma_deg", 0.0),
+                                       ("klt_rescue_levels", -1), ("lost_reinit", "yes")])
+def test_new_config_fields_are_validated(key, value):
+    with pytest.raises(ValueError, match=key):
+        VOConfig(**{key: value})
