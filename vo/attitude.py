@@ -59,6 +59,7 @@ class AttitudePrior:
         self._window = deque(maxlen=max(int(window_frames) - 1, 0))
         self._diffs = deque(maxlen=int(history))
         self._last_r = None
+        self._measured = None
 
     def reset(self):
         """Forget the window and the last residual (after a loss: consecutive frames only)."""
@@ -67,10 +68,13 @@ class AttitudePrior:
 
     def measured_sigma_deg(self) -> float:
         """Online bound of the attitude noise per axis, degrees (inf until enough frames)."""
-        if len(self._diffs) < 3 * _MIN_SAMPLES:
-            return float("inf")
-        d = np.abs(np.asarray(self._diffs))
-        return float(np.degrees(1.4826 * np.median(d) / np.sqrt(2.0)))
+        if self._measured is None:
+            if len(self._diffs) < 3 * _MIN_SAMPLES:
+                self._measured = float("inf")
+            else:
+                d = np.abs(np.asarray(self._diffs))
+                self._measured = float(np.degrees(1.4826 * np.median(d) / np.sqrt(2.0)))
+        return self._measured
 
     def is_exact(self) -> bool:
         """The attitude is exact (rotation taken from it): measured noise at or below ``exact_below_deg``."""
@@ -105,4 +109,5 @@ class AttitudePrior:
     def _residual(self, r: np.ndarray):
         if self._last_r is not None and len(self._last_r) == len(r):
             self._diffs.extend((r - self._last_r).tolist())
+            self._measured = None
         self._last_r = r

@@ -50,8 +50,9 @@ from vo.attitude import AttitudePrior
 from vo.camera import PinholeCamera
 from vo.config import VOConfig
 from vo.frontend import build_pyramid, detect_corners, normalize_exposure, to_gray, track_klt
-from vo.geometry import as_rotation, refine_pose_rotation_prior, rot_to_quat
+from vo.geometry import as_rotation, rot_to_quat
 from vo.initializer import initialize_two_view
+from vo.pose import fuse_attitude, reprojection_errors, solve_pnp
 from vo.refine import bundle_adjust
 from vo.relocalize import KeyframeDatabase
 from vo.velocity import ConstantVelocityFilter
@@ -353,9 +354,7 @@ class MonocularVO:
         with np.errstate(divide="ignore", invalid="ignore"):
             out = h[:, :2] / h[:, 2:3]
         out = np.where(np.isfinite(out) & (h[:, 2:3] > 0), out, px)
-        out[:, 0] = np.clip(out[:, 0], 0, shape[1] - 1)
-        out[:, 1] = np.clip(out[:, 1], 0, shape[0] - 1)
-        return out.astype(np.float32)
+        return np.minimum(np.maximum(out, 0.0), [shape[1] - 1, shape[0] - 1]).astype(np.float32)
 
     def _klt_step(self, pyr, shape, guess, extra_levels: int = 0):
         c = self.cfg
@@ -383,55 +382,7 @@ class MonocularVO:
         self._trk_anchor = self._trk_anchor[ok]
 
     def _reproj_err(self, R, t, X, px):
-        Xc = X @ R.T + t
-        z = np.maximum(Xc[:, 2], 1e-9)
-        uv = np.column_stack([self.K[0, 0] * Xc[:, 0] / z + self.K[0, 2], self.K[1, 1] * Xc[:, 1] / z + self.K[1, 2]])
-        e = np.linalg.norm(uv - px, axis=1)
-        e[Xc[:, 2] <= 0] = np.inf
-        return e
-
-    def _solve_pnp(self, X, px, R_pred, t_pred):
-        c = self.cfg
-        thr = c.pnp_reproj_px
-        rvec = cv2.Rodrigues(R_pred)[0]
-        tvec = t_pred.reshape(3, 1).copy()
-        inl = np.ones(len(X), bool)
-        for mult in (4.0, 1.0):
-            if inl.sum() < 6:
-                break
-            rvec, tvec = cv2.solvePnPRefineLM(X[inl], px[inl].astype(np.float64), self.K, None, rvec, tvec)
-            R = cv2.Rodrigues(rvec)[0]
-            inl = self._reproj_err(R, tvec.ravel(), X, px) < thr * mult
-        if inl.sum() < max(c.min_tracked_points, 0.5 * len(X)):
-            ok, rvec2, tvec2, idx = cv2.solvePnPRansac(X, px.astype(np.float64), self.K, None, reprojectionError=thr,
-                                                       iterationsCount=100, confidence=0.999, flags=cv2.SOLVEPNP_EPNP)
-            if ok and idx is not None and len(idx) >= 6:
-                m = np.zeros(len(X), bool)
-                m[idx.ravel()] = True
-                rvec2, tvec2 = cv2.solvePnPRefineLM(X[m], px[m].astype(np.float64), self.K, None, rvec2, tvec2)
-                inl2 = self._reproj_err(cv2.Rodrigues(rvec2)[0], tvec2.ravel(), X, px) < thr
-                if inl2.sum() > inl.sum():
-                    rvec, tvec, inl = rvec2, tvec2, inl2
-        return cv2.Rodrigues(rvec)[0], tvec.ravel(), inl
-
-    def _translation_given_rotation(self, R, X, px, t0):
-        """Camera translation for a known rotation: the projection equations are linear in t
-        (weighted by 1/depth so the residuals are pixels). Used with the autopilot attitude: over a
-        distant plane PnP cannot split the image motion between rotation and translation well, and
-        a biased split scales the vertical and the horizontal motion differently (anisotropy)."""
-        Xr = X @ R.T
-        x = (px[:, 0] - self.K[0, 2]) / self.K[0, 0]
-        y = (px[:, 1] - self.K[1, 2]) / self.K[1, 1]
-        t = np.asarray(t0, float).copy()
-        for _ in range(2):
-            w = 1.0 / np.maximum(Xr[:, 2] + t[2], 1e-6)
-            n = len(X)
-            A = np.zeros((2 * n, 3))
-            b = np.zeros(2 * n)
-            A[:n, 0], A[:n, 2], b[:n] = w, -x * w, (x * Xr[:, 2] - Xr[:, 0]) * w
-            A[n:, 1], A[n:, 2], b[n:] = w, -y * w, (y * Xr[:, 2] - Xr[:, 1]) * w
-            t = np.linalg.lstsq(A, b, rcond=None)[0]
-        return t
+        return reprojection_errors(self.K, R, t, X, px)
 
     def _predict_guess(self, R_pred, t_pred, shape):
         """KLT seeds: map points projected with the predicted pose; candidates moved by the
@@ -448,9 +399,7 @@ class MonocularVO:
             g[front] = uv[front]
             guess[is_map] = g
             guess[~is_map] += shift
-        guess[:, 0] = np.clip(guess[:, 0], 0, shape[1] - 1)
-        guess[:, 1] = np.clip(guess[:, 1], 0, shape[0] - 1)
-        return guess
+        return np.minimum(np.maximum(guess, 0.0), [shape[1] - 1, shape[0] - 1]).astype(np.float32)
 
     def _track(self, gray, pyr, t_s, events, R_att=None):
         c = self.cfg
@@ -480,26 +429,11 @@ class MonocularVO:
             return self._lose(gray, pyr, t_s, events, "too few tracked map points (%d)" % is_map.sum())
         X = self.map_X[self._trk_pid[is_map]]
         px = self._trk_px[is_map]
-        R, t, inl = self._solve_pnp(X, px, R_pred, t_pred)
+        R, t, inl = solve_pnp(self.K, X, px, R_pred, t_pred, c.pnp_reproj_px, c.min_tracked_points)
         if inl.sum() < c.min_tracked_points:
             return self._lose(gray, pyr, t_s, events, "too few PnP inliers (%d)" % inl.sum())
         if R_a is not None:
-            # the prior counts as much as the image allows: a pose that loses more than 10 % of the
-            # PnP inliers is refused and the prior loosened (x4, x16) rather than dropped, so one
-            # inconsistent frame does not hand the rotation back to vision for good
-            R_vis = R
-            R_p, sigma_rad = self._att.prior(R, R_a)
-            tries = [None] if self._att.is_exact() else []
-            for sig in tries + [sigma_rad, 4 * sigma_rad, 16 * sigma_rad]:
-                if sig is None:
-                    R_f, t_f = R_a, self._translation_given_rotation(R_a, X[inl], px[inl], t)
-                else:
-                    R_f, t_f = refine_pose_rotation_prior(X[inl], px[inl], self.K, R_vis, t, R_p, sig)
-                inl_f = self._reproj_err(R_f, t_f, X, px) < c.pnp_reproj_px
-                if inl_f.sum() >= 0.9 * inl.sum():
-                    R, t, inl = R_f, t_f, inl_f
-                    break
-            self._att.observe(R_vis, R_a)
+            R, t, inl = fuse_attitude(self.K, X, px, R, t, inl, R_a, self._att, c.pnp_reproj_px)
         err = self._reproj_err(R, t, X[inl], px[inl])
         rms = float(np.sqrt(np.mean(err ** 2)))
         keep = np.ones(len(self._trk_px), bool)
