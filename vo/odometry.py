@@ -3,20 +3,26 @@
 Pipeline per frame (:meth:`MonocularVO.process`):
 
 1. gray + exposure normalization, KLT pyramid;
-2. frame-to-frame KLT of all tracks, seeded by projecting map points with a constant-velocity
-   pose prediction; each track is then refined against the keyframe it was born in
-   ("anchored" KLT), so long hovers do not accumulate KLT drift (which would become scale drift);
+2. frame-to-frame KLT of all tracks, seeded by projecting map points with the predicted pose
+   (constant velocity; with attitude, the rotation is the previous pose turned by the attitude
+   change since the previous frame, so fast turns leave KLT only the residual); a frame on which
+   too few map points survive is tracked again with ``klt_rescue_levels`` more pyramid levels and
+   a larger window; each track is then refined against the keyframe it was born in ("anchored"
+   KLT), so long hovers do not accumulate KLT drift (which would become scale drift);
 3. initialization (:mod:`vo.initializer`) until a two-view geometry with enough parallax is found;
    the initial map is scaled to a median depth of ``init_depth_units`` — this fixes the VO scale
    ``λ`` (``V_vision = V_world / λ``) for the life of the map; nothing reads ground truth;
-4. tracking: PnP (Levenberg-Marquardt from the prediction, PnP-RANSAC fallback) against the map;
-   with attitude given, the rotation is then taken from the attitude (relative to the map's
-   reference frame) and only the translation is solved (linear, over the PnP inliers), when that
-   keeps >= 90 % of the inliers: over a distant plane PnP splits image motion between rotation and
-   translation with a bias that made the vertical scale 5-15 % off the sideways one;
+4. tracking: PnP (Levenberg-Marquardt from the prediction, PnP-RANSAC fallback) against the map
+   (:mod:`vo.pose`); with attitude given, the pose is fused with it (:mod:`vo.attitude`): an
+   attitude measured to be exact (a simulator's) gives the rotation and only the translation is
+   solved, a real one is a rotation prior of ``attitude_sigma_deg`` averaged over recent frames.
+   Over a distant plane, or a camera orbiting an object, PnP alone splits the image motion
+   between rotation and translation with a bias that scales the translation (5-15 % vertical
+   scale error in hover, tens of percent of scale drift on hand-held footage);
 5. candidate tracks are triangulated into map points once their parallax exceeds
-   ``tri_min_parallax_deg``; keyframes are inserted on track loss or baseline, new corners are
-   detected there and a windowed bundle adjustment (:mod:`vo.refine`) runs;
+   ``tri_min_parallax_deg``; keyframes are inserted on track loss, baseline, rotation
+   (``kf_max_rotation_deg``) or thinning tracks, new corners are detected there and a windowed
+   bundle adjustment (:mod:`vo.refine`) runs;
 6. velocity from a causal constant-velocity Kalman filter (:mod:`vo.velocity`).
 
 Output frame: without attitude, the optical frame of the first initialization image (x right,
@@ -26,16 +32,13 @@ so the output z axis is the world vertical; the origin stays the first camera ce
 camera-body lever arm is ignored (the camera centre is reported).
 
 Relocalization: after a loss of tracking (``TrackingState.LOST``, event ``"lost"``) the map is
-kept and every frame is relocalized against the recent keyframes (ORB + PnP-RANSAC against their
-map points, :mod:`vo.relocalize`); on success tracking resumes in the same map, with the same
-``map_id`` and scale (event ``"relocalized"``). Only when relocalization has failed for
-``reloc_timeout_s`` is a new map started: every initialization starts a new map with a new,
-unrelated scale and increments ``map_id`` (event ``"initialized"``).
-
-With attitude, the KLT search of each frame is seeded with the rotation the attitude predicts
-(rotation-compensated prediction: fast turns move every pixel, KLT only has to find the residual).
-A frame on which too few map points survive KLT is tracked again with a deeper pyramid and a
-larger window before tracking is declared lost.
+kept and every frame is relocalized against the recent keyframes (ORB matches seed KLT from the
+keyframe image, then PnP-RANSAC against its map points, :mod:`vo.relocalize`), the first attempt
+on the very frame that lost tracking; on success tracking resumes in the same map, with the same
+``map_id`` and scale (event ``"relocalized"``), from a keyframe inserted there. Only when
+relocalization has failed for ``reloc_timeout_s`` (and ``lost_reinit``) is a new map started:
+every initialization starts a new map with a new, unrelated scale and increments ``map_id``
+(event ``"initialized"``).
 """
 from __future__ import annotations
 
