@@ -76,6 +76,9 @@ class VOConfig:
             is at or below this is exact: the rotation is taken from it and only the translation
             is solved (a simulator's true attitude; over a distant plane in hover even 0.1 deg of
             rotation error moves the image like the oscillation being measured).
+        init_attitude_check_max_s: with attitude given, the first initialization waits up to this
+            long (from the first attitude) for the attitude noise to be measured (~8 frames), so
+            that it takes its rotation from the attitude only if that is exact.
         attitude_window_frames: the prior of a frame averages the attitudes of this many recent
             tracked frames (carried to it by the tracked relative rotation), so its 1-sigma is
             ``attitude_sigma / sqrt(n)`` (1 = this frame's attitude only).
@@ -119,6 +122,7 @@ class VOConfig:
     attitude_sigma_deg: float = 1.0
     attitude_exact_below_deg: float = 0.05
     attitude_window_frames: int = 8
+    init_attitude_check_max_s: float = 1.0
     lost_reinit: bool = True
     velocity_process_accel: float = 10.0
     velocity_meas_sigma: float = 0.002
@@ -136,7 +140,8 @@ class VOConfig:
             if not isinstance(v, (int, float)) or not np.isfinite(v) or v <= 0:
                 raise ValueError(f"VOConfig.{key}={v!r}: expected a positive number")
         nonneg = ["klt_fb_max_px", "init_patience_s", "init_min_parallax_deg", "init_min_parallax_px", "ba_window_keyframes", "klt_levels",
-                  "klt_rescue_levels", "reloc_timeout_s", "attitude_exact_below_deg"]
+                  "klt_rescue_levels", "reloc_timeout_s", "attitude_exact_below_deg",
+                  "init_attitude_check_max_s"]
         for key in nonneg:
             v = getattr(self, key)
             if not isinstance(v, (int, float)) or not np.isfinite(v) or v < 0:

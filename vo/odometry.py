@@ -155,6 +155,7 @@ class MonocularVO:
         self._att = AttitudePrior(self.cfg.attitude_window_frames, self.cfg.attitude_sigma_deg,
                                   self.cfg.attitude_exact_below_deg)
         self._prev_R_att = None
+        self._first_attitude_s = None
         self._start_new_map()
 
     # ------------------------------------------------------------------ state
@@ -232,6 +233,8 @@ class MonocularVO:
         gray = normalize_exposure(gray)
         pyr = build_pyramid(gray, self.cfg.klt_window_px, self.cfg.klt_levels)
         R_att = as_rotation(attitude) if attitude is not None else None
+        if R_att is not None and self._first_attitude_s is None:
+            self._first_attitude_s = t_s
         events: list[str] = []
         rms = float("nan")
         if self.state == TrackingState.LOST and not self._may_relocalize(t_s):
@@ -287,6 +290,11 @@ class MonocularVO:
         flow = float(np.median(np.linalg.norm(self._trk_px - anchor, axis=1)))
         elapsed = t_s - self._ref["t_s"]
         self._ref["max_flow"] = max(self._ref["max_flow"], flow)
+        if (R_prior is not None and not np.isfinite(self._att.measured_sigma_deg())
+                and t_s - self._first_attitude_s < c.init_attitude_check_max_s):
+            # a few frames more, until the attitude noise is measured: the initializer may take its
+            # rotation from an exact attitude only, and a noisy one would distort the first map
+            return
         attempt = flow >= c.init_min_flow_px and (
             flow >= c.init_good_flow_px or (elapsed >= c.init_patience_s and flow >= 0.95 * self._ref["max_flow"]))
         if not attempt:
