@@ -37,7 +37,7 @@ import numpy as np
 
 from vo.geometry import rotvec
 
-_MIN_SAMPLES = 5                  # frames (x 3 axes) before the noise is measured
+_MIN_VALUES = 6                   # residual components (3 per tracked frame, 2 per initialization frame)
 
 
 class AttitudePrior:
@@ -69,7 +69,7 @@ class AttitudePrior:
     def measured_sigma_deg(self) -> float:
         """Online bound of the attitude noise per axis, degrees (inf until enough frames)."""
         if self._measured is None:
-            if len(self._diffs) < 3 * _MIN_SAMPLES:
+            if len(self._diffs) < _MIN_VALUES:
                 self._measured = float("inf")
             else:
                 d = np.abs(np.asarray(self._diffs))
