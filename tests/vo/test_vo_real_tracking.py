@@ -100,7 +100,7 @@ def teddy_with_attitude(teddy):
 def test_handheld_with_attitude_prior_one_map_and_ate(teddy, teddy_with_attitude):
     """Goals with the attitude prior (1 deg RMS noise, three noise draws): one map covers >= 90 % of
     the frames in every draw, and the ATE is <= 3 % of the path length in the median draw (white
-    attitude noise makes single draws scatter: 1.0-2.9 % measured over six)."""
+    attitude noise makes single draws scatter: 0.8-2.9 % measured over six)."""
     _, _, _, gp, _ = teddy
     ates = []
     for ok, mid, pos, events in teddy_with_attitude:
@@ -111,7 +111,7 @@ def test_handheld_with_attitude_prior_one_map_and_ate(teddy, teddy_with_attitude
 
 
 @pytest.mark.xfail(strict=True, reason="issue 14 goal |drift| <= 5 % not reached on fr3_teddy with a 1-deg-noise "
-                                       "attitude: 4.9-13.7 % over 6 noise draws, median 5.3 % (7.7 % over these three; "
+                                       "attitude: |drift| 2.2-13.7 % over 6 noise draws, median 5.3 % (7.7 % over these three; "
                                        "EuRoC MH_01: median 8 %); see the vo-track branch report")
 def test_handheld_with_attitude_prior_scale_drift(teddy, teddy_with_attitude):
     """Goal: |scale drift| <= 5 % with the attitude prior, in the median of the noise draws."""
