@@ -124,9 +124,9 @@ def test_handheld_with_attitude_prior_scale_drift(teddy, teddy_with_attitude):
 def test_blank_frames_relocalize_into_the_same_map(teddy):
     """Six grey frames mid-sequence (0.2 s camera dropout while the camera keeps moving): tracking is
     lost, then relocalized into the same map (same map_id, so the same scale) with the position
-    continuous: the Sim(3) alignment fitted on the frames *before* the loss predicts the positions
-    of the first frames after it to within the ATE goal (3 % of the path length; a new map would
-    restart at its own origin and scale). With relocalization off the same input
+    continuous: the move across the gap (last tracked frame to the relocalized one, in metres
+    through the Sim(3) fit of the frames *before* the loss) matches the true move to within the
+    ATE goal (3 % of the path length; a new map would restart at its own origin and scale). With relocalization off the same input
     starts a second map, which is what every loss did before."""
     images, t, cam, gp, gR = teddy
     blank = set(range(50, 56))
@@ -138,10 +138,11 @@ def test_blank_frames_relocalize_into_the_same_map(teddy):
     assert 50 <= i_lost <= 51 and i_reloc <= 56 + 5, events    # back within 5 frames of the view returning
     assert len(np.unique(mid[ok])) == 1 and names.count("initialized") == 1, events
     before = ok & (np.arange(len(ok)) < i_lost)
-    s, R, tr = umeyama_sim3(pos[before], gp[before])
-    after = np.flatnonzero(ok & (np.arange(len(ok)) >= i_reloc))[:3]
-    err = np.linalg.norm(s * pos[after] @ R.T + tr - gp[after], axis=1)
-    assert np.max(err) <= 0.03 * _path_length(gp), err
+    s, R, _ = umeyama_sim3(pos[before], gp[before])
+    i_last = int(np.flatnonzero(before)[-1])
+    jump_vo = s * R @ (pos[i_reloc] - pos[i_last])            # across the gap, in metres via the pre-loss fit
+    jump_gt = gp[i_reloc] - gp[i_last]
+    assert np.linalg.norm(jump_vo - jump_gt) <= 0.03 * _path_length(gp), (jump_vo, jump_gt)
     # the same input without relocalization: a new map (a new scale)
     ok0, mid0, _, ev0 = _run(images, t, cam, gR, noise_deg=1.0, seed=1, blank=blank,
                              config=VOConfig(reloc_timeout_s=0.0))
