@@ -60,8 +60,8 @@ def _f_score(F, x1, x2, sigma):
     return float(np.sum(np.where(d1 < CHI2_1D, CHI2_2D - d1, 0) + np.where(d2 < CHI2_1D, CHI2_2D - d2, 0))), ok
 
 
-def _evaluate_pose(R, t, K, x1, x2, idx, reproj_px):
-    """Triangulate correspondences idx for pose (R, t); return (good mask over idx, points)."""
+def _evaluate_pose(R, t, K, x1, x2, idx, reproj_px, return_err=False):
+    """Triangulate correspondences idx for pose (R, t); return (good mask over idx, points[, max(e1, e2) px])."""
     Kinv = np.linalg.inv(K)
     n1 = (np.hstack([x1[idx], np.ones((len(idx), 1))]) @ Kinv.T)[:, :2]
     n2 = (np.hstack([x2[idx], np.ones((len(idx), 1))]) @ Kinv.T)[:, :2]
@@ -74,6 +74,8 @@ def _evaluate_pose(R, t, K, x1, x2, idx, reproj_px):
         e1 = np.hypot(n1[:, 0] - X[:, 0] / X[:, 2], n1[:, 1] - X[:, 1] / X[:, 2]) * K[0, 0]
         e2 = np.hypot(n2[:, 0] - X2[:, 0] / X2[:, 2], n2[:, 1] - X2[:, 1] / X2[:, 2]) * K[0, 0]
     good &= (e1 < reproj_px) & (e2 < reproj_px)
+    if return_err:
+        return good, X, np.maximum(e1, e2)
     return good, X
 
 
@@ -101,7 +103,7 @@ def _translation_given_rotation(R, K, x1, x2, idx, reproj_px, iters=5):
 def initialize_two_view(px1: np.ndarray, px2: np.ndarray, K: np.ndarray, *, homography_ratio: float = 0.45,
                         reproj_px: float = 2.0, min_parallax_deg: float = 0.2, min_points: int = 40,
                         R_prior: np.ndarray | None = None, sigma_px: float = 1.0,
-                        min_parallax_px: float = 0.0) -> InitResult | None:
+                        min_parallax_px: float = 0.0, prior_is_exact: bool = True) -> InitResult | None:
     """Relative pose and structure from Nx2 pixel correspondences (undistorted), or None.
 
     Args:
@@ -113,6 +115,9 @@ def initialize_two_view(px1: np.ndarray, px2: np.ndarray, K: np.ndarray, *, homo
         min_parallax_px: required median triangulation angle times the focal length (pixels).
         min_points: required triangulated inliers.
         R_prior: expected rotation camera1->camera2 (``X_2 = R X_1 + t``), e.g. from attitude.
+        prior_is_exact: the prior may replace the fitted rotation (an exact attitude); False: it
+            only breaks ties between decompositions (a noisy attitude's error is comparable to
+            the parallax of a first pair, and a map triangulated with it has wrong depths).
     Returns:
         InitResult with |t| = 1 (the caller fixes the scale) or None when the geometry is weak.
     """
@@ -166,7 +171,7 @@ def initialize_two_view(px1: np.ndarray, px2: np.ndarray, K: np.ndarray, *, homo
         Rp = np.eye(3) if R_prior is None else R_prior
         tied.sort(key=lambda c: np.linalg.norm(rotvec(c[1] @ Rp.T)))
     _, R, t, good, X = tied[0]
-    if R_prior is not None:
+    if R_prior is not None and prior_is_exact:
         # A known rotation (autopilot attitude) resolves the rotation/translation ambiguity of a
         # low-parallax pair: over a distant plane a small sideways translation and a small rotation
         # produce almost the same flow, and the homography/essential split of the two sets the
@@ -175,11 +180,19 @@ def initialize_two_view(px1: np.ndarray, px2: np.ndarray, K: np.ndarray, *, homo
         tp = _translation_given_rotation(Rp, K, x1, x2, idx, reproj_px)
         best_p = None
         for sgn in (1.0, -1.0):
-            g, Xp = _evaluate_pose(Rp, sgn * tp, K, x1, x2, idx, reproj_px)
+            g, Xp, ep = _evaluate_pose(Rp, sgn * tp, K, x1, x2, idx, reproj_px, return_err=True)
             if best_p is None or g.sum() > best_p[0].sum():
-                best_p = (g, Xp, sgn * tp)
-        if best_p[0].sum() >= max(min_points, 0.8 * good.sum()):
-            good, X, t = best_p
+                best_p = (g, Xp, sgn * tp, ep)
+        _, _, e_vis = _evaluate_pose(R, t, K, x1, x2, idx, reproj_px, return_err=True)
+        # the prior must explain the flow as well as the vision solution does: a prior with an error
+        # comparable to the parallax (a noisy attitude) fits visibly worse and is not used
+        med_p = float(np.median(best_p[3][best_p[0]])) if best_p[0].any() else np.inf
+        med_v = float(np.median(e_vis[good])) if good.any() else np.inf
+        consistent = med_p <= 1.1 * med_v + 0.01 * sigma_px
+        log.debug("init: rotation prior %s (median reprojection error %.3f px vs %.3f px without it)",
+                  "used" if consistent else "refused", med_p, med_v)
+        if best_p[0].sum() >= max(min_points, 0.8 * good.sum()) and consistent:
+            good, X, t = best_p[:3]
             R = Rp
     sel = idx[good]
     X = X[good]

@@ -3,20 +3,26 @@
 Pipeline per frame (:meth:`MonocularVO.process`):
 
 1. gray + exposure normalization, KLT pyramid;
-2. frame-to-frame KLT of all tracks, seeded by projecting map points with a constant-velocity
-   pose prediction; each track is then refined against the keyframe it was born in
-   ("anchored" KLT), so long hovers do not accumulate KLT drift (which would become scale drift);
+2. frame-to-frame KLT of all tracks, seeded by projecting map points with the predicted pose
+   (constant velocity; with attitude, the rotation is the previous pose turned by the attitude
+   change since the previous frame, so fast turns leave KLT only the residual); a frame on which
+   too few map points survive is tracked again with ``klt_rescue_levels`` more pyramid levels and
+   a larger window; each track is then refined against the keyframe it was born in ("anchored"
+   KLT), so long hovers do not accumulate KLT drift (which would become scale drift);
 3. initialization (:mod:`vo.initializer`) until a two-view geometry with enough parallax is found;
    the initial map is scaled to a median depth of ``init_depth_units`` — this fixes the VO scale
    ``λ`` (``V_vision = V_world / λ``) for the life of the map; nothing reads ground truth;
-4. tracking: PnP (Levenberg-Marquardt from the prediction, PnP-RANSAC fallback) against the map;
-   with attitude given, the rotation is then taken from the attitude (relative to the map's
-   reference frame) and only the translation is solved (linear, over the PnP inliers), when that
-   keeps >= 90 % of the inliers: over a distant plane PnP splits image motion between rotation and
-   translation with a bias that made the vertical scale 5-15 % off the sideways one;
+4. tracking: PnP (Levenberg-Marquardt from the prediction, PnP-RANSAC fallback) against the map
+   (:mod:`vo.pose`); with attitude given, the pose is fused with it (:mod:`vo.attitude`): an
+   attitude measured to be exact (a simulator's) gives the rotation and only the translation is
+   solved, a real one is a rotation prior of ``attitude_sigma_deg`` averaged over recent frames.
+   Over a distant plane, or a camera orbiting an object, PnP alone splits the image motion
+   between rotation and translation with a bias that scales the translation (5-15 % vertical
+   scale error in hover, tens of percent of scale drift on hand-held footage);
 5. candidate tracks are triangulated into map points once their parallax exceeds
-   ``tri_min_parallax_deg``; keyframes are inserted on track loss or baseline, new corners are
-   detected there and a windowed bundle adjustment (:mod:`vo.refine`) runs;
+   ``tri_min_parallax_deg``; keyframes are inserted on track loss, baseline, rotation
+   (``kf_max_rotation_deg``) or thinning tracks, new corners are detected there and a windowed
+   bundle adjustment (:mod:`vo.refine`) runs;
 6. velocity from a causal constant-velocity Kalman filter (:mod:`vo.velocity`).
 
 Output frame: without attitude, the optical frame of the first initialization image (x right,
@@ -25,8 +31,14 @@ initialization image, the output is rotated into the world frame (``R_world_body
 so the output z axis is the world vertical; the origin stays the first camera centre. The
 camera-body lever arm is ignored (the camera centre is reported).
 
-A loss of tracking (``TrackingState.LOST``) and each new initialization are reported as events;
-every initialization starts a new map with a new, unrelated scale and increments ``map_id``.
+Relocalization: after a loss of tracking (``TrackingState.LOST``, event ``"lost"``) the map is
+kept and every frame is relocalized against the recent keyframes (ORB matches seed KLT from the
+keyframe image, then PnP-RANSAC against its map points, :mod:`vo.relocalize`), the first attempt
+on the very frame that lost tracking; on success tracking resumes in the same map, with the same
+``map_id`` and scale (event ``"relocalized"``), from a keyframe inserted there. Only when
+relocalization has failed for ``reloc_timeout_s`` (and ``lost_reinit``) is a new map started:
+every initialization starts a new map with a new, unrelated scale and increments ``map_id``
+(event ``"initialized"``).
 """
 from __future__ import annotations
 
@@ -37,12 +49,15 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
+from vo.attitude import AttitudePrior
 from vo.camera import PinholeCamera
 from vo.config import VOConfig
 from vo.frontend import build_pyramid, detect_corners, normalize_exposure, to_gray, track_klt
 from vo.geometry import as_rotation, rot_to_quat
 from vo.initializer import initialize_two_view
+from vo.pose import fuse_attitude, reprojection_errors, solve_pnp
 from vo.refine import bundle_adjust
+from vo.relocalize import KeyframeDatabase
 from vo.velocity import ConstantVelocityFilter
 
 log = logging.getLogger(__name__)
@@ -68,7 +83,7 @@ class VOEstimate:
         quaternion: the same as (w, x, y, z).
         map_id: increments at every (re-)initialization: a new map has a new scale.
         n_tracked: PnP inliers this frame; n_features: live tracks; n_map_points; n_keyframes.
-        events: e.g. ["initialized"], ["keyframe"], ["lost"].
+        events: e.g. ["initialized"], ["keyframe"], ["lost"], ["relocalized"] (back in the same map).
         reprojection_rms_px: RMS of PnP inlier reprojection errors, pixels.
         init_baseline_units: length of the first two-view baseline of this map, VO units.
     """
@@ -136,6 +151,11 @@ class MonocularVO:
         self.map_id = -1
         self.frame_index = 0
         self._vel = ConstantVelocityFilter(self.cfg.velocity_process_accel, self.cfg.velocity_meas_sigma)
+        self._kfdb = KeyframeDatabase(self.cfg.reloc_keyframes, self.cfg.reloc_orb_features)
+        self._att = AttitudePrior(self.cfg.attitude_window_frames, self.cfg.attitude_sigma_deg,
+                                  self.cfg.attitude_exact_below_deg)
+        self._prev_R_att = None
+        self._first_attitude_s = None
         self._start_new_map()
 
     # ------------------------------------------------------------------ state
@@ -156,6 +176,10 @@ class MonocularVO:
         self._vel.reset()
         self._prev_pyr = None
         self._median_depth = 1.0
+        self._lost_since_s = None
+        self._kf_live_tracks = 0
+        self._att.reset()
+        self._kfdb.clear()
 
     def rescale_map(self, factor: float):
         """Multiply all map points, poses and the velocity state by ``factor`` (simulation only).
@@ -209,15 +233,21 @@ class MonocularVO:
         gray = normalize_exposure(gray)
         pyr = build_pyramid(gray, self.cfg.klt_window_px, self.cfg.klt_levels)
         R_att = as_rotation(attitude) if attitude is not None else None
+        if R_att is not None and self._first_attitude_s is None:
+            self._first_attitude_s = t_s
         events: list[str] = []
         rms = float("nan")
-        if self.state == TrackingState.LOST:
+        if self.state == TrackingState.LOST and not self._may_relocalize(t_s):
+            log.info("relocalization failed for %.2f s: starting a new map", t_s - self._lost_since_s)
             self._start_new_map()
         if self.state == TrackingState.INITIALIZING:
             self._initializing(gray, pyr, t_s, R_att, events)
+        elif self.state == TrackingState.LOST:
+            rms = self._relocalize(gray, pyr, t_s, events)
         else:
             rms = self._track(gray, pyr, t_s, events, R_att)
         self._prev_pyr = pyr
+        self._prev_R_att = R_att
         self.frame_index += 1
         return self._estimate(t_s, events, rms)
 
@@ -237,14 +267,20 @@ class MonocularVO:
         if self._ref is None or self._prev_pyr is None:
             self._set_reference(gray, pyr, t_s, R_att)
             return
-        self._klt_step(pyr, gray.shape, guess=None)
+        guess = None
+        if R_att is not None and self._prev_R_att is not None:
+            guess = self._rotate_px(self._relative_rotation(self._prev_R_att, R_att), self._trk_px, gray.shape)
+        ok = self._klt_step(pyr, gray.shape, guess=guess)
+        if guess is not None and ok.sum() >= 10:
+            self._att.observe_derotated_flow(np.median(self._trk_px - guess[ok], axis=0), self.K[0, 0])
+        elif R_att is not None:
+            self._att.break_sequence()
         if len(self._trk_px) < max(40, c.min_tracked_points):
             self._set_reference(gray, pyr, t_s, R_att)
             return
         R_prior = None
         if R_att is not None and self._ref["R_att"] is not None:
-            # X_c2 = R_c2c1 X_c1 with R_c2c1 = R_cb R_b2w R_wb1 R_bc
-            R_prior = self.R_body_cam.T @ R_att.T @ self._ref["R_att"] @ self.R_body_cam
+            R_prior = self._relative_rotation(self._ref["R_att"], R_att)
         anchor = self._trk_anchor
         if R_prior is not None:
             # translational flow only: attitude changes (the roll of a sideways sway) move every
@@ -254,6 +290,11 @@ class MonocularVO:
         flow = float(np.median(np.linalg.norm(self._trk_px - anchor, axis=1)))
         elapsed = t_s - self._ref["t_s"]
         self._ref["max_flow"] = max(self._ref["max_flow"], flow)
+        if (R_prior is not None and not np.isfinite(self._att.measured_sigma_deg())
+                and t_s - self._first_attitude_s < c.init_attitude_check_max_s):
+            # a few frames more, until the attitude noise is measured: the initializer may take its
+            # rotation from an exact attitude only, and a noisy one would distort the first map
+            return
         attempt = flow >= c.init_min_flow_px and (
             flow >= c.init_good_flow_px or (elapsed >= c.init_patience_s and flow >= 0.95 * self._ref["max_flow"]))
         if not attempt:
@@ -263,6 +304,7 @@ class MonocularVO:
         res = initialize_two_view(self._trk_anchor, self._trk_px, self.K, homography_ratio=c.homography_ratio,
                                   reproj_px=c.pnp_reproj_px, min_parallax_deg=c.init_min_parallax_deg,
                                   min_points=max(40, c.min_tracked_points), R_prior=R_prior,
+                                  prior_is_exact=R_prior is not None and self._att.is_exact(),
                                   min_parallax_px=c.init_min_parallax_px)
         if res is None:
             if elapsed > 10 * max(c.init_patience_s, 0.5):
@@ -292,6 +334,9 @@ class MonocularVO:
         self._vel.reset()
         self._vel.update(self._R_out_c0 @ (-res.R.T @ t), t_s)
         self._add_candidates(gray, 1)
+        self._kf_live_tracks = len(self._trk_px)
+        self._kfdb.add(self.kfs[0], self._pyr[0])
+        self._kfdb.add(self.kfs[1], gray)
         events.append("initialized")
         log.info("map %d initialized at t=%.3f s (%s, ratio %.2f, %d points, parallax %.2f deg)", self.map_id, t_s,
                  res.model, res.score_ratio, n, res.median_parallax_deg)
@@ -309,9 +354,24 @@ class MonocularVO:
         td = t1 - Rd @ t0
         return Rd @ R1, Rd @ t1 + td
 
-    def _klt_step(self, pyr, shape, guess):
+    def _relative_rotation(self, R_wb_a, R_wb_b):
+        """Camera rotation ``R_ba`` (``X_b = R_ba X_a``) between two attitudes (body-to-world)."""
+        return self.R_body_cam.T @ R_wb_b.T @ R_wb_a @ self.R_body_cam
+
+    def _rotate_px(self, R_ba, px, shape):
+        """Where pixels of image a appear in image b after a pure rotation ``R_ba`` (infinite homography)."""
+        H = self.K @ R_ba @ np.linalg.inv(self.K)
+        h = np.hstack([px, np.ones((len(px), 1))]) @ H.T
+        with np.errstate(divide="ignore", invalid="ignore"):
+            out = h[:, :2] / h[:, 2:3]
+        out = np.where(np.isfinite(out) & (h[:, 2:3] > 0), out, px)
+        return np.minimum(np.maximum(out, 0.0), [shape[1] - 1, shape[0] - 1]).astype(np.float32)
+
+    def _klt_step(self, pyr, shape, guess, extra_levels: int = 0):
         c = self.cfg
-        px, ok = track_klt(self._prev_pyr, pyr, self._trk_px, guess, c.klt_window_px, c.klt_levels, shape, c.klt_fb_max_px)
+        win = c.klt_window_px if extra_levels == 0 else int(1.5 * c.klt_window_px) | 1
+        px, ok = track_klt(self._prev_pyr, pyr, self._trk_px, guess, win, c.klt_levels + extra_levels, shape,
+                           c.klt_fb_max_px)
         if c.anchor_refine and ok.any():
             for k in np.unique(self._trk_kf[ok]):
                 a_pyr = self._pyr.get(int(k))
@@ -322,6 +382,7 @@ class MonocularVO:
                 close = okr & (np.linalg.norm(ref - px[sel], axis=1) < 2.0)
                 px[sel[close]] = ref[close]
         self._keep_tracks(ok, px)
+        return ok
 
     def _keep_tracks(self, ok, px=None):
         if px is not None:
@@ -332,88 +393,58 @@ class MonocularVO:
         self._trk_anchor = self._trk_anchor[ok]
 
     def _reproj_err(self, R, t, X, px):
-        Xc = X @ R.T + t
-        z = np.maximum(Xc[:, 2], 1e-9)
-        uv = np.column_stack([self.K[0, 0] * Xc[:, 0] / z + self.K[0, 2], self.K[1, 1] * Xc[:, 1] / z + self.K[1, 2]])
-        e = np.linalg.norm(uv - px, axis=1)
-        e[Xc[:, 2] <= 0] = np.inf
-        return e
+        return reprojection_errors(self.K, R, t, X, px)
 
-    def _solve_pnp(self, X, px, R_pred, t_pred):
-        c = self.cfg
-        thr = c.pnp_reproj_px
-        rvec = cv2.Rodrigues(R_pred)[0]
-        tvec = t_pred.reshape(3, 1).copy()
-        inl = np.ones(len(X), bool)
-        for mult in (4.0, 1.0):
-            if inl.sum() < 6:
-                break
-            rvec, tvec = cv2.solvePnPRefineLM(X[inl], px[inl].astype(np.float64), self.K, None, rvec, tvec)
-            R = cv2.Rodrigues(rvec)[0]
-            inl = self._reproj_err(R, tvec.ravel(), X, px) < thr * mult
-        if inl.sum() < max(c.min_tracked_points, 0.5 * len(X)):
-            ok, rvec2, tvec2, idx = cv2.solvePnPRansac(X, px.astype(np.float64), self.K, None, reprojectionError=thr,
-                                                       iterationsCount=100, confidence=0.999, flags=cv2.SOLVEPNP_EPNP)
-            if ok and idx is not None and len(idx) >= 6:
-                m = np.zeros(len(X), bool)
-                m[idx.ravel()] = True
-                rvec2, tvec2 = cv2.solvePnPRefineLM(X[m], px[m].astype(np.float64), self.K, None, rvec2, tvec2)
-                inl2 = self._reproj_err(cv2.Rodrigues(rvec2)[0], tvec2.ravel(), X, px) < thr
-                if inl2.sum() > inl.sum():
-                    rvec, tvec, inl = rvec2, tvec2, inl2
-        return cv2.Rodrigues(rvec)[0], tvec.ravel(), inl
-
-    def _translation_given_rotation(self, R, X, px, t0):
-        """Camera translation for a known rotation: the projection equations are linear in t
-        (weighted by 1/depth so the residuals are pixels). Used with the autopilot attitude: over a
-        distant plane PnP cannot split the image motion between rotation and translation well, and
-        a biased split scales the vertical and the horizontal motion differently (anisotropy)."""
-        Xr = X @ R.T
-        x = (px[:, 0] - self.K[0, 2]) / self.K[0, 0]
-        y = (px[:, 1] - self.K[1, 2]) / self.K[1, 1]
-        t = np.asarray(t0, float).copy()
-        for _ in range(2):
-            w = 1.0 / np.maximum(Xr[:, 2] + t[2], 1e-6)
-            n = len(X)
-            A = np.zeros((2 * n, 3))
-            b = np.zeros(2 * n)
-            A[:n, 0], A[:n, 2], b[:n] = w, -x * w, (x * Xr[:, 2] - Xr[:, 0]) * w
-            A[n:, 1], A[n:, 2], b[n:] = w, -y * w, (y * Xr[:, 2] - Xr[:, 1]) * w
-            t = np.linalg.lstsq(A, b, rcond=None)[0]
-        return t
-
-    def _track(self, gray, pyr, t_s, events, R_att=None):
-        c = self.cfg
-        R_pred, t_pred = self._predict_pose()
+    def _predict_guess(self, R_pred, t_pred, shape):
+        """KLT seeds: map points projected with the predicted pose; candidates moved by the
+        predicted rotation (infinite homography) plus the median residual shift of the map points."""
         is_map = self._trk_pid >= 0
-        guess = self._trk_px.copy()
+        guess = self._rotate_px(R_pred @ self._pose[0].T, self._trk_px, shape)
         if is_map.any():
             Xc = self.map_X[self._trk_pid[is_map]] @ R_pred.T + t_pred
             front = Xc[:, 2] > 1e-6
             uv = np.column_stack([self.K[0, 0] * Xc[:, 0] / np.maximum(Xc[:, 2], 1e-6) + self.K[0, 2],
                                   self.K[1, 1] * Xc[:, 1] / np.maximum(Xc[:, 2], 1e-6) + self.K[1, 2]])
             g = guess[is_map]
+            shift = np.median(uv[front] - g[front], axis=0) if front.any() else np.zeros(2)
             g[front] = uv[front]
             guess[is_map] = g
-            shift = np.median(g - self._trk_px[is_map], axis=0)
             guess[~is_map] += shift
-        guess[:, 0] = np.clip(guess[:, 0], 0, gray.shape[1] - 1)
-        guess[:, 1] = np.clip(guess[:, 1], 0, gray.shape[0] - 1)
+        return np.minimum(np.maximum(guess, 0.0), [shape[1] - 1, shape[0] - 1]).astype(np.float32)
+
+    def _track(self, gray, pyr, t_s, events, R_att=None):
+        c = self.cfg
+        R_pred, t_pred = self._predict_pose()
+        R_a = None
+        if R_att is not None and self._ref is not None and self._ref.get("R_att") is not None:
+            R_a = self._relative_rotation(self._ref["R_att"], R_att)
+        if R_att is not None and self._prev_R_att is not None:
+            # rotation-compensated prediction: the attitude change since the previous frame (a gyro
+            # increment) applied to the previous pose, the constant-velocity model only moves the
+            # camera centre. Increments, not the absolute attitude: the map's frame drifts slowly
+            # against the world, and an absolute rotation would put the prediction off by that drift.
+            R_inc = self._relative_rotation(self._prev_R_att, R_att)
+            R_pred, t_pred = R_inc @ self._pose[0], -R_inc @ self._pose[0] @ (-R_pred.T @ t_pred)
+        guess = self._predict_guess(R_pred, t_pred, gray.shape)
+        saved = (self._trk_px, self._trk_pid, self._trk_kf, self._trk_anchor)
         self._klt_step(pyr, gray.shape, guess)
         is_map = self._trk_pid >= 0
+        if is_map.sum() < c.min_tracked_points and c.klt_rescue_levels > 0:
+            n_first = int(is_map.sum())
+            self._trk_px, self._trk_pid, self._trk_kf, self._trk_anchor = saved
+            self._klt_step(pyr, gray.shape, guess, extra_levels=c.klt_rescue_levels)
+            is_map = self._trk_pid >= 0
+            log.debug("frame %d: KLT retried with %d extra levels: %d -> %d map points", self.frame_index,
+                      c.klt_rescue_levels, n_first, is_map.sum())
         if is_map.sum() < c.min_tracked_points:
-            return self._lose(events, "too few tracked map points (%d)" % is_map.sum())
+            return self._lose(gray, pyr, t_s, events, "too few tracked map points (%d)" % is_map.sum())
         X = self.map_X[self._trk_pid[is_map]]
         px = self._trk_px[is_map]
-        R, t, inl = self._solve_pnp(X, px, R_pred, t_pred)
+        R, t, inl = solve_pnp(self.K, X, px, R_pred, t_pred, c.pnp_reproj_px, c.min_tracked_points)
         if inl.sum() < c.min_tracked_points:
-            return self._lose(events, "too few PnP inliers (%d)" % inl.sum())
-        if R_att is not None and self._ref is not None and self._ref.get("R_att") is not None:
-            R_a = self.R_body_cam.T @ R_att.T @ self._ref["R_att"] @ self.R_body_cam
-            t_a = self._translation_given_rotation(R_a, X[inl], px[inl], t)
-            inl_a = self._reproj_err(R_a, t_a, X, px) < c.pnp_reproj_px
-            if inl_a.sum() >= 0.9 * inl.sum():
-                R, t, inl = R_a, t_a, inl_a
+            return self._lose(gray, pyr, t_s, events, "too few PnP inliers (%d)" % inl.sum())
+        if R_a is not None:
+            R, t, inl = fuse_attitude(self.K, X, px, R, t, inl, R_a, self._att, c.pnp_reproj_px)
         err = self._reproj_err(R, t, X[inl], px[inl])
         rms = float(np.sqrt(np.mean(err ** 2)))
         keep = np.ones(len(self._trk_px), bool)
@@ -429,12 +460,62 @@ class MonocularVO:
         self._vel.update(self._R_out_c0 @ (-self._pose[0].T @ self._pose[1]), t_s)
         return rms
 
-    def _lose(self, events, why):
-        log.info("tracking lost at frame %d: %s", self.frame_index, why)
+    def _lose(self, gray, pyr, t_s, events, why):
+        """Declare the loss, then try to relocalize on this very frame (the map is kept)."""
+        log.info("tracking lost at frame %d (t=%.3f s): %s", self.frame_index, t_s, why)
         events.append("lost")
         self.state = TrackingState.LOST
+        self._lost_since_s = t_s
         self._pose = None
-        return float("nan")
+        self._att.break_sequence()
+        if not self._may_relocalize(t_s):
+            return float("nan")
+        return self._relocalize(gray, pyr, t_s, events)
+
+    # ------------------------------------------------------------------ relocalization
+    def _may_relocalize(self, t_s) -> bool:
+        c = self.cfg
+        if c.reloc_timeout_s <= 0 or not self.kfs or self._lost_since_s is None:
+            return False
+        return (not c.lost_reinit) or (t_s - self._lost_since_s) <= c.reloc_timeout_s
+
+    def _relocalize(self, gray, pyr, t_s, events) -> float:
+        """Find the pose in the existing map (:mod:`vo.relocalize`); on success resume tracking there:
+        the inlier features become the tracks of a new keyframe at this frame. Returns the RMS
+        reprojection error of the inliers (pixels; NaN while still lost)."""
+        c = self.cfg
+        res = self._kfdb.relocalize(gray, self.map_X, self.K, reproj_px=c.reloc_reproj_px,
+                                    min_inliers=c.reloc_min_inliers)
+        if res is None:
+            return float("nan")
+        R, t = res.R_cw, res.t_cw
+        px = res.px.astype(np.float32)
+        n = len(res.point_ids)
+        kf_id = self.kfs[-1].kf_id + 1
+        self._trk_px, self._trk_anchor = px.copy(), px.copy()
+        self._trk_pid = res.point_ids.astype(int).copy()
+        self._trk_kf = np.full(n, kf_id)
+        self._pose, self._pose_prev, self._n_inliers = (R, t), None, n
+        rms = float(np.sqrt(np.mean(self._reproj_err(R, t, self.map_X[self._trk_pid], px) ** 2)))
+        depths = (self.map_X[self._trk_pid] @ R.T + t)[:, 2]
+        self._median_depth = float(np.median(depths))
+        kf = _Keyframe(kf_id, t_s, R.copy(), t.copy(), self._trk_pid.copy(), px.copy(), n)
+        self.kfs.append(kf)
+        self._pyr = {kf_id: pyr}
+        self._add_candidates(gray, kf_id)
+        self._kf_live_tracks = len(self._trk_px)
+        self._kfdb.add(kf, gray)
+        self.state = TrackingState.TRACKING
+        lost_s = t_s - self._lost_since_s
+        self._lost_since_s = None
+        C = self._R_out_c0 @ (-R.T @ t)
+        self._vel.reset()
+        self._vel.update(C, t_s)
+        self._att.reset()
+        events.append("relocalized")
+        log.info("relocalized in map %d at t=%.3f s after %.3f s lost (%d inliers, keyframe %d matched)", self.map_id,
+                 t_s, lost_s, n, res.kf_id)
+        return rms
 
     # ------------------------------------------------------------------ mapping
     def _promote_candidates(self, R, t):
@@ -486,6 +567,11 @@ class MonocularVO:
         last = self.kfs[-1]
         if self._n_inliers < c.kf_min_tracked_ratio * last.n_inliers:
             return True
+        if len(self._trk_px) < c.kf_min_live_tracks_ratio * self._kf_live_tracks:
+            return True
+        cos_turn = (np.trace(R @ last.R_cw.T) - 1) / 2
+        if cos_turn < np.cos(np.radians(c.kf_max_rotation_deg)):
+            return True
         C = -R.T @ t
         window = self.kfs[-max(c.ba_window_keyframes, 2):]
         dmin = min(np.linalg.norm(C - kf.center) for kf in window)
@@ -497,7 +583,9 @@ class MonocularVO:
         self.kfs.append(_Keyframe(kf_id, t_s, R.copy(), t.copy(), self._trk_pid[is_map].copy(),
                                   self._trk_px[is_map].copy(), self._n_inliers))
         self._pyr[kf_id] = pyr
+        self._kfdb.add(self.kfs[-1], gray)
         self._add_candidates(gray, kf_id)
+        self._kf_live_tracks = len(self._trk_px)
         live = set(np.unique(self._trk_kf).tolist())
         for k in list(self._pyr):
             if k not in live:
