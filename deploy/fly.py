@@ -56,6 +56,15 @@ def _pair(text: str) -> tuple:
     return (float(a), float(b))
 
 
+def mavlink_vehicle(args, art, control: str):
+    """The MAVLink vehicle of ``fly.py``'s flags and the artifact's vehicle block (also ``deploy.identify``'s)."""
+    from deploy.vehicles.mavlink import MavlinkVehicle
+    return MavlinkVehicle(args.connect, control=control, rate_hz=args.rate_hz, autopilot=args.autopilot,
+                          mass_kg=args.vehicle_mass_kg or art.vehicle["mass_kg"],
+                          hover_thrust_norm=art.vehicle["hover_thrust_norm"], lockstep=args.lockstep,
+                          max_tilt_rad=art.limits["max_tilt_rad"])
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="deploy/fly.py", description=__doc__.split("\n\n")[0],
                                  formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__.split("\n\n", 1)[1])
@@ -166,11 +175,7 @@ def main(argv=None) -> int:
                     image_px=list(args.sim_image_px), gust_mps=args.sim_gust_mps, wind_mps=list(args.sim_wind_mps))
         sim_scale = args.sim_scale
     else:
-        from deploy.vehicles.mavlink import MavlinkVehicle
-        veh = MavlinkVehicle(args.connect, control=control, rate_hz=args.rate_hz, autopilot=args.autopilot,
-                             mass_kg=args.vehicle_mass_kg or art.vehicle["mass_kg"],
-                             hover_thrust_norm=art.vehicle["hover_thrust_norm"], lockstep=args.lockstep,
-                             max_tilt_rad=art.limits["max_tilt_rad"])
+        veh = mavlink_vehicle(args, art, control)
         closers.append(veh.close)
         try:
             veh.connect(timeout_s=10.0)

@@ -275,7 +275,6 @@ def _fly_mavlink(args, distance: float, out: str) -> dict:
     from deploy.fly import DEFAULT_ARTIFACT
     from deploy.fly import HANDSET_SITL_ARTIFACT as SITL_ARTIFACT
     from deploy.log import FlightLog
-    from deploy.vehicles.mavlink import MavlinkVehicle
     from deploy.vo_adapter import VOAdapter
     sim_cam = args.camera == "sim"
     art = load_artifact(args.artifact or str(SITL_ARTIFACT if sim_cam else DEFAULT_ARTIFACT))
@@ -302,10 +301,8 @@ def _fly_mavlink(args, distance: float, out: str) -> dict:
         frames = CaptureFrames(args.camera, cam_model, latency_s=(camera or {}).get("latency_s", 0.0))
         closers.append(frames.close)
         vo, truth = VOAdapter(cam_model), None
-    veh = MavlinkVehicle(args.connect, control=control, rate_hz=args.rate_hz, autopilot=args.autopilot,
-                         mass_kg=args.vehicle_mass_kg or art.vehicle["mass_kg"],
-                         hover_thrust_norm=art.vehicle["hover_thrust_norm"], lockstep=args.lockstep,
-                         max_tilt_rad=art.limits["max_tilt_rad"])
+    from deploy.fly import mavlink_vehicle
+    veh = mavlink_vehicle(args, art, control)
     closers.append(veh.close)
     try:
         veh.connect(timeout_s=10.0)
