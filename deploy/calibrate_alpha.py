@@ -82,6 +82,11 @@ def main(argv=None) -> int:
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--out", default="runs/alpha_cal")
     ap.add_argument("--reuse", action="store_true", help="re-evaluate flights already in --out instead of flying")
+    argv = sys.argv[1:] if argv is None else list(argv)
+    extra = []
+    if "--" in argv:                       # everything after "--" goes to every deploy/fly.py flight (camera, realism)
+        i = argv.index("--")
+        argv, extra = argv[:i], argv[i + 1:]
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     out = Path(args.out)
@@ -90,7 +95,7 @@ def main(argv=None) -> int:
                                   [int(x) for x in args.seeds.split(",")]))
     with cf.ThreadPoolExecutor(max_workers=args.jobs) as ex:
         futs = {ex.submit(run_flight, args.artifact, lam, d, seed, out / f"lam{lam:g}_d{d:g}_s{seed}",
-                          reuse=args.reuse): (lam, d, seed)
+                          extra=extra, reuse=args.reuse): (lam, d, seed)
                 for lam, d, seed in grid}
         flights = []
         for f in cf.as_completed(futs):
