@@ -268,10 +268,7 @@ def _validate(obj: Any, path: str) -> Artifact:
     lim = obj["limits"]
     if not isinstance(lim, Mapping):
         raise ArtifactError(f"limits = {lim!r}: expected a table")
-    for k in sorted(set(LIMIT_SPECS) - set(lim)):
-        raise ArtifactError(f"limits.{k} is missing")
-    for k in sorted(set(lim) - set(LIMIT_SPECS)):
-        raise ArtifactError(f"limits.{k} is unknown (known: {', '.join(sorted(LIMIT_SPECS))})")
+    _check_keys("limits", lim, LIMIT_SPECS)
     for k, (unit, lo, hi, _) in LIMIT_SPECS.items():
         if k == "u_z_max" and lim[k] is None:
             continue
@@ -292,16 +289,21 @@ def _validate(obj: Any, path: str) -> Artifact:
                     camera=camera)
 
 
+def _check_keys(where: str, table: Mapping, known: Mapping) -> None:
+    """The table holds exactly the ``known`` keys: the first missing, then the first unknown one is refused."""
+    for k in sorted(set(known) - set(table)):
+        raise ArtifactError(f"{where}.{k} is missing")
+    for k in sorted(set(table) - set(known)):
+        raise ArtifactError(f"{where}.{k} is unknown (known: {', '.join(sorted(known))})")
+
+
 CAMERA_KEYS = {"rate_hz": ("frames/s", 1.0, 1000.0), "latency_s": ("s", 0.0, 1.0)}
 
 
 def _validate_camera(cam: Any) -> dict:
     if not isinstance(cam, Mapping):
         raise ArtifactError(f"camera = {cam!r}: expected a table {{rate_hz, latency_s}}")
-    for k in sorted(set(CAMERA_KEYS) - set(cam)):
-        raise ArtifactError(f"camera.{k} is missing")
-    for k in sorted(set(cam) - set(CAMERA_KEYS)):
-        raise ArtifactError(f"camera.{k} is unknown (known: {', '.join(sorted(CAMERA_KEYS))})")
+    _check_keys("camera", cam, CAMERA_KEYS)
     for k, (unit, lo, hi) in CAMERA_KEYS.items():
         _num(f"camera.{k} [{unit}]", cam[k], lo, hi)
     return {k: float(cam[k]) for k in CAMERA_KEYS}

@@ -313,11 +313,6 @@ class ScenarioConfig:
         return 1.0 / self.rate_hz
 
     @property
-    def vo_period_steps(self) -> int:
-        """Control ticks per VO frame, rounded (exact only when ``vo_rate_hz`` divides ``rate_hz``)."""
-        return 1 if self.vo_rate_hz <= 0 else int(round(self.rate_hz / self.vo_rate_hz))
-
-    @property
     def frame_rate_hz(self) -> float:
         """The VO (camera) frame rate, Hz."""
         return self.rate_hz if self.vo_rate_hz <= 0 else float(self.vo_rate_hz)

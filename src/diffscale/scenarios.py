@@ -43,6 +43,15 @@ def noise_at_distance(cfg: ScenarioConfig, d, xp=np):
             cfg.dropout_rate_per_s + 0.0 * d, cfg.dropout_duration_s + 0.0 * d)
 
 
+def position_sigma_at_distance(cfg: ScenarioConfig, d, xp=np):
+    """Metric VO position noise (1-sigma) at scene distance ``d``: the identified ``[vo_noise]`` column when the
+    table has one, else ``vo_position_noise_m`` growing with the distance like the velocity noise."""
+    t = cfg.vo_noise
+    if t is not None and t.position_sigma_m:
+        return xp.interp(d, xp.asarray(np.array(t.distance_m)), xp.asarray(np.array(t.position_sigma_m)))
+    return cfg.vo_position_noise_m * (d / 2.0) ** cfg.noise_distance_exponent
+
+
 def _one(cfg: ScenarioConfig, key) -> EpisodeParams:
     import jax
     import jax.numpy as jnp
@@ -55,11 +64,7 @@ def _one(cfg: ScenarioConfig, key) -> EpisodeParams:
     extra = 0 if cfg.vo_noise is None else int(round(cfg.vo_noise.latency_s * cfg.rate_hz))
     dist = u(ks[2], cfg.scene_distance_m)                                           # uniform
     vel_sigma, over, drop_rate, drop_dur = noise_at_distance(cfg, dist, jnp)
-    rel = dist / 2.0
-    pos_sigma = cfg.vo_position_noise_m * rel ** cfg.noise_distance_exponent
-    if cfg.vo_noise is not None and cfg.vo_noise.position_sigma_m:          # identified per distance
-        pos_sigma = jnp.interp(dist, jnp.asarray(np.array(cfg.vo_noise.distance_m)),
-                               jnp.asarray(np.array(cfg.vo_noise.position_sigma_m)))
+    pos_sigma = position_sigma_at_distance(cfg, dist, jnp)
     drift = u(ks[3], cfg.scale_drift_per_min) / 60.0
     wspeed = u(ks[4], cfg.wind_mps)
     wdir = jax.random.uniform(ks[5], (), minval=0.0, maxval=2 * np.pi)

@@ -8,9 +8,11 @@ two simulators (this MJX study and ``deploy``'s CPU MuJoCo + rendered camera + r
 (``deploy/twin.py`` measures the SITL side), and the one the delay-aware ``α`` model is built from.
 
 One *probe* (the same protocol in both simulators): from hover, a vertical velocity kick (sized by
-:func:`kick_velocity` so that the first command is ``PROBE.kick_fraction`` of the clamp), then ``PROBE.test_s`` seconds at gain ``K``; the growth rate (1/s) is the log ratio of the
-rms true vertical velocity in a late and an early window. ``K_cr`` is where the growth rate crosses zero,
-interpolated linearly in ``log K`` between the two probes around the first sign change of a gain grid.
+:func:`kick_velocity` so that the first command is ``PROBE.kick_fraction`` of the clamp), then
+``PROBE.test_s`` seconds at gain ``K``; the growth rate (1/s) of the loop's dominant oscillatory mode comes
+from an AR/Prony fit of the true vertical velocity (:func:`growth_rate`); a probe whose command reaches the
+clamp counts as unstable (:data:`CLAMPED`). ``K_cr`` is where the growth rate crosses zero, interpolated
+linearly in ``log K`` between the two probes around the first sign change of a gain grid.
 """
 from __future__ import annotations
 
@@ -25,8 +27,7 @@ from .config import LawConfig, ScenarioConfig, VehicleConfig
 class Probe(NamedTuple):
     kick_fraction: float = 0.2      # the kick makes the probe's first command this fraction of the clamp u_max
     test_s: float = 2.0             # time at the probe gain after the kick
-    early_s: tuple = (0.3, 0.8)     # rms windows after the kick
-    late_s: tuple = (1.3, 1.8)
+    fit_start_s: float = 0.3        # the growth fit window: fit_start_s .. test_s after the kick
 
 
 PROBE = Probe()
@@ -39,7 +40,7 @@ def clamped(t_s, u, t_kick_s: float, u_max: float, probe: Probe = PROBE):
     """True where the command reached 98 % of the clamp between the early window and the end of the probe
     (``u`` [..., ticks])."""
     t = np.asarray(t_s, float) - t_kick_s
-    m = (t >= probe.early_s[0]) & (t < probe.test_s)
+    m = (t >= probe.fit_start_s) & (t < probe.test_s)
     return np.max(np.abs(np.asarray(u, float)[..., m]), axis=-1) >= 0.98 * u_max
 
 
@@ -48,13 +49,13 @@ def growth_rate(t_s: np.ndarray, vz: np.ndarray, t_kick_s: float, probe: Probe =
     """Growth rate (1/s) of the loop's dominant oscillatory mode after a kick at ``t_kick_s``; positive = unstable.
 
     An autoregressive model of order ``order`` is fitted by least squares to the vertical velocity from
-    ``probe.early_s[0]`` to ``probe.test_s`` after the kick; the growth rate is ``ln|z| / T`` of the complex
+    ``probe.fit_start_s`` to ``probe.test_s`` after the kick; the growth rate is ``ln|z| / T`` of the complex
     root with a frequency in ``freq_hz`` whose mode carries most of the signal late in the window (Prony). Unlike an amplitude ratio this also reads a stable
     loop correctly when VO noise, not the kick, drives the response near the boundary (a noise-driven
     steady state has an amplitude ratio of 1, i.e. growth 0, at any stable gain)."""
     t = np.asarray(t_s, float) - t_kick_s
     vz = np.asarray(vz, float)
-    m = (t >= probe.early_s[0]) & (t < probe.test_s) & np.isfinite(vz)
+    m = (t >= probe.fit_start_s) & (t < probe.test_s) & np.isfinite(vz)
     x = vz[m]
     if len(x) < 4 * order:
         raise ValueError(f"probe window holds {len(x)} samples (need >= {4 * order})")
@@ -76,21 +77,6 @@ def growth_rate(t_s: np.ndarray, vz: np.ndarray, t_kick_s: float, probe: Probe =
     energy = np.abs(c) ** 2 * np.sum(np.abs(V[late]) ** 2, axis=0)
     i = int(np.argmax(np.where(band, energy, -1.0)))
     return float(np.log(np.abs(roots[i])) / dt)
-
-
-def amplitude_growth_rate(t_s: np.ndarray, vz: np.ndarray, t_kick_s: float, probe: Probe = PROBE) -> float:
-    """``log(rms late / rms early)`` over the time between the windows' centres (1/s): a cross-check of
-    :func:`growth_rate` for noise-free runs (biased towards 0 when noise drives the response)."""
-    t = np.asarray(t_s, float) - t_kick_s
-    vz = np.asarray(vz, float)
-
-    def rms(w):
-        m = (t >= w[0]) & (t < w[1])
-        if m.sum() < 3:
-            raise ValueError(f"probe window {w} s after the kick holds {int(m.sum())} samples (need >= 3)")
-        return float(np.sqrt(np.mean(vz[m] ** 2)))
-    span = 0.5 * (probe.late_s[0] + probe.late_s[1] - probe.early_s[0] - probe.early_s[1])
-    return float(np.log(max(rms(probe.late_s), 1e-12) / max(rms(probe.early_s), 1e-12)) / span)
 
 
 def kick_velocity(control: str, gain, scale, u_max: float, probe: Probe = PROBE):
@@ -145,10 +131,7 @@ def probe_growth(scenario: ScenarioConfig, gains, scales, delays, distances, *, 
     ep = scenarios.sample(sc, seed, n)
     # the noise of each probe follows its own scene distance
     vel_sigma, over, _, _ = scenarios.noise_at_distance(sc, distances)
-    rel = distances / 2.0
-    pos_sigma = sc.vo_position_noise_m * rel ** sc.noise_distance_exponent
-    if sc.vo_noise is not None and sc.vo_noise.position_sigma_m:
-        pos_sigma = np.interp(distances, sc.vo_noise.distance_m, sc.vo_noise.position_sigma_m)
+    pos_sigma = scenarios.position_sigma_at_distance(sc, distances)
     z = np.zeros(n)
     kick = kick_velocity(sc.control, gains, scales, env.ls.u_max)
     f32 = lambda a: jnp.asarray(a, jnp.float32)                         # noqa: E731
