@@ -4,7 +4,9 @@ The control loop ticks at the artifact's ``rate_hz``; the camera delivers frames
 each some latency after it was captured. :class:`FrameFeed` polls the frame source once a tick and
 runs the VO only on a new frame, stamped with its *capture* time and given the attitude at that time
 (:class:`AttitudeBuffer`: the autopilot attitude recorded every tick, looked up at the capture stamp,
-unless the source knows the attitude itself, as the SITL camera does). Between frames the last
+unless the source knows the attitude itself, as the SITL camera does) and the body angular velocity
+there (:meth:`AttitudeBuffer.rate_at`, a gyro from the recorded attitudes, for the VO's rolling-shutter
+compensation when the camera has a readout time). Between frames the last
 sample is *held* — the study's ``vo_rate_hz`` sample-and-hold, with the camera latency as its
 ``delay_steps = round(latency_s * rate_hz)``. A held sample older than ``stale_s`` (the camera
 stopped) is not valid any more, so the VO-lost failsafe runs.
@@ -18,6 +20,8 @@ import math
 from collections import deque
 
 import numpy as np
+
+from vo.rolling_shutter import body_rate_from_attitudes
 
 
 class AttitudeBuffer:
@@ -40,6 +44,17 @@ class AttitudeBuffer:
             return None
         return min(self._buf, key=lambda e: abs(e[0] - t_s))[1]
 
+    def rate_at(self, t_s: float, half_span_s: float = 0.012):
+        """Body angular velocity (rad/s) at ``t_s``: the rotation between the recorded attitudes nearest to
+        ``t_s - half_span_s`` and ``t_s + half_span_s`` (central; one-sided at the newest record), or None."""
+        if len(self._buf) < 2:
+            return None
+        a = min(self._buf, key=lambda e: abs(e[0] - (t_s - half_span_s)))
+        b = min(self._buf, key=lambda e: abs(e[0] - (t_s + half_span_s)))
+        if not b[0] > a[0]:
+            return None
+        return body_rate_from_attitudes(a[1], a[0], b[1], b[0])
+
 
 class FrameFeed:
     """Frame source + VO adapter at the camera rate; :meth:`update` once per control tick.
@@ -56,6 +71,8 @@ class FrameFeed:
         self.new = False
         self.t_arrival_s = -math.inf
         self.n_frames = 0
+        cam = getattr(vo, "camera", None)
+        self.rolling_shutter = bool(getattr(cam, "readout_s", 0.0) > 0)
 
     def record_attitude(self, st) -> None:
         self.att.record(st.t_s, st.R_wb)
@@ -74,7 +91,8 @@ class FrameFeed:
             R = self.att.at(t_cap)
             if R is None:
                 R = st.R_wb
-        self.sample = self.vo.process(img, float(t_cap), attitude=R)
+        w = self.att.rate_at(float(t_cap)) if self.rolling_shutter else None
+        self.sample = self.vo.process(img, float(t_cap), attitude=R, body_rate=w)
         self.new = True
         self.t_arrival_s = st.t_s
         self.n_frames += 1

@@ -59,9 +59,10 @@ class VOAdapter:
         self.truth_center = truth_center
         self.scale_set: dict = {}
 
-    def process(self, image: np.ndarray, t_s: float, attitude=None) -> VOSample:
-        """Feed one frame (uint8 image, time s, body->world rotation or quaternion); return the sample."""
-        est = self.vo.process(image, t_s, attitude=attitude)
+    def process(self, image: np.ndarray, t_s: float, attitude=None, body_rate=None) -> VOSample:
+        """Feed one frame (uint8 image, time s, body->world rotation or quaternion, body angular velocity
+        rad/s for a rolling-shutter camera); return the sample."""
+        est = self.vo.process(image, t_s, attitude=attitude, body_rate=body_rate)
         if "initialized" in est.events and self.sim_scale is not None:
             self._impose_scale(est)
             est = self.vo._estimate(t_s, list(est.events), est.reprojection_rms_px)

@@ -15,6 +15,8 @@ class PinholeCamera:
         cx_px, cy_px: principal point in pixels.
         width_px, height_px: image size in pixels.
         dist: OpenCV distortion coefficients (k1, k2, p1, p2[, k3...]); empty = none.
+        readout_s: rolling-shutter readout time, first row to last, s (0 = global shutter); frames are
+            stamped at the middle row (:mod:`vo.rolling_shutter`).
     """
 
     fx_px: float
@@ -24,6 +26,7 @@ class PinholeCamera:
     width_px: int = 640
     height_px: int = 480
     dist: tuple = field(default_factory=tuple)
+    readout_s: float = 0.0
 
     def __post_init__(self):
         for key in ("fx_px", "fy_px"):
@@ -38,6 +41,8 @@ class PinholeCamera:
             v = getattr(self, key)
             if int(v) != v or v <= 0:
                 raise ValueError(f"camera {key}={v!r}: expected a positive integer")
+        if not (np.isfinite(self.readout_s) and 0.0 <= self.readout_s <= 0.2):
+            raise ValueError(f"camera readout_s={self.readout_s!r}: expected a rolling-shutter readout of 0..0.2 s")
         if len(self.dist) not in (0, 4, 5, 8, 12, 14):
             raise ValueError(f"camera dist has {len(self.dist)} coefficients: expected 0, 4, 5, 8, 12 or 14")
 
@@ -69,4 +74,4 @@ class PinholeCamera:
         """The same camera at another resolution (e.g. 0.5 for 320x240 from 640x480)."""
         return PinholeCamera(self.fx_px * factor, self.fy_px * factor, (self.cx_px + 0.5) * factor - 0.5,
                              (self.cy_px + 0.5) * factor - 0.5, int(round(self.width_px * factor)),
-                             int(round(self.height_px * factor)), self.dist)
+                             int(round(self.height_px * factor)), self.dist, self.readout_s)

@@ -58,6 +58,7 @@ from vo.initializer import initialize_two_view
 from vo.pose import fuse_attitude, reprojection_errors, solve_pnp
 from vo.refine import bundle_adjust
 from vo.relocalize import KeyframeDatabase
+from vo.rolling_shutter import compensate as rs_compensate
 from vo.velocity import ConstantVelocityFilter
 
 log = logging.getLogger(__name__)
@@ -155,6 +156,7 @@ class MonocularVO:
         self._att = AttitudePrior(self.cfg.attitude_window_frames, self.cfg.attitude_sigma_deg,
                                   self.cfg.attitude_exact_below_deg)
         self._prev_R_att = None
+        self._body_rate = None
         self._first_attitude_s = None
         self._start_new_map()
 
@@ -215,13 +217,16 @@ class MonocularVO:
         self.rescale_map(true_baseline_m / (lambda_ * self._init_baseline))
 
     # ------------------------------------------------------------------ main entry
-    def process(self, image: np.ndarray, t_s: float, attitude=None) -> VOEstimate:
+    def process(self, image: np.ndarray, t_s: float, attitude=None, body_rate=None) -> VOEstimate:
         """Process one image.
 
         Args:
             image: HxW uint8 gray or HxWx3 BGR, size of ``camera``.
-            t_s: timestamp, seconds (monotonic).
+            t_s: timestamp, seconds (monotonic; a rolling-shutter frame's middle row).
             attitude: optional body-to-world rotation (3x3 or quaternion w, x, y, z) at this frame.
+            body_rate: optional body-frame angular velocity at this frame, rad/s (a gyro): with a
+                rolling-shutter camera (``camera.readout_s > 0``) the tracked features are turned back to
+                the stamp's camera before the pose solve (:mod:`vo.rolling_shutter`).
         Returns:
             VOEstimate.
         """
@@ -233,6 +238,7 @@ class MonocularVO:
         gray = normalize_exposure(gray)
         pyr = build_pyramid(gray, self.cfg.klt_window_px, self.cfg.klt_levels)
         R_att = as_rotation(attitude) if attitude is not None else None
+        self._body_rate = None if body_rate is None else np.asarray(body_rate, float).reshape(3)
         if R_att is not None and self._first_attitude_s is None:
             self._first_attitude_s = t_s
         events: list[str] = []
@@ -438,8 +444,7 @@ class MonocularVO:
                       c.klt_rescue_levels, n_first, is_map.sum())
         if is_map.sum() < c.min_tracked_points:
             return self._lose(gray, pyr, t_s, events, "too few tracked map points (%d)" % is_map.sum())
-        X = self.map_X[self._trk_pid[is_map]]
-        px = self._trk_px[is_map]
+        X, px = self._rolling_shutter(self.map_X[self._trk_pid[is_map]], self._trk_px[is_map])
         R, t, inl = solve_pnp(self.K, X, px, R_pred, t_pred, c.pnp_reproj_px, c.min_tracked_points)
         if inl.sum() < c.min_tracked_points:
             return self._lose(gray, pyr, t_s, events, "too few PnP inliers (%d)" % inl.sum())
@@ -459,6 +464,18 @@ class MonocularVO:
             events.append("keyframe")
         self._vel.update(self._R_out_c0 @ (-self._pose[0].T @ self._pose[1]), t_s)
         return rms
+
+    def _rolling_shutter(self, X, px):
+        """Map points and pixels of this frame as a global-shutter camera at the stamp would see them
+        (``camera.readout_s > 0``: the gyro's rotation and the filter's velocity during the readout)."""
+        ro = self.camera.readout_s
+        if ro <= 0:
+            return X, px
+        w_c = None if self._body_rate is None else self.R_body_cam.T @ self._body_rate
+        v_map = self._R_out_c0.T @ self._vel.x[:, 1] if self._vel.initialized else None
+        px_c, X_c = rs_compensate(self.K, px, X, height_px=self.camera.height_px, readout_s=ro, omega_c=w_c,
+                                  v_map=v_map)
+        return X_c, px_c.astype(np.float32)
 
     def _lose(self, gray, pyr, t_s, events, why):
         """Declare the loss, then try to relocalize on this very frame (the map is kept)."""

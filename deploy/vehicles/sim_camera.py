@@ -18,6 +18,7 @@ times; the stamp is the middle of the exposure of the middle row.
 """
 from __future__ import annotations
 
+import dataclasses
 import logging
 from typing import Callable, NamedTuple
 
@@ -69,6 +70,9 @@ class SimCamera:
         self.camera_latency_s = float(camera_latency_s)
         self.realism = realism
         self.camera = PinholeCamera.default(width_px, height_px, hfov_deg)
+        if realism is not None and realism.rolling_shutter and realism.rolling_shutter_readout_s > 0:
+            # the camera's calibration as an operator would give it: its readout time (the VO compensates)
+            self.camera = dataclasses.replace(self.camera, readout_s=float(realism.rolling_shutter_readout_s))
         self.noise_sigma = float(noise_sigma)
         self.renderer = Renderer(self.camera, wall_scene(scene_distance_m, seed=texture_seed), seed=seed,
                                  noise_sigma=noise_sigma)
