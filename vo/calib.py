@@ -6,7 +6,8 @@ distortion; the VO undistorts the images itself) from any of these files, told a
 * KITTI ``calib.txt`` (``P0: 12 numbers`` — the ``P0`` line, else the first line; ``K = P[:, :3]``);
 * JSON/YAML with ``fx, fy, cx, cy`` (+ ``width, height``, distortion as ``dist`` [k1 k2 p1 p2 k3] or
   ``k1 .. k3``) — also the ``camera.yaml`` of ``shared/data``;
-* JSON with the :class:`PinholeCamera` fields ``fx_px, fy_px, cx_px, cy_px, width_px, height_px[, dist]``
+* JSON with the :class:`PinholeCamera` fields ``fx_px, fy_px, cx_px, cy_px, width_px, height_px[, dist,
+  readout_s]`` (``readout_s``: rolling-shutter readout time, s; the VO compensates it with the gyro)
   (the ``fly.py`` format; unknown keys are refused there, a typo must not drop the distortion);
 * OpenCV ``cv2.FileStorage`` YAML/XML (``camera_matrix``, ``distortion_coefficients``,
   ``image_width``, ``image_height``), e.g. from ``cv2.calibrateCamera`` samples;
@@ -165,12 +166,13 @@ def _native(d, where):
     missing = [k for k in NATIVE_KEYS if k not in d]
     if missing:
         raise VOInputError(f"{where}: key {missing[0]!r} is missing (need {', '.join(NATIVE_KEYS)})")
-    extra = sorted(set(d) - set(NATIVE_KEYS) - {"dist"})
+    extra = sorted(set(d) - set(NATIVE_KEYS) - {"dist", "readout_s"})
     if extra:
-        raise VOInputError(f"{where}: key {extra[0]!r} is unknown (expected {', '.join(NATIVE_KEYS)}, dist)")
+        raise VOInputError(f"{where}: key {extra[0]!r} is unknown (expected {', '.join(NATIVE_KEYS)}, dist, readout_s)")
     f = {k: _number(d, k, where) for k in NATIVE_KEYS}
+    ro = _number(d, "readout_s", where) if "readout_s" in d else 0.0
     return _camera(where, f["fx_px"], f["fy_px"], f["cx_px"], f["cy_px"], f["width_px"], f["height_px"],
-                   _numbers(d.get("dist", []), "dist", where))
+                   _numbers(d.get("dist", []), "dist", where), readout_s=ro)
 
 
 def _plain(d, where, width_px, height_px):
@@ -280,13 +282,13 @@ def _size(w, h, width_px, height_px, where, key):
     return wi, hi
 
 
-def _camera(where, fx, fy, cx, cy, w, h, dist) -> PinholeCamera:
+def _camera(where, fx, fy, cx, cy, w, h, dist, readout_s: float = 0.0) -> PinholeCamera:
     dist = tuple(float(x) for x in dist)
     if not any(dist):
         dist = ()
     elif len(dist) < 5:   # k1 k2 p1 p2 (Kalibr, EuRoC) -> OpenCV's k1 k2 p1 p2 k3: one form per camera
         dist = dist + (0.0,) * (5 - len(dist))
     try:
-        return PinholeCamera(float(fx), float(fy), float(cx), float(cy), int(w), int(h), dist)
+        return PinholeCamera(float(fx), float(fy), float(cx), float(cy), int(w), int(h), dist, float(readout_s))
     except (ValueError, TypeError) as e:
         raise VOInputError(f"{where}: {e}") from None

@@ -214,3 +214,15 @@ def test_evaluate_cli_reports_the_bad_key(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert err == [f"error: calibration {bad}: key 'camera_matrix' has 8 numbers, expected 9"]
     assert not (tmp_path / "o").exists()
+
+
+def test_native_json_reads_the_rolling_shutter_readout(tmp_path):
+    p = tmp_path / "cam.json"
+    base = dict(fx_px=200.0, fy_px=200.0, cx_px=159.5, cy_px=119.5, width_px=320, height_px=240)
+    p.write_text(json.dumps(dict(base, readout_s=0.018)))
+    assert read_camera(p).readout_s == pytest.approx(0.018)
+    p.write_text(json.dumps(base))
+    assert read_camera(p).readout_s == 0.0
+    p.write_text(json.dumps(dict(base, readout_s=-1)))
+    with pytest.raises(VOInputError, match="readout_s"):
+        read_camera(p)
