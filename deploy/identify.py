@@ -45,12 +45,43 @@ from deploy.runtime import RuntimeCommand, law_static      # noqa: E402
 log = logging.getLogger("deploy.identify")
 #: the eq. 29 step limit written into the profile's [law] table (see the profile's comment)
 LAW_STEP_RATIO = 0.3
+#: the capped rise of the law over the envelope's K_cr range may take this share of the time the estimate
+#: must come in (the rest: the detection window, the slow decrease of step 2, the stable window)
+RISE_SHARE = 0.6
 #: the scale range the identification gains must be safe for (m per VO unit)
 SAFE_SCALE = (0.2, 10.0)
 # fly.py flags identify takes over as they are (the vehicle, camera and SITL ones)
 _FLY_FLAGS = {"artifact", "vehicle", "connect", "autopilot", "lockstep", "vehicle_control", "vehicle_mass_kg",
               "rate_hz", "camera", "calib", "camera_fps", "camera_latency_ms", "seed", "verbose"}
 _FLY_SKIP = {"sim_scene_distance_m"}       # identify flies --distances instead
+
+
+def law_structure(scale_range, rate_hz: float, estimate_within_s: float, *, step_ratio: float = LAW_STEP_RATIO,
+                  window_samples: int | None = None) -> dict:
+    """The law's structural parameters for an envelope: ``[law]`` of the profile (the base of the tuning).
+
+    From a start below the smallest ``K_cr`` the eq.-29 rise, capped at ``x(1 + step_ratio)`` per main window
+    of ``n_windows`` sub-windows of ``W`` ticks, needs ``ceil(ln(λ_max/λ_min) / ln(1 + step_ratio))`` windows
+    to reach the largest. ``n_windows`` is the longest main window (at most the default) for which that rise
+    takes at most ``RISE_SHARE`` of ``estimate_within_s``, which becomes the law's ``timeout_s``: an estimate
+    later than that is a failure in the study, as it is for the user.
+    """
+    from diffscale.config import LawConfig
+    lo, hi = (float(x) for x in scale_range)
+    W = int(window_samples or LawConfig.window_samples)
+    if not (0 < lo < hi):
+        raise F.IdentError(f"--envelope-scale {lo:g},{hi:g}: expected 0 < min < max")
+    if not (math.isfinite(estimate_within_s) and estimate_within_s > 0):
+        raise F.IdentError(f"--estimate-within-s {estimate_within_s!r}: expected a positive number of seconds")
+    rungs = math.ceil(math.log(hi / lo) / math.log1p(step_ratio))
+    sub_s = W / float(rate_hz)
+    n = min(LawConfig.n_windows, math.floor(RISE_SHARE * estimate_within_s / (rungs * sub_s) + 1e-9))
+    if n < 2:
+        raise F.IdentError(f"an envelope of λ {lo:g}..{hi:g} ({rungs} capped x{1 + step_ratio:g} rises of >= 2 x "
+                           f"{sub_s:g} s) cannot be estimated within {estimate_within_s:g} s: narrow --envelope-scale "
+                           f"or raise --estimate-within-s")
+    return dict(max_step_ratio=float(step_ratio), n_windows=int(n), timeout_s=float(estimate_within_s),
+                rise_windows=int(rungs), rise_s=float(rungs * n * sub_s))
 
 
 # --------------------------------------------------------------------------- the controller
@@ -163,9 +194,10 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--from-logs", nargs="+", default=None, metavar="LOGDIR",
                     help="analyse these flight logs (identification or fly.py flights; a folder with flights/ "
                          "counts as all of them) instead of flying")
-    ap.add_argument("--distances", type=_floats, default=[2.0, 4.0, 6.0],
-                    help="scene (wall) distances, m, one flight each (default 2,4,6); mavlink: the measured "
-                         "distance of this flight")
+    ap.add_argument("--distances", type=_floats, default=None,
+                    help="scene (wall) distances, m, one flight each (default: both ends and the middle of "
+                         "--envelope-distances, so the noise law is measured where the study extrapolates it "
+                         "least); mavlink: the measured distance of this flight")
     ap.add_argument("--envelope-distances", type=_range, default=(2.0, 7.0),
                     help="scene_distance_m range the profile asks the study to tune for (default 2,7)")
     ap.add_argument("--envelope-scale", type=_range, default=(0.3, 5.0),
@@ -186,6 +218,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="[vo_noise] position_sigma_m: the measured VO position noise (default), or the white noise "
                          "whose VO-filter velocity noise is the measured VO velocity noise (the VO's position noise is "
                          "correlated frame to frame, so the filter of the measured σ_p overstates the velocity noise)")
+    ap.add_argument("--estimate-within-s", type=float, default=30.0,
+                    help="the estimate must come within this many seconds of adaptation (default 30): the law's "
+                         "timeout_s and the window length of its rise over the envelope (profile [law])")
     ap.add_argument("--jobs", type=int, default=1, help="SITL flights in parallel (default 1)")
     # the vehicle / camera / SITL flags of deploy/fly.py, taken over from its parser
     for a in fly_parser()._actions:
@@ -620,9 +655,15 @@ def profile_toml(res: dict, *, git_rev: str, created: str, position_noise: str =
     lines.append(f"# position noise: measured {fmt(nt['position_sigma_measured_m'])} m, white-equivalent for the "
                  f"velocity {fmt(nt['position_sigma_velocity_equiv_m'])} m (--profile-position-noise)")
     lines.append("")
+    lw = res["law"]
     lines.append("[law]                             # the law's structure for this vehicle (base of the tuning)")
-    lines.append(f"max_step_ratio = {LAW_STEP_RATIO}    # eq. 29 rise limited to x{1 + LAW_STEP_RATIO:g} per window: doubling "
-                 "steps read K_cr off a bracket up to 2x wide (SITL profile, 30 fps: median |err| 9.8 % vs 3.8 %)")
+    lines.append(f"max_step_ratio = {lw['max_step_ratio']:g}    # eq. 29 rise limited to x{1 + lw['max_step_ratio']:g} per "
+                 "window: doubling steps read K_cr off a bracket up to 2x wide (SITL profile, 30 fps: median |err| "
+                 "9.8 % vs 3.8 %)")
+    lines.append(f"n_windows = {lw['n_windows']}    # main window of {lw['n_windows']} sub-windows: the capped rise over "
+                 f"the envelope's K_cr range takes {lw['rise_windows']} windows = {lw['rise_s']:.1f} s")
+    lines.append(f"timeout_s = {lw['timeout_s']!r}    # the estimate must come within this (--estimate-within-s); "
+                 "later is a failure")
     return "\n".join(lines) + "\n"
 
 
@@ -670,6 +711,9 @@ def main(argv=None) -> int:
             raise F.IdentError(f"--gain-xy {args.gain_xy!r}: expected 'kp,kd' >= 0")
         if args.jobs < 1:
             raise F.IdentError(f"--jobs {args.jobs!r}: expected >= 1")
+        if args.distances is None:
+            lo, hi = args.envelope_distances
+            args.distances = [round(float(x), 3) for x in np.linspace(lo, hi, 3)]
         if any(not d > 0.5 for d in args.distances):
             raise F.IdentError(f"--distances {args.distances!r}: expected distances > 0.5 m")
         if args.from_logs:
@@ -677,6 +721,7 @@ def main(argv=None) -> int:
         else:
             dirs = _fly(args, out)
         res = analyse(dirs, envelope_distances=args.envelope_distances, envelope_scale=args.envelope_scale)
+        res["law"] = law_structure(args.envelope_scale, res["rate_hz"], args.estimate_within_s)
     except F.IdentError as e:
         log.error("%s", e)
         return 1

@@ -224,3 +224,18 @@ def test_sitl_identification_recovers_latency_and_noise(tmp_path):
     assert abs(noise["position_sigma_m"] / truth_p - 1) < 0.35, (noise["position_sigma_m"], truth_p)
     assert (out / "report.html").stat().st_size > 10000
     assert ident["provenance"]["git_rev"] and ident["config"]["sim_camera_latency_ms"] == 70.0
+
+
+def test_law_structure_fits_the_rise_over_the_envelope_into_the_time_limit():
+    from deploy.identify import RISE_SHARE, law_structure
+    from deploy.ident_fit import IdentError
+    s = law_structure((0.3, 5.0), 100.0, 30.0)
+    # ceil(ln(16.7)/ln(1.3)) = 11 capped rises of n x 0.5 s within 0.6 x 30 s -> n = 3
+    assert (s["rise_windows"], s["n_windows"], s["timeout_s"], s["max_step_ratio"]) == (11, 3, 30.0, 0.3)
+    assert s["rise_s"] <= RISE_SHARE * 30.0
+    assert law_structure((0.3, 5.0), 100.0, 30.0 * 4)["n_windows"] == 4          # never longer than the default
+    assert law_structure((1.0, 2.0), 100.0, 30.0)["n_windows"] == 4
+    with pytest.raises(IdentError, match="cannot be estimated within 10 s"):
+        law_structure((0.1, 10.0), 100.0, 10.0)
+    with pytest.raises(IdentError, match="--estimate-within-s"):
+        law_structure((0.3, 5.0), 100.0, float("nan"))
