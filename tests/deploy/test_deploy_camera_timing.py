@@ -197,3 +197,44 @@ def test_capture_frames_stamps_a_real_camera_at_read_time_minus_latency(tmp_path
         assert img.shape == (48, 64) and R is None
         assert t - 0.040 - 0.05 < t_cap <= t - 0.040 + 1e-9           # read at most a few ms before this tick
     assert np.all(np.diff([fr[1] for _, fr in got]) > 0)
+
+
+def _rot(w):
+    import cv2
+    return cv2.Rodrigues(np.asarray(w, float).reshape(3, 1))[0]
+
+
+def test_attitude_buffer_gives_the_gyro_rate_at_a_capture_stamp():
+    from deploy.frame_feed import AttitudeBuffer
+    w = np.array([0.3, -1.1, 0.6])                  # body rate, rad/s
+    buf = AttitudeBuffer()
+    R0 = _rot([0.05, 0.1, -0.2])
+    for i in range(40):                              # 100 Hz ticks
+        buf.record(i * 0.01, R0 @ _rot(w * i * 0.01))
+    np.testing.assert_allclose(buf.rate_at(0.2), w, rtol=1e-6)
+    np.testing.assert_allclose(buf.rate_at(0.39), w, rtol=1e-6)      # newest record: one-sided
+    assert AttitudeBuffer().rate_at(0.0) is None
+
+
+def test_frame_feed_hands_the_vo_the_body_rate_only_for_a_rolling_shutter_camera():
+    from types import SimpleNamespace
+    from vo.camera import PinholeCamera
+    seen = []
+
+    class VO:
+        def __init__(self, readout_s):
+            self.camera = dataclasses.replace(PinholeCamera.default(64, 48), readout_s=readout_s)
+
+        def process(self, img, t, attitude=None, body_rate=None):
+            seen.append(body_rate)
+            return SimpleNamespace(ok=True)
+
+    w = np.array([0.0, 0.8, 0.0])
+    for readout in (0.0, 0.02):
+        feed = FrameFeed(lambda st: (np.zeros((48, 64), np.uint8), st.t_s - 0.05, None), VO(readout))
+        for i in range(10):
+            st = SimpleNamespace(t_s=i * 0.01, R_wb=_rot(w * i * 0.01))
+            feed.record_attitude(st)
+            feed.update(st)
+    assert all(b is None for b in seen[:10])
+    np.testing.assert_allclose(seen[-1], w, rtol=1e-6)
