@@ -613,7 +613,14 @@ def profile_toml(res: dict, *, git_rev: str, created: str, position_noise: str =
           ("scene_distance_m", [float(x) for x in res["envelope"]["scene_distance_m"]]),
           ("scale", [float(x) for x in res["envelope"]["scale"]]),
           ("vehicle", res["vehicle_preset"])]
-    notes = {"vo_rate_hz": "identified camera rate, frames/s",
+    v_hover = [f["noise"]["velocity_std_hover_mps"] for f in res.get("per_flight", [])
+               if f.get("noise") and np.isfinite(f["noise"].get("velocity_std_hover_mps", np.nan))]
+    if v_hover:
+        sc.append(("initial_velocity_mps", float(f"{max(v_hover):.4g}")))
+    notes = {"initial_velocity_mps": ("the vertical velocity the law starts from: the largest VO velocity std of "
+                                      "the plain hovers (an upper bound of the vehicle's own motion); the default "
+                                      "0.05 m/s kick forces a detection threshold far above the SITL's noise"),
+             "vo_rate_hz": "identified camera rate, frames/s",
              "delay_steps": (f"camera latency {lat['latency_s'] * 1e3:.1f} ± {lat['sigma_s'] * 1e3:.1f} ms = "
                              f"{lat['delay_steps']} ticks (range: ±1 tick at least; effective "
                              f"{lat['effective_latency_s'] * 1e3:.1f} ms with the wait for the tick)"),

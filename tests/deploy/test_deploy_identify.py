@@ -210,6 +210,11 @@ def test_sitl_identification_recovers_latency_and_noise(tmp_path):
     from diffscale.config import scenarios_from_dict
     sc = scenarios_from_dict(prof)
     assert sc.vo_velocity == "filter" and sc.vo_noise.position_sigma_m
+    # the law starts from the hover's own (VO-measured) velocity, not the default 0.05 m/s kick
+    assert sc.initial_velocity_mps == pytest.approx(ident["per_flight"][0]["noise"]["velocity_std_hover_mps"], rel=1e-3)
+    assert sc.initial_velocity_mps < 0.01
+    law = prof["law"]
+    assert law["timeout_s"] == 30.0 and law["n_windows"] == ident["law"]["n_windows"] and law["max_step_ratio"] == 0.3
     # the SITL's thrust slope at hover (realism thrust curve; test-only truth): the metric scale's correction
     from deploy.vehicles.realism import RealismConfig, rotor_forces
     f_max, f_h = 2.5, M * 9.81 / 4
