@@ -64,6 +64,7 @@ def law_units(control: str) -> dict:
         alpha = "1/s"
     return {"d_thr": d, "p_gain": "1", "alpha": alpha, "k0": k, "decrease_rate_per_s": "1/s",
             "window_samples": "samples", "n_windows": "1", "n_windows_stable": "1", "max_step_ratio": "1",
+            "k_up_weight": "1",
             "k_max": k, "timeout_s": "s", "xy_kp_per_s2": "1/s^2", "xy_kd_per_s": "1/s",
             "rtf_z_kp_per_s2": "1/s^2", "rtf_z_kd_per_s": "1/s", "rtf_z_kp_vel_per_s": "1/s",
             "rtf_settle_s": "s"}
@@ -192,6 +193,11 @@ def _num(where: str, v: Any, lo=None, hi=None, *, integer: bool = False) -> floa
     return v
 
 
+#: law parameters added after artifacts were first frozen, with the value every older artifact's law used
+#: (an artifact without the key was frozen before the parameter existed and flies as it always did)
+LAW_ADDED_LATER = {"k_up_weight": 0.5}
+
+
 def validate(obj: Any, *, path: str = "") -> Artifact:
     """Check a parsed artifact object completely; return the :class:`Artifact` or raise ArtifactError."""
     src = f"{path}: " if path else ""
@@ -233,6 +239,7 @@ def _validate(obj: Any, path: str) -> Artifact:
     if not isinstance(law_raw, Mapping):
         raise ArtifactError(f"law = {law_raw!r}: expected a table")
     known = set(to_dict(LawConfig()))
+    law_raw = {**LAW_ADDED_LATER, **law_raw}
     missing = sorted(known - set(law_raw))
     if missing:
         raise ArtifactError(f"law.{missing[0]} is missing (a frozen artifact lists every law parameter)")
@@ -242,10 +249,11 @@ def _validate(obj: Any, path: str) -> Artifact:
         elif k in known:
             _num(f"law.{k}", v)
     law = law_from_dict(law_raw)
-    if obj["units"] != law_units(control):
-        bad = sorted(k for k in set(law_units(control)) | set(obj["units"])
-                     if obj["units"].get(k) != law_units(control).get(k))
-        raise ArtifactError(f"units.{bad[0]} = {obj['units'].get(bad[0])!r}: expected "
+    units = {**{k: law_units(control)[k] for k in LAW_ADDED_LATER if k not in obj["law"]}, **obj["units"]}
+    if units != law_units(control):
+        bad = sorted(k for k in set(law_units(control)) | set(units)
+                     if units.get(k) != law_units(control).get(k))
+        raise ArtifactError(f"units.{bad[0]} = {units.get(bad[0])!r}: expected "
                             f"{law_units(control).get(bad[0])!r} for control = {control!r}")
     veh = obj["vehicle"]
     if not isinstance(veh, Mapping):

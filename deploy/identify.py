@@ -48,6 +48,10 @@ LAW_STEP_RATIO = 0.3
 #: the capped rise of the law over the envelope's K_cr range may take this share of the time the estimate
 #: must come in (the rest: the detection window, the slow decrease of step 2, the stable window)
 RISE_SHARE = 0.6
+#: K_cr from k_down alone (LawConfig.k_up_weight): k_up sits on the capped rise's x1.3 ladder and one missed
+#: detection puts it a whole rung higher; within one delay the study's k_down/λ deviates 1.8 % (median, p90
+#: 3.3 %) against 3.8 % (p90 8.2 %) for the paper's midpoint (SITL profile, 1024 test episodes)
+K_UP_WEIGHT = 0.0
 #: the scale range the identification gains must be safe for (m per VO unit)
 SAFE_SCALE = (0.2, 10.0)
 # fly.py flags identify takes over as they are (the vehicle, camera and SITL ones)
@@ -81,6 +85,7 @@ def law_structure(scale_range, rate_hz: float, estimate_within_s: float, *, step
                            f"{sub_s:g} s) cannot be estimated within {estimate_within_s:g} s: narrow --envelope-scale "
                            f"or raise --estimate-within-s")
     return dict(max_step_ratio=float(step_ratio), n_windows=int(n), timeout_s=float(estimate_within_s),
+                k_up_weight=K_UP_WEIGHT,
                 rise_windows=int(rungs), rise_s=float(rungs * n * sub_s))
 
 
@@ -671,6 +676,9 @@ def profile_toml(res: dict, *, git_rev: str, created: str, position_noise: str =
                  f"the envelope's K_cr range takes {lw['rise_windows']} windows = {lw['rise_s']:.1f} s")
     lines.append(f"timeout_s = {lw['timeout_s']!r}    # the estimate must come within this (--estimate-within-s); "
                  "later is a failure")
+    lines.append(f"k_up_weight = {lw['k_up_weight']!r}    # K_cr = w k_up + (1 - w) k_down: k_up is on the x"
+                 f"{1 + lw['max_step_ratio']:g} ladder, k_down (where the decrease found the loop stable) is 2x tighter "
+                 "in the study")
     return "\n".join(lines) + "\n"
 
 

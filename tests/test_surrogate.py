@@ -28,26 +28,31 @@ def _sequences():
     return {"silent": 0.0 * t, "noise": noise, "burst": burst, "growing": growing, "late": late}
 
 
-def _run(impl, v, temp=None):
-    f = jax.jit(lambda v, temp: S.run_law_sequence(impl, LP, STATIC, v, temp=temp))
+def _run(impl, v, temp=None, static=STATIC):
+    f = jax.jit(lambda v, temp: S.run_law_sequence(impl, LP, static, v, temp=temp))
     return f(jnp.asarray(v, jnp.float32), jnp.float32(1.0 if temp is None else temp))
 
 
 @pytest.mark.parametrize("name", list(_sequences()))
 @pytest.mark.parametrize("mode,temp,rtol", [("soft", 1e-5, 1e-3), ("st", 0.2, 1e-6)])
-def test_limit_reproduces_hard_law_open_loop(name, mode, temp, rtol):
+@pytest.mark.parametrize("k_up_weight", [0.5, 0.0])
+def test_limit_reproduces_hard_law_open_loop(name, mode, temp, rtol, k_up_weight):
     v = _sequences()[name]
-    sh, (kh, ph, dh) = _run(None, v)
-    ss, (ks, ps, ds) = _run(S.SurrogateLaw(mode), v, temp)
+    static = STATIC._replace(k_up_weight=k_up_weight)
+    sh, (kh, ph, dh) = _run(None, v, static=static)
+    ss, (ks, ps, ds) = _run(S.SurrogateLaw(mode), v, temp, static=static)
     # same phase switches at the same ticks, same gains, same K_cr
     np.testing.assert_array_equal(np.asarray(ph), np.asarray(ps))
     np.testing.assert_allclose(np.asarray(ks), np.asarray(kh), rtol=rtol)
     assert int(ss.phase) == int(sh.phase)
-    for a, b in ((ss.k_up, sh.k_up), (ss.k_down, sh.k_down), (ss.k_cr, 0.5 * (sh.k_up + sh.k_down))):
+    for a, b in ((ss.k_up, sh.k_up), (ss.k_down, sh.k_down)):
         np.testing.assert_allclose(float(a), float(b), rtol=rtol, atol=1e-6)
     if int(sh.phase) == L.DONE:
         assert abs(float(ss.t_est_s) - float(sh.t_est_s)) < 1e-3
     np.testing.assert_allclose(float(ss.scale_est), float(sh.scale_est), rtol=rtol)
+    if int(sh.phase) == L.DONE:       # the estimate is the weighted end gains over alpha, in both laws
+        k_cr = k_up_weight * float(sh.k_up) + (1 - k_up_weight) * float(sh.k_down)
+        np.testing.assert_allclose(float(sh.scale_est), k_cr / float(LP.alpha), rtol=1e-6)
 
 
 def test_sequences_cover_both_outcomes():
@@ -73,7 +78,7 @@ def test_gradient_flows_through_latches():
     def k_cr(theta):
         lp = LP._replace(d_thr=jnp.exp(theta[0]), decrease_rate_per_s=jnp.exp(theta[1]))
         s, _ = S.run_law_sequence(S.SurrogateLaw("soft"), lp, STATIC, v, temp=0.2)
-        return s.k_cr
+        return L.critical_gain(STATIC, s.k_up, s.k_down)
 
     g = jax.grad(k_cr)(jnp.log(jnp.array([LAW.d_thr, LAW.decrease_rate_per_s], jnp.float32)))
     assert np.all(np.isfinite(np.asarray(g)))

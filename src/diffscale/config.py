@@ -399,6 +399,7 @@ class LawConfig:
     n_windows: int = 4
     n_windows_stable: int = 2               # step 2: a window this many sub-windows long with D < D_thr ends it
     max_step_ratio: float = 1.0             # eq. 29 step limited to K <- K * (1 + max_step_ratio)
+    k_up_weight: float = 0.5                # K_cr = w k_up + (1 - w) k_down (the paper's midpoint: 0.5)
     k_max: float = 1e4
     timeout_s: float = 45.0                 # no estimate by then -> failure
     # horizontal PID on unscaled X, Y (metric gains, scaled by the pseudo-scale, eq. 30)
@@ -417,6 +418,7 @@ class LawConfig:
             _check_number(w, k, getattr(self, k), lo=0.0, lo_open=True)
         for k in ("decrease_rate_per_s", "rtf_settle_s"):
             _check_number(w, k, getattr(self, k), lo=0.0)
+        _check_number(w, "k_up_weight", self.k_up_weight, lo=0.0, hi=1.0)
         for k in ("window_samples", "n_windows", "n_windows_stable"):
             _check_number(w, k, getattr(self, k), lo=1, integer=True)
         if self.k0 > self.k_max:

@@ -17,7 +17,8 @@ One control tick (:func:`estimator_step`):
    ``K ← K + P K (D_thr − D) / D`` (eq. 29; the step is limited to ``K (1 + max_step_ratio)``);
    ``D > D_thr`` is a detection: ``k_up = K`` and step 2 starts. Step 2 (falling): ``K`` decays at
    ``decrease_rate_per_s``; a window of ``n_windows_stable · W`` samples with ``D < D_thr`` means
-   stable again: ``k_down = K``, ``K_cr ≈ (k_up + k_down) / 2``, ``λ̂ = K_cr / α``, RTF mode.
+   stable again: ``k_down = K``, ``K_cr ≈ w k_up + (1 − w) k_down`` (:func:`critical_gain`; the paper's
+   midpoint ``w = 1/2``), ``λ̂ = K_cr / α``, RTF mode.
    No estimate after ``timeout_s`` → failed (RTF on the last pseudo-scale).
 
 Sums inside the detector only use samples of the current window, so a gain change is never judged on
@@ -53,6 +54,7 @@ class LawStatic(NamedTuple):
     n_windows: int
     n_windows_stable: int
     max_step_ratio: float
+    k_up_weight: float            # K_cr = w k_up + (1 - w) k_down
     k_max: float
     timeout_s: float
     u_max: float                  # clamp of the vertical command (N of thrust offset, or m/s)
@@ -111,10 +113,20 @@ def static_from_config(cfg: LawConfig, *, control: str, dt_s: float, mass_kg: fl
         control=THRUST if control == "thrust" else VELOCITY, dt_s=float(dt_s), mass_kg=float(mass_kg),
         window_samples=int(cfg.window_samples), n_windows=int(cfg.n_windows),
         n_windows_stable=int(cfg.n_windows_stable), max_step_ratio=float(cfg.max_step_ratio),
+        k_up_weight=float(cfg.k_up_weight),
         k_max=float(cfg.k_max), timeout_s=float(cfg.timeout_s), u_max=float(u_max),
         a_xy_max=float(9.81 * np.tan(max_tilt_rad)), xy_kp=float(cfg.xy_kp_per_s2),
         xy_kd=float(cfg.xy_kd_per_s), rtf_z_kp=float(cfg.rtf_z_kp_per_s2), rtf_z_kd=float(cfg.rtf_z_kd_per_s),
         rtf_z_kp_vel=float(cfg.rtf_z_kp_vel_per_s))
+
+
+def critical_gain(static: LawStatic, k_up, k_down):
+    """The law's ``K_cr`` from the two end gains: ``w k_up + (1 − w) k_down``, ``w = static.k_up_weight``.
+
+    ``k_up`` sits on the capped rise's ladder (a missed detection puts it a whole step higher), ``k_down`` is
+    where the slow decrease found the loop stable again; the paper takes the midpoint (``w = 1/2``)."""
+    w = static.k_up_weight
+    return w * k_up + (1.0 - w) * k_down
 
 
 def init(params: LawParams, static: LawStatic, xp=np, *, pos0=None) -> LawState:
@@ -181,7 +193,7 @@ def detector_update(params: LawParams, static: LawStatic, state: LawState, u_abs
     k = xp.where(falling & ~stable, k_fall, k)
     k_up = xp.where(detect, state.k, state.k_up)
     k_down = xp.where(stable, state.k, state.k_down)
-    k_cr = 0.5 * (k_up + k_down)
+    k_cr = critical_gain(static, k_up, k_down)
     t_s = state.t_s + dt
     timeout = active & (~stable) & (t_s >= static.timeout_s)
 

@@ -208,7 +208,7 @@ def episode_metrics(env: Env, ep: EpisodeParams, lp: L.LawParams, s: EnvState) -
     """Per-episode outputs from the final state."""
     ls = s.law
     done = ls.phase == L.DONE
-    k_cr = 0.5 * (ls.k_up + ls.k_down)
+    k_cr = L.critical_gain(env.ls, ls.k_up, ls.k_down)
     finite = jnp.all(jnp.isfinite(s.qpos)) & jnp.isfinite(ls.k)
     nan = ~finite
     scale_est = jnp.where(done, k_cr / lp.alpha, jnp.nan)

@@ -81,10 +81,6 @@ class SurrogateState(NamedTuple):
         return self.kdn_num / (self.kdn_den + _TINY)
 
     @property
-    def k_cr(self):
-        return 0.5 * (self.k_up + self.k_down)
-
-    @property
     def t_est_s(self):
         import jax.numpy as jnp
         return jnp.where(self.kdn_den > 0, self.t_num / (self.kdn_den + _TINY), jnp.inf)
@@ -187,7 +183,7 @@ class SurrogateLaw:
         kdn_num = s.kdn_num + dw_done * s.k
         kdn_den = s.kdn_den + dw_done
         t_num = s.t_num + dw_done * t_s
-        k_cr = 0.5 * (kup_num / (kup_den + _TINY) + kdn_num / (kdn_den + _TINY))
+        k_cr = L.critical_gain(static, kup_num / (kup_den + _TINY), kdn_num / (kdn_den + _TINY))
 
         # mean-field gain: eq. 29 step scaled by the rising fraction, decrease by the falling fraction
         act_old = s.w_rise + s.w_fall + _TINY

@@ -287,7 +287,7 @@ def _soft_episode(env, ep, lp, temp, remat_ticks: int):
         s = jax.checkpoint(lambda s, ep, lp: chunk(s, ep, lp, rem))(s, ep, lp)
     ls = s.law
     finite = jnp.all(jnp.isfinite(s.qpos)) & jnp.isfinite(ls.k)
-    return dict(k_cr=ls.k_cr, t_est=ls.t_est_s, done=(ls.phase == L.DONE) & ~s.met.crashed & finite,
+    return dict(k_cr=L.critical_gain(env.ls, ls.k_up, ls.k_down), t_est=ls.t_est_s, done=(ls.phase == L.DONE) & ~s.met.crashed & finite,
                 peak=s.met.peak_amp, w_done=ls.w_done)
 
 

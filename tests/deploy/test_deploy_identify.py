@@ -215,6 +215,7 @@ def test_sitl_identification_recovers_latency_and_noise(tmp_path):
     assert sc.initial_velocity_mps < 0.01
     law = prof["law"]
     assert law["timeout_s"] == 30.0 and law["n_windows"] == ident["law"]["n_windows"] and law["max_step_ratio"] == 0.3
+    assert law["k_up_weight"] == 0.0
     # the SITL's thrust slope at hover (realism thrust curve; test-only truth): the metric scale's correction
     from deploy.vehicles.realism import RealismConfig, rotor_forces
     f_max, f_h = 2.5, M * 9.81 / 4
@@ -236,7 +237,7 @@ def test_law_structure_fits_the_rise_over_the_envelope_into_the_time_limit():
     from deploy.ident_fit import IdentError
     s = law_structure((0.3, 5.0), 100.0, 30.0)
     # ceil(ln(16.7)/ln(1.3)) = 11 capped rises of n x 0.5 s within 0.6 x 30 s -> n = 3
-    assert (s["rise_windows"], s["n_windows"], s["timeout_s"], s["max_step_ratio"]) == (11, 3, 30.0, 0.3)
+    assert (s["rise_windows"], s["n_windows"], s["timeout_s"], s["max_step_ratio"], s["k_up_weight"]) == (11, 3, 30.0, 0.3, 0.0)
     assert s["rise_s"] <= RISE_SHARE * 30.0
     assert law_structure((0.3, 5.0), 100.0, 30.0 * 4)["n_windows"] == 4          # never longer than the default
     assert law_structure((1.0, 2.0), 100.0, 30.0)["n_windows"] == 4
