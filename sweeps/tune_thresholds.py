@@ -1,7 +1,8 @@
 """Tune the estimator law's D_thr, P, α (and K0, decrease rate) by gradient descent through MJX rollouts.
 
     python sweeps/tune_thresholds.py [--scenarios FILE.toml] [--episodes N] [--iterations K] [--seed S]
-                                     [--out DIR] [--resume] [--preset cpu|gpu] [--alpha-model constant|delay]
+                                     [--out DIR] [--resume] [--overwrite] [--allow-code-change]
+                                     [--preset cpu|gpu] [--alpha-model constant|delay]
 
 Compares against the paper's defaults, random search and CMA-ES at the same rollout budget and evaluates
 every method with the hard law on the same held-out episodes. Writes ``DIR/tuned_params.json`` (the
@@ -9,7 +10,9 @@ every method with the hard law on the same held-out episodes. Writes ``DIR/tuned
 with the delay model, the tuned multiplier is ``alpha_factor`` and α(N) = alpha_factor·α_0(N)),
 ``history.csv``, ``report.html``, ``summary.json``, ``timings.json``, ``config.json`` + ``provenance.json``;
 ``DIR/state/`` holds the
-checkpoints that ``--resume`` continues from. The embedded default (``--preset cpu``) finishes in about
+checkpoints that ``--resume`` continues from. ``DIR`` belongs to one run (``diffscale.outputs``): a second
+writer, a folder of another run, or ``--resume`` after a code change is refused before anything is written
+(exit 2, one ``error:`` line); ``--overwrite`` moves the old run aside. The embedded default (``--preset cpu``) finishes in about
 15 minutes on a 2-core CPU; ``--preset gpu`` runs thousands of episodes on one GPU.
 """
 from __future__ import annotations
@@ -22,18 +25,23 @@ from pathlib import Path
 
 
 def parse_args(argv):
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    from diffscale import cli
+    p = cli.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--scenarios", help="scenario TOML (default: the embedded default distribution)")
     p.add_argument("--law", help="base law parameters (JSON/TOML; structural W, n, timeout... come from here); "
                                  "default: the [law] table of --scenarios, else LawConfig's defaults")
     p.add_argument("--preset", choices=("cpu", "gpu"), default="cpu")
-    p.add_argument("--episodes", type=int, help="training episodes per gradient iteration")
-    p.add_argument("--iterations", type=int, help="gradient iterations")
-    p.add_argument("--test-episodes", type=int, help="held-out test episodes (hard law)")
-    p.add_argument("--val-episodes", type=int)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--episodes", type=cli.count(), help="training episodes per gradient iteration")
+    p.add_argument("--iterations", type=cli.count(), help="gradient iterations")
+    p.add_argument("--test-episodes", type=cli.count(), help="held-out test episodes (hard law)")
+    p.add_argument("--val-episodes", type=cli.count())
+    p.add_argument("--seed", type=cli.seed, default=0)
     p.add_argument("--out", default="runs/tune")
     p.add_argument("--resume", action="store_true", help="continue an interrupted run in --out")
+    p.add_argument("--overwrite", action="store_true",
+                   help="--out holds another run: move it aside to OUT.old-<time> and start fresh")
+    p.add_argument("--allow-code-change", action="store_true",
+                   help="--resume a run whose checkpoints other code computed (recorded in provenance.json)")
     p.add_argument("--alpha-model", choices=("constant", "delay"),
                    help="α constant or α(N) = alpha_factor·α_0(N) (α_0: fixed-gain K_cr/λ)")
     p.add_argument("--mode", choices=("soft", "st"), help="surrogate: smooth or straight-through")
@@ -51,8 +59,9 @@ def main(argv=None) -> int:
         import jax
         jax.config.update("jax_compilation_cache_dir", str(Path(a.jax_cache).expanduser()))
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 2.0)
-    from diffscale import config, tune
+    from diffscale import config, outputs, tune
     try:
+        outputs.check_writable(a.out)
         scenario = config.load_scenarios(a.scenarios)
         # base law: --law, else the scenario file's [law] table (a vehicle profile's law structure), else defaults
         base = config.load_law(a.law) if a.law else (config.load_profile_law(a.scenarios) or config.LawConfig())
@@ -67,8 +76,13 @@ def main(argv=None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     out = Path(a.out)
-    res = tune.run(scenario, tc, out, base=base, resume=a.resume, argv=["sweeps/tune_thresholds.py", *argv],
-                   progress=not a.no_progress)
+    try:
+        res = tune.run(scenario, tc, out, base=base, resume=a.resume, overwrite=a.overwrite,
+                       allow_code_change=a.allow_code_change, argv=["sweeps/tune_thresholds.py", *argv],
+                       progress=not a.no_progress)
+    except outputs.OutputError as e:          # the folder is in use or holds another run: nothing was written
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     from diffscale.tune_report import markdown_table
     print(markdown_table(res["summaries"]))
     # natural parameter names (diffscale.tune.Space.labels): the delay model's multiplier is alpha_factor

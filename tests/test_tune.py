@@ -124,7 +124,7 @@ def test_resume_after_interrupt_gives_the_same_run(tmp_path):
                  report=False)
     assert not (tmp_path / "cut" / "tuned_params.json").exists()
     ck = tune.Stages(tmp_path / "cut", True, json.loads((tmp_path / "cut" / "provenance.json").read_text())
-                     ["config_hash"]).get("gradient_ckpt")
+                     ["run_key"]).get("gradient_ckpt")
     assert ck["it"] == 2                       # work before the interruption was kept
     res = tune.run(SC, TC, tmp_path / "cut", base=LAW, resume=True, progress=False, log=lambda s: None,
                    report=False)

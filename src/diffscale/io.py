@@ -60,12 +60,27 @@ def _clean(o):
     return o
 
 
+def _umask() -> int:
+    """The process umask, read without changing it where the OS allows (Linux ``/proc``)."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("Umask:"):
+                return int(line.split()[1], 8)
+    except (OSError, ValueError, IndexError):
+        pass
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
 def write_bytes_atomic(path: str | Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` via a temporary file in the same folder and ``os.replace``."""
+    """Write ``data`` to ``path`` via a temporary file in the same folder and ``os.replace``; the file gets
+    the mode an ordinary ``open(path, "w")`` would (``0o666`` less the umask), not ``mkstemp``'s ``0o600``."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
+        os.fchmod(fd, 0o666 & ~_umask())
         with os.fdopen(fd, "wb") as f:
             f.write(data)
             f.flush()
@@ -122,16 +137,23 @@ def config_hash(obj: Any) -> str:
                                      sort_keys=True).encode()).hexdigest()[:16]
 
 
-def provenance(config: Mapping[str, Any], argv: list[str] | None = None) -> dict:
-    return {"git_rev": git_rev(), "config_hash": config_hash(config),
+def provenance(config: Mapping[str, Any], argv: list[str] | None = None, run=None) -> dict:
+    """``git_rev``, ``config_hash``, ``created``, ``argv``; with a claimed run folder
+    (:class:`diffscale.outputs.RunFolder`) also its ``run_key`` and the ``code`` of every process that
+    contributed to its results (``code_history``: more than one after an ``--allow-code-change`` resume)."""
+    prov = {"git_rev": git_rev(), "config_hash": config_hash(config),
             "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
             "argv": list(argv) if argv is not None else None}
+    if run is not None:
+        prov.update(run_key=run.run_key, code=run.code, code_history=run.manifest.get("code_history", [run.code]))
+    return prov
 
 
-def write_resolved_config(out: str | Path, config: Mapping[str, Any], argv: list[str] | None = None) -> dict:
+def write_resolved_config(out: str | Path, config: Mapping[str, Any], argv: list[str] | None = None,
+                          run=None) -> dict:
     """Write ``config.json`` (the resolved config) and ``provenance.json`` (git revision...) to ``out``."""
     out = Path(out)
-    prov = provenance(config, argv)
+    prov = provenance(config, argv, run)
     write_json_atomic(out / "config.json", config)
     write_json_atomic(out / "provenance.json", prov)
     return prov

@@ -17,7 +17,7 @@ from typing import Callable
 
 import numpy as np
 
-from .config import LawConfig, ScenarioConfig
+from .config import LawConfig, ScenarioConfig, to_dict
 
 # the paper's threshold is for thrust mode (m/s²); velocity mode's D is in m/s (eq. 28) — ours:
 PAPER_D_THR = {"thrust": 1.5, "velocity": 0.3}
@@ -152,27 +152,46 @@ def resolve_law(spec: str | None, scenario: ScenarioConfig, seed: int, *, calibr
             raise ConfigError(f"{spec}: {k} = {getattr(tp, k)!r} but the scenario has {k} = "
                               f"{getattr(scenario, k)!r}")
     if tp.alpha_model is not None and tp.alpha_model.mode == "delay":
-        info["alpha_by_delay"] = list(tp.alpha_model.alpha_by_delay_steps)
+        from .scenarios import max_delay_steps
+        tab = list(tp.alpha_model.alpha_by_delay_steps)
+        if max_delay_steps(scenario) >= len(tab):      # every episode's delay needs its α (refused before any work)
+            raise ConfigError(f"{spec}: alpha_model.alpha_by_delay_steps has {len(tab)} entries (delays "
+                              f"0..{len(tab) - 1}) but the scenario's delays reach {max_delay_steps(scenario)} ticks")
+        info["alpha_by_delay"] = tab
     return tp.law, info
 
 
 def run_to_dir(out, scenario: ScenarioConfig, law: LawConfig, *, episodes: int, seed: int, chunk_size: int = 512,
-               law_info: dict | None = None, argv: list[str] | None = None, progress_factory=None) -> dict:
+               law_info: dict | None = None, argv: list[str] | None = None, progress_factory=None,
+               run=None, overwrite: bool = False, allow_code_change: bool = False) -> dict:
     """Evaluate ``episodes`` episodes in resumable chunks and write ``out``.
 
     ``out`` receives ``episodes.csv``, ``summary.json``, figures, ``report.html``, ``config.json`` and
     ``provenance.json``. Finished chunks are kept in ``out/chunks/`` (atomic ``.npz``), keyed by the
-    config hash, so an interrupted run picks up where it stopped; same seed, same numbers.
+    config and the run folder's code (:mod:`diffscale.outputs`), so an interrupted run picks up where it
+    stopped; same seed, same numbers. ``run``: the folder already claimed by the caller (the CLI claims it
+    before the α calibration); else it is claimed here on this config (``overwrite``, ``allow_code_change``:
+    :func:`diffscale.outputs.claim`).
     """
-    import time
-    from io import BytesIO
-    from pathlib import Path
-    from . import io as dio
-    from .config import to_dict
-    out = Path(out)
+    from . import outputs
     config = {"scenarios": scenario.to_dict(), "law": to_dict(law), "episodes": episodes, "seed": seed,
               "chunk_size": chunk_size, "law_info": law_info or {}}
-    key = dio.config_hash(config)
+    if run is not None:
+        return _run_to_dir(run, config, scenario, law, episodes=episodes, seed=seed, chunk_size=chunk_size,
+                           law_info=law_info, argv=argv, progress_factory=progress_factory)
+    with outputs.claim(out, "monte_carlo", config, overwrite=overwrite, allow_code_change=allow_code_change,
+                       argv=argv) as rf:
+        return _run_to_dir(rf, config, scenario, law, episodes=episodes, seed=seed, chunk_size=chunk_size,
+                           law_info=law_info, argv=argv, progress_factory=progress_factory)
+
+
+def _run_to_dir(rf, config: dict, scenario: ScenarioConfig, law: LawConfig, *, episodes: int, seed: int,
+                chunk_size: int, law_info: dict | None, argv, progress_factory) -> dict:
+    import time
+    from io import BytesIO
+    from . import io as dio
+    out = rf.path
+    key = dio.config_hash({"config": config, "run_key": rf.run_key})
     chunk_dir = out / "chunks"
     chunk_dir.mkdir(parents=True, exist_ok=True)
     parts, t0, done_new = [], time.time(), 0
@@ -207,7 +226,7 @@ def run_to_dir(out, scenario: ScenarioConfig, law: LawConfig, *, episodes: int, 
     trace = {k: np.asarray(v)[0] for k, v in trace.items()}
     dio.write_csv_atomic(out / "episodes.csv", ep)
     dio.write_json_atomic(out / "summary.json", summary)
-    prov = dio.write_resolved_config(out, config, argv)
+    prov = dio.write_resolved_config(out, config, argv, run=rf)
     from .report import write_montecarlo_report
     write_montecarlo_report(out, ep, summary, trace, law, scenario, meta={"git_rev": prov["git_rev"],
                                                                           "config_hash": prov["config_hash"]})

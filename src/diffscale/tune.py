@@ -55,6 +55,7 @@ import numpy as np
 
 from . import io as dio
 from . import law as L
+from . import outputs
 from .config import TUNABLE, LawConfig, ScenarioConfig, to_dict
 from .montecarlo import (CALIBRATION_SEED_OFFSET, PAPER_D_THR, abs_errors_with_failures, bootstrap_median,
                          fit_alpha, valid_estimates)
@@ -66,6 +67,7 @@ ALPHA_TABLE_MARGIN = 8
 BOUNDS = {"d_thr": (0.1, 20.0), "p_gain": (0.02, 3.0), "alpha": (0.3, 1000.0), "k0": (0.05, 100.0),
           "decrease_rate_per_s": (0.002, 2.0)}
 ALPHA_FACTOR_BOUNDS = (0.1, 10.0)    # the delay model's alpha_factor
+SEED_MAX = 2 ** 31 - 1               # seeds(): seed * 10_007 + offsets stays a valid PRNG seed
 
 
 @dataclass(frozen=True)
@@ -125,6 +127,13 @@ class TuneConfig:
                   "baseline_episodes"):
             if int(getattr(self, k)) < 1:
                 raise ValueError(f"{k} = {getattr(self, k)!r}: expected >= 1")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or not 0 <= self.seed <= SEED_MAX:
+            raise ValueError(f"seed = {self.seed!r}: expected an integer 0..{SEED_MAX}")
+        for k in ("train_duration_s", "eval_duration_s", "temp_start", "temp_end", "lr", "clip_norm", "cma_sigma",
+                  "rs_box"):
+            v = getattr(self, k)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
+                raise ValueError(f"{k} = {v!r}: expected a finite number > 0")
 
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
@@ -398,12 +407,10 @@ class Stages:
         self.dir = Path(out) / "state"
         self.dir.mkdir(parents=True, exist_ok=True)
         fp = self.dir / "fingerprint.txt"
-        if resume and fp.exists() and fp.read_text() != fingerprint:
-            raise ValueError(f"--resume: {out} holds a run with a different configuration "
-                             f"({fp.read_text()} != {fingerprint}); use a new --out")
-        if not resume:
-            for p in self.dir.glob("*.pkl"):
-                p.unlink()
+        # the run folder's claim (diffscale.outputs) has checked config and code; this is a second guard
+        if fp.exists() and fp.read_text() != fingerprint:
+            raise ValueError(f"{out}: checkpoints of another run ({fp.read_text()} != {fingerprint}); use a new "
+                             "--out")
         dio.write_text_atomic(fp, fingerprint)
 
     def get(self, name):
@@ -452,8 +459,8 @@ def gradient_stage(r: Runner, stages: Stages, theta0, *, progress=True, stop_aft
     done = stages.get("gradient")
     if done is not None:
         return done
-    sched = optax.warmup_cosine_decay_schedule(0.25 * tc.lr, tc.lr, max(tc.warmup_iterations, 1), max(tc.iterations, 2),
-                                               tc.lr * 0.1)
+    warm = max(tc.warmup_iterations, 1)     # decay_steps > warmup: a run of <= warmup iterations is all warmup
+    sched = optax.warmup_cosine_decay_schedule(0.25 * tc.lr, tc.lr, warm, max(tc.iterations, warm + 1), tc.lr * 0.1)
     opt = optax.chain(optax.clip_by_global_norm(tc.clip_norm), optax.adam(sched))
     lo, hi = jnp.asarray(r.space.lo, jnp.float32), jnp.asarray(r.space.hi, jnp.float32)
     ck = stages.get("gradient_ckpt")
@@ -689,15 +696,29 @@ def method_summary(r: Runner, m: dict) -> dict:
 
 
 def run(scenario: ScenarioConfig, tc: TuneConfig, out, *, base: LawConfig | None = None, resume: bool = False,
-        argv=None, progress: bool = True, stop_after: int | None = None, log: Callable[[str], None] = print,
-        report: bool = True) -> dict:
-    """The whole tuning job; writes ``out/`` (see ``sweeps/tune_thresholds.py``). Returns the results."""
-    t_start = time.perf_counter()
+        overwrite: bool = False, allow_code_change: bool = False, argv=None, progress: bool = True,
+        stop_after: int | None = None, log: Callable[[str], None] = print, report: bool = True) -> dict:
+    """The whole tuning job; writes ``out/`` (see ``sweeps/tune_thresholds.py``). Returns the results.
+
+    ``out`` is claimed first (:func:`diffscale.outputs.claim`): a folder another process writes, or one
+    holding another run, is refused before anything is written; ``resume`` continues the run of the same
+    configuration and code in it (``allow_code_change``: also after a code change); ``overwrite`` moves
+    what the folder holds aside."""
     base = base or LawConfig()
-    out = Path(out)
     cfg = {"scenarios": scenario.to_dict(), "law_base": to_dict(base), "tune": tc.to_dict()}
-    prov = dio.write_resolved_config(out, cfg, argv)
-    stages = Stages(out, resume, prov["config_hash"])
+    with outputs.claim(out, "tune", cfg, resume=resume, overwrite=overwrite, allow_code_change=allow_code_change,
+                       argv=argv) as rf:
+        return _run(scenario, tc, rf, base, cfg, resume=resume, argv=argv, progress=progress,
+                    stop_after=stop_after, log=log, report=report)
+
+
+def _run(scenario: ScenarioConfig, tc: TuneConfig, rf: "outputs.RunFolder", base: LawConfig, cfg: dict, *,
+         resume: bool, argv, progress: bool, stop_after: int | None, log: Callable[[str], None],
+         report: bool) -> dict:
+    t_start = time.perf_counter()
+    out = rf.path
+    prov = dio.write_resolved_config(out, cfg, argv, run=rf)
+    stages = Stages(out, resume, rf.run_key)
     r = Runner(scenario, base, tc)
     stamps = {}
 

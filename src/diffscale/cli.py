@@ -1,0 +1,55 @@
+"""Command-line plumbing shared by the CLIs: one-line errors and argument types that validate at the door.
+
+Every CLI fails on bad input with exit status 2 and exactly one line on stderr, ``error: <what> = <value>:
+<expected>``, before it computes or writes anything. :class:`ArgumentParser` gives argparse's own errors
+(unknown flag, a value of the wrong type) that shape; the types below reject non-finite and out-of-range
+numbers while parsing. numpy-free (``deploy/fly.py`` uses it on the drone).
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+
+SEED_MAX = 2 ** 31 - 1
+EXIT_ERROR = 2
+
+
+class ArgumentParser(argparse.ArgumentParser):
+    """argparse with a one-line ``error: ...`` (no usage block) and exit status 2."""
+
+    def error(self, message):
+        self.exit(EXIT_ERROR, f"error: {' '.join(str(message).split())} (see {self.prog} --help)\n")
+
+
+def fail(message: str, code: int = EXIT_ERROR) -> int:
+    """Print the one ``error:`` line (whitespace folded) and return ``code`` (for ``return fail(...)``)."""
+    print(f"error: {' '.join(str(message).split())}", file=sys.stderr)
+    return code
+
+
+def number(lo: float | None = None, hi: float | None = None, *, lo_open: bool = False, integer: bool = False):
+    """An argparse type: a finite number (an integer with ``integer``) in ``[lo, hi]`` (``(lo, hi]``)."""
+    def parse(text: str):
+        try:
+            v = int(text) if integer else float(text)
+        except (TypeError, ValueError):
+            raise argparse.ArgumentTypeError(f"{text!r}: expected {'an integer' if integer else 'a number'}")
+        if not integer and not math.isfinite(v):
+            raise argparse.ArgumentTypeError(f"{text!r}: expected a finite number")
+        if lo is not None and (v <= lo if lo_open else v < lo):
+            raise argparse.ArgumentTypeError(f"{text!r}: expected {'>' if lo_open else '>='} {lo:g}")
+        if hi is not None and v > hi:
+            raise argparse.ArgumentTypeError(f"{text!r}: expected <= {hi:g}")
+        return v
+    parse.__name__ = "integer" if integer else "number"
+    return parse
+
+
+def count(lo: int = 1, hi: int | None = None):
+    """An argparse type: an integer in ``[lo, hi]`` (episode counts, iterations)."""
+    return number(lo, hi, integer=True)
+
+
+seed = number(0, SEED_MAX, integer=True)
+seed.__name__ = "seed"
