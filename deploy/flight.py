@@ -12,8 +12,11 @@ and between frames the estimator runs on the held last sample (``deploy.frame_fe
 """
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
+import signal
+import threading
 import time
 from dataclasses import dataclass, field
 
@@ -31,6 +34,27 @@ G = 9.81
 
 class PreflightError(RuntimeError):
     """A preflight check failed: the flight refuses to arm (or, after take-off, lands)."""
+
+
+class FlightInterrupt(KeyboardInterrupt):
+    """A signal ended the flight: ``name`` is what the log records (``ctrl_c``, ``sigterm``)."""
+
+    def __init__(self, name: str = "ctrl_c", detail: str = "Ctrl-C"):
+        super().__init__(detail)
+        self.name, self.detail = name, detail
+
+
+# the signals that end a flight (and land it), with the names the log gives them
+INTERRUPTS = {signal.SIGINT: ("ctrl_c", "Ctrl-C"), signal.SIGTERM: ("sigterm", "SIGTERM")}
+
+
+def install_interrupt_handlers() -> None:
+    """SIGINT and SIGTERM raise :class:`FlightInterrupt` naming the signal (``fly.py``; main thread only).
+    SIGINT is installed even where the parent ignored it (a background job of a non-interactive shell)."""
+    def handler(signum, _frame):
+        raise FlightInterrupt(*INTERRUPTS[signum])
+    for sig in INTERRUPTS:
+        signal.signal(sig, handler)
 
 
 @dataclass
@@ -114,26 +138,58 @@ class Flight:
             self.preflight()
         except (PreflightError, ArtifactError, ConnectionError) as e:
             self.refused = str(e)
+            self.ended_by = "refused"
             self.log.event(self.st.t_s if self.st else 0.0, "refused_to_arm", str(e))
             log.error("preflight: refusing to arm: %s", e)
             self._finish()
             raise PreflightError(str(e)) from None
-        self.vehicle.arm()
-        self.vehicle.takeoff()
+        except BaseException as e:      # e.g. Ctrl-C before arming: nothing to land, but the log says why
+            self.__exit__(type(e), e, e.__traceback__)
+            raise
+        self._set_mode("arming")        # from here on, any end of the flight lands
+        try:
+            self.vehicle.arm()
+            self.vehicle.takeoff()
+        except BaseException as e:      # Ctrl-C / SIGTERM / an error while arming or taking off: land
+            with contextlib.suppress(Exception):
+                self.st = self.vehicle.state()
+            self.__exit__(type(e), e, e.__traceback__)
+            raise
         self._set_mode("takeoff")
         return self
 
     def __exit__(self, et, ev, tb):
-        if et is not None:
-            name = "ctrl_c" if issubclass(et, KeyboardInterrupt) else "exception"
-            detail = "Ctrl-C" if name == "ctrl_c" else f"{et.__name__}: {ev}"
-            self._event(name, detail + " -> land", failsafe=True)
-            self.ended_by = name
-        try:
-            self._land_and_wait()
-        finally:
-            self._finish()
+        with self._interrupts_deferred():
+            if et is not None:
+                if issubclass(et, KeyboardInterrupt):
+                    name, detail = getattr(ev, "name", "ctrl_c"), getattr(ev, "detail", "Ctrl-C")
+                else:
+                    name, detail = "exception", f"{et.__name__}: {ev}"
+                self._event(name, detail + " -> land", failsafe=True)
+                self.ended_by = name
+            try:
+                self._land_and_wait()
+            finally:
+                self._finish()
         return et is not None and issubclass(et, KeyboardInterrupt)
+
+    @contextlib.contextmanager
+    def _interrupts_deferred(self):
+        """While landing: a further Ctrl-C / SIGTERM is logged (``interrupt_ignored``) and the landing goes on."""
+        if threading.current_thread() is not threading.main_thread():
+            yield
+            return
+
+        def note(signum, _frame):
+            name, detail = INTERRUPTS[signum]
+            self._event("interrupt_ignored", f"{detail} while landing: ignored, the landing goes on")
+            log.warning("%s while landing: ignored, the landing goes on", detail)
+        old = {sig: signal.signal(sig, note) for sig in INTERRUPTS}
+        try:
+            yield
+        finally:
+            for sig, h in old.items():
+                signal.signal(sig, h)
 
     # ------------------------------------------------------------------ preflight
     def preflight(self) -> None:
@@ -285,6 +341,10 @@ class Flight:
     def _land_and_wait(self) -> None:
         if self.mode == "landed" or self.st is None or self.mode == "preflight":
             return
+        with self._interrupts_deferred():
+            self._land_and_wait_deferred()
+
+    def _land_and_wait_deferred(self) -> None:
         self._begin_land(self.ended_by or "end")
         t0 = self.st.t_s
         w0 = time.monotonic()

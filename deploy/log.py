@@ -1,5 +1,9 @@
 """Flight log: one CSV row per control tick, flushed every tick; events (JSONL) and ``summary.json``.
 
+One folder per flight: :func:`new_flight_dir` gives ``fly.py`` a new dated folder (or the ``--log`` folder
+the caller named, if it is new or empty; a folder holding anything is refused), and ``FlightLog(...,
+exclusive=True)`` creates its files only if none exist, so no flight log is ever replaced.
+
 Files in the log directory:
 
 * ``flight_log.csv`` — header + one row per tick (columns :data:`COLUMNS`, units in the names;
@@ -16,6 +20,7 @@ Files in the log directory:
 from __future__ import annotations
 
 import csv
+import datetime as _dt
 import io
 import json
 import math
@@ -44,15 +49,55 @@ def _fmt(v) -> str:
     return str(v)
 
 
-class FlightLog:
-    """Append-only per-tick log in ``log_dir`` (created). Use as a context manager or call :meth:`close`."""
+class LogDirError(ValueError):
+    """The flight log folder cannot take this flight (it holds another flight's files, or is no folder)."""
 
-    def __init__(self, log_dir: str | Path, *, fsync_every: int = 10):
+
+def new_flight_dir(log: str | Path | None, root: str | Path = "runs/flight") -> Path:
+    """The folder of this flight's log: ``log`` itself if it is new or empty (created), else
+    :class:`LogDirError`; ``log=None``: a new folder under ``root`` named by the UTC start time
+    (``20250101T120000Z``, ``...-2`` if taken)."""
+    if log is not None:
+        d = Path(log)
+        if d.exists() and not d.is_dir():
+            raise LogDirError(f"--log = {str(d)!r}: exists and is not a folder")
+        if d.is_dir() and any(d.iterdir()):
+            first = sorted(p.name for p in d.iterdir())[0]
+            raise LogDirError(f"--log = {str(d)!r}: holds another flight ({first}, ...); every flight needs a new "
+                              f"or empty folder (leave --log out for a dated one under {root})")
+        try:
+            d.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            raise LogDirError(f"--log = {str(d)!r}: cannot create the folder ({e.strerror})") from None
+        return d
+    stamp = _dt.datetime.now(_dt.timezone.utc).strftime("%Y%m%dT%H%M%SZ")
+    for n in range(1, 1000):
+        d = Path(root) / (stamp if n == 1 else f"{stamp}-{n}")
+        try:
+            d.mkdir(parents=True, exist_ok=False)
+            return d
+        except FileExistsError:
+            continue
+        except OSError as e:
+            raise LogDirError(f"--log: cannot create {str(d)!r} ({e.strerror})") from None
+    raise LogDirError(f"--log: no free folder name under {str(root)!r} for {stamp}")
+
+
+class FlightLog:
+    """Append-only per-tick log in ``log_dir`` (created). Use as a context manager or call :meth:`close`.
+    ``exclusive``: refuse (``FileExistsError``) a folder that already holds a flight log, never replace it."""
+
+    def __init__(self, log_dir: str | Path, *, fsync_every: int = 10, exclusive: bool = False):
         self.dir = Path(log_dir)
         self.dir.mkdir(parents=True, exist_ok=True)
         self.path = self.dir / "flight_log.csv"
-        self._f = open(self.path, "w", buffering=1, newline="")      # line-buffered
-        self._ev = open(self.dir / "events.jsonl", "w", buffering=1)
+        mode = "x" if exclusive else "w"
+        self._f = open(self.path, mode, buffering=1, newline="")      # line-buffered
+        try:
+            self._ev = open(self.dir / "events.jsonl", mode, buffering=1)
+        except BaseException:
+            self._f.close()
+            raise
         self._w = csv.writer(self._f)
         self._w.writerow(COLUMNS)
         self._f.flush()

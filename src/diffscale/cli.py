@@ -16,10 +16,14 @@ EXIT_ERROR = 2
 
 
 class ArgumentParser(argparse.ArgumentParser):
-    """argparse with a one-line ``error: ...`` (no usage block) and exit status 2."""
+    """argparse with a one-line ``error: ...`` (no usage block) and exit status ``exit_code`` (default 2)."""
+
+    def __init__(self, *args, exit_code: int = EXIT_ERROR, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.exit_code = exit_code
 
     def error(self, message):
-        self.exit(EXIT_ERROR, f"error: {' '.join(str(message).split())} (see {self.prog} --help)\n")
+        self.exit(self.exit_code, f"error: {' '.join(str(message).split())} (see {self.prog} --help)\n")
 
 
 def fail(message: str, code: int = EXIT_ERROR) -> int:
@@ -38,9 +42,9 @@ def number(lo: float | None = None, hi: float | None = None, *, lo_open: bool = 
         if not integer and not math.isfinite(v):
             raise argparse.ArgumentTypeError(f"{text!r}: expected a finite number")
         if lo is not None and (v <= lo if lo_open else v < lo):
-            raise argparse.ArgumentTypeError(f"{text!r}: expected {'>' if lo_open else '>='} {lo:g}")
+            raise argparse.ArgumentTypeError(f"{text!r}: expected {'>' if lo_open else '>='} {lo!r}")
         if hi is not None and v > hi:
-            raise argparse.ArgumentTypeError(f"{text!r}: expected <= {hi:g}")
+            raise argparse.ArgumentTypeError(f"{text!r}: expected <= {hi!r}")
         return v
     parse.__name__ = "integer" if integer else "number"
     return parse
