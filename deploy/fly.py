@@ -62,14 +62,14 @@ def _waypoints(text: str) -> tuple:
 def _pair(text: str) -> tuple:
     parts = text.lower().replace("x", ",").split(",")
     if len(parts) != 2:
-        raise argparse.ArgumentTypeError(f"{text!r}: expected two numbers 'a,b'")
+        raise argparse.ArgumentTypeError("expected two numbers 'a,b'")
     return tuple(cli.number()(x) for x in parts)
 
 
 def _image_px(text: str) -> tuple:
     w, h = _pair(text)
     if w != int(w) or h != int(h) or not (16 <= w <= 4096 and 16 <= h <= 4096):
-        raise argparse.ArgumentTypeError(f"{text!r}: expected WxH, whole pixels 16..4096")
+        raise argparse.ArgumentTypeError("expected WxH, whole pixels 16..4096")
     return (int(w), int(h))
 
 

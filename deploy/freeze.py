@@ -12,7 +12,6 @@ take the LawConfig defaults (the artifact lists every field explicitly).
 """
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import datetime as _dt
 import hashlib
@@ -113,42 +112,71 @@ def provisional_tuned(*, control: str = "thrust", rate_hz: float = 100.0, vehicl
                     "alpha_theory": a_theory})
 
 
+def _json_object(where: str, text: str) -> dict:
+    try:
+        obj = json.loads(text)
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise ConfigError(f"{where}: not valid JSON ({e})") from None
+    if not isinstance(obj, dict):
+        raise ConfigError(f"{where} = {obj!r}: expected a JSON object")
+    return obj
+
+
+def _metrics_file(path: str) -> dict:
+    try:
+        text = Path(path).read_bytes().decode()
+    except OSError as e:
+        raise ConfigError(f"--metrics = {path!r}: cannot read it ({e.strerror})") from None
+    except UnicodeDecodeError:
+        raise ConfigError(f"--metrics = {path!r}: not a text (JSON) file") from None
+    return _json_object(f"--metrics = {path!r}", text)
+
+
+def _out_path(path: str | None) -> None:
+    if path is not None and Path(path).is_dir():
+        raise ConfigError(f"--out = {path!r}: is a folder (give the artifact's file name)")
+
+
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m deploy.freeze", description=__doc__.split("\n\n")[0])
+    from diffscale import cli
+    from diffscale.config import VEHICLE_PRESETS
+    ap = cli.ArgumentParser(prog="python -m deploy.freeze", description=__doc__.split("\n\n")[0])
     ap.add_argument("tuned", nargs="?", help="tuned_params.json from the tuning job")
     ap.add_argument("--out", help="artifact path to write (e.g. estimator.json)")
-    ap.add_argument("--hover-thrust-norm", type=float, default=None,
-                    help="normalized hover thrust 0..1 (MAVLink thrust mapping); default: tuned file or 0.5")
+    ap.add_argument("--hover-thrust-norm", type=cli.number(0.05, 0.95), default=None,
+                    help="normalized hover thrust 0.05..0.95 (MAVLink thrust mapping); default: tuned file or 0.5")
     ap.add_argument("--limits", default=None, help="JSON object of limit overrides, e.g. '{\"geofence_radius_m\": 2}'")
     ap.add_argument("--write-provisional", metavar="TUNED_JSON", default=None,
                     help="write a PROVISIONAL tuned_params.json (defaults + theory α) and exit")
     ap.add_argument("--control", default="thrust", choices=("thrust", "velocity"))
-    ap.add_argument("--rate-hz", type=float, default=100.0)
-    ap.add_argument("--vehicle", default="ardrone")
-    ap.add_argument("--delay-steps", type=int, default=None,
+    ap.add_argument("--rate-hz", type=cli.number(0, 1000, lo_open=True), default=100.0)
+    ap.add_argument("--vehicle", default="ardrone", choices=sorted(VEHICLE_PRESETS))
+    ap.add_argument("--delay-steps", type=cli.count(0, 64), default=None,
                     help="the vehicle's VO-to-command delay in control ticks: picks α(N) of a delay-aware "
                          "tuning (default: its nominal delay); provisional: theory α at this delay (default 4)")
-    ap.add_argument("--alpha", type=float, default=None, help="provisional: use this α instead of theory")
+    ap.add_argument("--alpha", type=cli.number(0, lo_open=True), default=None,
+                    help="provisional: use this α instead of theory")
     ap.add_argument("--alpha-note", default="", help="provisional: where --alpha came from")
     ap.add_argument("--metrics", default=None, help="provisional: JSON file of metrics to embed")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    try:
+    try:                                   # every input is read and checked before anything is written
         if args.write_provisional:
+            _out_path(args.write_provisional)
             tp = provisional_tuned(control=args.control, rate_hz=args.rate_hz, vehicle=args.vehicle,
                                     delay_steps=4 if args.delay_steps is None else args.delay_steps,
                                     alpha=args.alpha, note=args.alpha_note,
-                                    metrics=json.loads(Path(args.metrics).read_text()) if args.metrics else None)
+                                    metrics=_metrics_file(args.metrics) if args.metrics else None)
             p = write_tuned(args.write_provisional, tp)
             log.info("wrote provisional %s (alpha %.4g)", p, tp.law.alpha)
             return 0
         if not args.tuned or not args.out:
             ap.error("give TUNED_JSON and --out (or --write-provisional)")
+        _out_path(args.out)
         freeze(args.tuned, args.out, hover_thrust_norm=args.hover_thrust_norm,
-               limits=json.loads(args.limits) if args.limits else None, delay_steps=args.delay_steps)
-    except (ArtifactError, ConfigError, json.JSONDecodeError) as e:
-        log.error("%s", e)
-        return 2
+               limits=_json_object("--limits", args.limits) if args.limits else None, delay_steps=args.delay_steps)
+    except (ArtifactError, ConfigError) as e:
+        return cli.fail(str(e))
     return 0
 
 

@@ -22,6 +22,20 @@ class ArgumentParser(argparse.ArgumentParser):
         super().__init__(*args, **kwargs)
         self.exit_code = exit_code
 
+    def _get_values(self, action, arg_strings):
+        # argparse drops a lone "--" value ("--episodes=--") and hands the action an empty list, unconverted
+        if action.option_strings and action.nargs is None and arg_strings == ["--"]:
+            raise argparse.ArgumentError(None, f"{'/'.join(action.option_strings)} = --: expected a value")
+        return super()._get_values(action, arg_strings)
+
+    def _get_value(self, action, arg_string):
+        # "--episodes = 0: expected >= 1" (the value named as everywhere else), not "argument --episodes: ..."
+        try:
+            return super()._get_value(action, arg_string)
+        except argparse.ArgumentError as e:
+            flag = "/".join(action.option_strings) or action.dest
+            raise argparse.ArgumentError(None, f"{flag} = {arg_string}: {e.message}") from None
+
     def error(self, message):
         self.exit(self.exit_code, f"error: {' '.join(str(message).split())} (see {self.prog} --help)\n")
 
@@ -38,13 +52,13 @@ def number(lo: float | None = None, hi: float | None = None, *, lo_open: bool = 
         try:
             v = int(text) if integer else float(text)
         except (TypeError, ValueError):
-            raise argparse.ArgumentTypeError(f"{text!r}: expected {'an integer' if integer else 'a number'}")
+            raise argparse.ArgumentTypeError(f"expected {'an integer' if integer else 'a number'}") from None
         if not integer and not math.isfinite(v):
-            raise argparse.ArgumentTypeError(f"{text!r}: expected a finite number")
+            raise argparse.ArgumentTypeError("expected a finite number")
         if lo is not None and (v <= lo if lo_open else v < lo):
-            raise argparse.ArgumentTypeError(f"{text!r}: expected {'>' if lo_open else '>='} {lo!r}")
+            raise argparse.ArgumentTypeError(f"expected {'>' if lo_open else '>='} {lo!r}")
         if hi is not None and v > hi:
-            raise argparse.ArgumentTypeError(f"{text!r}: expected <= {hi!r}")
+            raise argparse.ArgumentTypeError(f"expected <= {hi!r}")
         return v
     parse.__name__ = "integer" if integer else "number"
     return parse

@@ -76,16 +76,34 @@ def _apply(cls, where: str, data: Mapping[str, Any], base=None):
 
 
 def _load_file(path: str | Path) -> dict:
+    """A TOML (or ``.json``) file's top-level table; ConfigError naming the file if it is missing, unreadable,
+    not text, not valid, or not a table at the top."""
     path = Path(path)
     if not path.is_file():
         raise ConfigError(f"config file {str(path)!r} does not exist")
-    text = path.read_text()
+    kind = "JSON" if path.suffix.lower() == ".json" else "TOML"
     try:
-        if path.suffix.lower() == ".json":
-            return json.loads(text)
-        return tomllib.loads(text)
-    except (json.JSONDecodeError, tomllib.TOMLDecodeError) as e:
-        raise ConfigError(f"{path}: not valid {path.suffix[1:].upper() or 'TOML'}: {e}") from None
+        text = path.read_bytes().decode("utf-8")
+    except OSError as e:
+        raise ConfigError(f"{path}: cannot read it ({e.strerror})") from None
+    except UnicodeDecodeError:
+        raise ConfigError(f"{path}: not a {kind} text file (not UTF-8)") from None
+    try:
+        data = json.loads(text) if kind == "JSON" else tomllib.loads(text)
+    except (json.JSONDecodeError, tomllib.TOMLDecodeError, RecursionError) as e:
+        raise ConfigError(f"{path}: not valid {kind}: {' '.join(str(e).split())}") from None
+    if not isinstance(data, Mapping):
+        raise ConfigError(f"{path}: top level = {type(data).__name__}: expected a table of keys")
+    return data
+
+
+def _named(path, fn, *a):
+    """``fn(*a)`` with a ConfigError's message prefixed by the file it came from."""
+    try:
+        return fn(*a)
+    except ConfigError as e:
+        msg = str(e)
+        raise ConfigError(msg if msg.startswith(str(path)) else f"{path}: {msg}") from None
 
 
 def to_dict(obj) -> dict:
@@ -228,6 +246,7 @@ class VONoiseTable:
 
 
 VO_VELOCITY_MODELS = ("direct", "filter")
+MAX_DELAY_STEPS = 64        # measurement delay (delay_steps + the VO latency's ticks) the delay line supports
 
 
 @dataclass(frozen=True)
@@ -292,8 +311,9 @@ class ScenarioConfig:
         object.__setattr__(self, "scale", _check_range(w, "scale", self.scale, lo=0.0, lo_open=True))
         object.__setattr__(self, "delay_steps", _check_range(w, "delay_steps", self.delay_steps, lo=0,
                                                              integer=True))
-        if self.delay_steps[1] > 64:
-            raise ConfigError(f"{w}.delay_steps = {list(self.delay_steps)!r}: at most 64 samples supported")
+        if self.delay_steps[1] > MAX_DELAY_STEPS:
+            raise ConfigError(f"{w}.delay_steps = {list(self.delay_steps)!r}: at most {MAX_DELAY_STEPS} samples "
+                              "supported")
         for k in ("scene_distance_m",):
             object.__setattr__(self, k, _check_range(w, k, getattr(self, k), lo=0.0, lo_open=True))
         for k in ("scale_drift_per_min",):
@@ -307,6 +327,12 @@ class ScenarioConfig:
             _check_number(w, k, getattr(self, k), lo=0.0)
         if self.vo_noise is not None and not isinstance(self.vo_noise, VONoiseTable):
             object.__setattr__(self, "vo_noise", _apply(VONoiseTable, "vo_noise", self.vo_noise))
+        if self.vo_noise is not None:      # the VO latency adds to every episode's delay: the same cap holds
+            extra = int(round(self.vo_noise.latency_s * self.rate_hz))
+            if self.delay_steps[1] + extra > MAX_DELAY_STEPS:
+                raise ConfigError(f"vo_noise.latency_s = {self.vo_noise.latency_s!r}: {extra} ticks at {self.rate_hz:g} "
+                                  f"Hz on top of delay_steps up to {self.delay_steps[1]}: at most "
+                                  f"{MAX_DELAY_STEPS} ticks of delay supported")
 
     @property
     def ctrl_dt_s(self) -> float:
@@ -369,14 +395,14 @@ def load_profile_law(path: str | Path | None) -> "LawConfig | None":
     data = _load_file(path)
     if "law" not in data:
         return None
-    return law_from_dict(data["law"])
+    return _named(path, law_from_dict, data["law"])
 
 
 def load_scenarios(path: str | Path | None) -> ScenarioConfig:
     """Load a scenario TOML (or JSON); ``None`` gives the embedded default distribution."""
     if path is None:
         return ScenarioConfig()
-    return scenarios_from_dict(_load_file(path))
+    return _named(path, scenarios_from_dict, _load_file(path))
 
 
 # --------------------------------------------------------------------------- law
@@ -443,4 +469,4 @@ def load_law(path: str | Path) -> LawConfig:
     if isinstance(data, Mapping) and "law" in data and ({"control", "rate_hz", "vehicle", "schema"} & set(data)):
         from .params import read_tuned
         return read_tuned(path).law
-    return law_from_dict(data)
+    return _named(path, law_from_dict, data)

@@ -447,6 +447,14 @@ def paper_stage(r: Runner, stages: Stages) -> dict:
     return res
 
 
+def lr_schedule(tc: TuneConfig):
+    """Adam's learning rate per iteration: linear warmup to ``lr``, cosine decay to ``lr/10`` at the last
+    iteration (a run of no more iterations than the warmup is all warmup: optax needs decay_steps > warmup)."""
+    import optax
+    warm = max(tc.warmup_iterations, 1)
+    return optax.warmup_cosine_decay_schedule(0.25 * tc.lr, tc.lr, warm, max(tc.iterations, warm + 1), tc.lr * 0.1)
+
+
 def gradient_stage(r: Runner, stages: Stages, theta0, *, progress=True, stop_after: int | None = None,
                    log: Callable[[str], None] = print) -> dict:
     """Adam (warmup + cosine decay, global-norm clipping) on the soft objective; temperature annealed
@@ -459,8 +467,7 @@ def gradient_stage(r: Runner, stages: Stages, theta0, *, progress=True, stop_aft
     done = stages.get("gradient")
     if done is not None:
         return done
-    warm = max(tc.warmup_iterations, 1)     # decay_steps > warmup: a run of <= warmup iterations is all warmup
-    sched = optax.warmup_cosine_decay_schedule(0.25 * tc.lr, tc.lr, warm, max(tc.iterations, warm + 1), tc.lr * 0.1)
+    sched = lr_schedule(tc)
     opt = optax.chain(optax.clip_by_global_norm(tc.clip_norm), optax.adam(sched))
     lo, hi = jnp.asarray(r.space.lo, jnp.float32), jnp.asarray(r.space.hi, jnp.float32)
     ck = stages.get("gradient_ckpt")
