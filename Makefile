@@ -21,7 +21,7 @@ $(STAMP): pyproject.toml
 venv: $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/python sweeps/tune_thresholds.py --out runs/demo
+	$(BIN)/python sweeps/tune_thresholds.py --out runs/demo --resume
 
 test: $(STAMP)
 	@$(BIN)/python -m pytest -q tests; rc=$$?; \
