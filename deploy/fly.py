@@ -217,7 +217,7 @@ def main(argv=None) -> int:
     try:
         return _fly(args, argv, flog, meta, realism, calib, closers)
     except FlightInterrupt as e:           # before the Flight owned the vehicle (nothing armed yet)
-        if not flog._f.closed:
+        if not flog.closed:
             log.warning("%s before arming: nothing flown", e.detail)
             flog.event(0.0, e.name, f"{e.detail} before arming")
             flog.write_summary(dict(meta, refused=None, ended_by=e.name, landed=None, failsafes=[]))

@@ -127,6 +127,10 @@ class FlightLog:
         tmp.replace(p)
         return p
 
+    @property
+    def closed(self) -> bool:
+        return self._f.closed
+
     def close(self) -> None:
         for f in (self._f, self._ev):
             if not f.closed:
