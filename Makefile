@@ -29,14 +29,14 @@ test: $(STAMP)
 
 sitl-artifact: $(STAMP)
 	$(BIN)/python -m deploy.identify --vehicle sim $(CAMERA) --out runs/sitl_ident
-	$(BIN)/python sweeps/tune_thresholds.py --scenarios runs/sitl_ident/vehicle_profile.toml --out runs/sitl_tune
+	$(BIN)/python sweeps/tune_thresholds.py --scenarios runs/sitl_ident/vehicle_profile.toml --out runs/sitl_tune --overwrite
 	$(BIN)/python -m deploy.freeze runs/sitl_tune/tuned_params.json --out deploy/estimator_sitl.json
 
 sitl-artifact-velocity: $(STAMP)
 	$(BIN)/python -m deploy.freeze --write-provisional runs/sitl_ident_v_base.json --control velocity
 	$(BIN)/python -m deploy.freeze runs/sitl_ident_v_base.json --out runs/sitl_ident_v_base_artifact.json
 	$(BIN)/python -m deploy.identify --vehicle sim --vehicle-control velocity --artifact runs/sitl_ident_v_base_artifact.json $(CAMERA) --out runs/sitl_ident_v
-	$(BIN)/python sweeps/tune_thresholds.py --scenarios runs/sitl_ident_v/vehicle_profile.toml --out runs/sitl_tune_v
+	$(BIN)/python sweeps/tune_thresholds.py --scenarios runs/sitl_ident_v/vehicle_profile.toml --out runs/sitl_tune_v --overwrite
 	$(BIN)/python -m deploy.freeze runs/sitl_tune_v/tuned_params.json --out deploy/estimator_sitl_velocity.json
 
 # twin agreement tables (fixed-gain K_cr/λ, SITL vs study): realism off, then on with the identified profile
