@@ -91,8 +91,10 @@ class FrameFeed:
             R = self.att.at(t_cap)
             if R is None:
                 R = st.R_wb
-        w = self.att.rate_at(float(t_cap)) if self.rolling_shutter else None
-        self.sample = self.vo.process(img, float(t_cap), attitude=R, body_rate=w)
+        if self.rolling_shutter:
+            self.sample = self.vo.process(img, float(t_cap), attitude=R, body_rate=self.att.rate_at(float(t_cap)))
+        else:
+            self.sample = self.vo.process(img, float(t_cap), attitude=R)
         self.new = True
         self.t_arrival_s = st.t_s
         self.n_frames += 1

@@ -225,8 +225,8 @@ def test_frame_feed_hands_the_vo_the_body_rate_only_for_a_rolling_shutter_camera
         def __init__(self, readout_s):
             self.camera = dataclasses.replace(PinholeCamera.default(64, 48), readout_s=readout_s)
 
-        def process(self, img, t, attitude=None, body_rate=None):
-            seen.append(body_rate)
+        def process(self, img, t, attitude=None, **kw):
+            seen.append(kw.get("body_rate"))
             return SimpleNamespace(ok=True)
 
     w = np.array([0.0, 0.8, 0.0])
