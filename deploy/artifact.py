@@ -123,8 +123,17 @@ def checksum(obj: Mapping) -> str:
     return hashlib.sha256(canonical_json({k: v for k, v in obj.items() if k != "sha256"})).hexdigest()
 
 
+#: law parameters added after artifacts were first frozen, with the value every older artifact's law used
+#: (an artifact without the key was frozen before the parameter existed and flies as it always did)
+LAW_ADDED_LATER = {"k_up_weight": 0.5}
+
+
 def _body(law: LawConfig, control, rate_hz, vehicle, limits, metrics, provenance, camera=None) -> dict:
-    obj = {"schema": SCHEMA, "schema_version": SCHEMA_VERSION, "law": to_dict(law), "units": law_units(control),
+    # a law parameter added later is written only where it differs from what older artifacts flew with, so
+    # they keep their checksum and round-trip (validate() reads the absent key as that value)
+    law_d = {k: v for k, v in to_dict(law).items() if not (k in LAW_ADDED_LATER and v == LAW_ADDED_LATER[k])}
+    units = {k: v for k, v in law_units(control).items() if k in law_d}
+    obj = {"schema": SCHEMA, "schema_version": SCHEMA_VERSION, "law": law_d, "units": units,
            "control": control, "rate_hz": float(rate_hz), "vehicle": dict(vehicle), "limits": dict(limits),
            "metrics": dict(metrics), "provenance": dict(provenance)}
     if camera is not None:             # absent (not null) when unknown: old artifacts keep their checksum
@@ -191,11 +200,6 @@ def _num(where: str, v: Any, lo=None, hi=None, *, integer: bool = False) -> floa
     if hi is not None and v > hi:
         raise ArtifactError(f"{where} = {v!r}: expected <= {hi}")
     return v
-
-
-#: law parameters added after artifacts were first frozen, with the value every older artifact's law used
-#: (an artifact without the key was frozen before the parameter existed and flies as it always did)
-LAW_ADDED_LATER = {"k_up_weight": 0.5}
 
 
 def validate(obj: Any, *, path: str = "") -> Artifact:

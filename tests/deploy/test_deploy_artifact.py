@@ -136,3 +136,18 @@ def test_fly_refuses_to_arm(tmp_path, frozen, case):
     assert expect in s["refused"]
     events = [json.loads(x)["name"] for x in (log / "events.jsonl").read_text().splitlines()]
     assert "refused_to_arm" in events and "mode" not in events     # never armed, never took off
+
+
+def test_k_up_weight_round_trips_and_older_artifacts_keep_the_midpoint(tmp_path):
+    import dataclasses
+    from deploy.artifact import write_artifact
+    old = load_artifact(ROOT / "deploy" / "estimator_sitl_handset.json")     # frozen before k_up_weight existed
+    assert "k_up_weight" not in json.loads((ROOT / "deploy" / "estimator_sitl_handset.json").read_text())["law"]
+    assert old.law.k_up_weight == 0.5 and old.to_json_obj()["sha256"] == old.sha256
+    new = dataclasses.replace(old, law=dataclasses.replace(old.law, k_up_weight=0.0), sha256="", path=None)
+    p = tmp_path / "a.json"
+    write_artifact(dataclasses.replace(new, sha256=new.to_json_obj()["sha256"]), p)
+    back = load_artifact(p)
+    assert back.law.k_up_weight == 0.0 and json.loads(p.read_text())["units"]["k_up_weight"] == "1"
+    from deploy.runtime import law_static
+    assert law_static(back).k_up_weight == 0.0 and law_static(old).k_up_weight == 0.5
