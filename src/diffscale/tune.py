@@ -320,19 +320,6 @@ def soft_objective_fn(env, space: Space, w: ObjectiveWeights, t_max_s: float, re
 
 
 # =========================================================================== the runner
-def train_duration_s(tc: TuneConfig, base: LawConfig) -> float:
-    """Length of the training episodes (and the law's timeout in them), s.
-
-    ``tc.train_duration_s``, except where the law's own ``timeout_s`` binds the test (it is shorter than the
-    evaluation episodes, as in an identified profile that asks for an estimate within 30 s): then the training
-    runs to that timeout, so it sees the late estimates the test counts — with 25-s training episodes every
-    estimate between 25 s and the timeout was a training failure without a gradient, and the tuning gave up
-    the largest scales (12.6 % failures at λ > 2.4 on the SITL profile)."""
-    if base.timeout_s < tc.eval_duration_s:
-        return float(max(tc.train_duration_s, base.timeout_s))
-    return float(tc.train_duration_s)
-
-
 class Runner:
     """Holds the scenario, environments and cached episode sets of one tuning run."""
 
@@ -343,12 +330,12 @@ class Runner:
         self.seeds = seeds(tc.seed)
         self.space = make_space(scenario, base, tc)
         self.eval_env = rollout.materialize(rollout.make_env(scenario, base, duration_s=tc.eval_duration_s))
-        self.train_s = train_duration_s(tc, base)
-        train_law = dataclasses.replace(base, timeout_s=self.train_s)
+        train_law = dataclasses.replace(base, timeout_s=tc.train_duration_s)
         self.train_law = train_law
-        self.train_env_hard = rollout.materialize(rollout.make_env(scenario, train_law, duration_s=self.train_s))
+        self.train_env_hard = rollout.materialize(rollout.make_env(scenario, train_law,
+                                                                   duration_s=tc.train_duration_s))
         self.train_env_soft = rollout.materialize(rollout.make_env(
-            scenario, train_law, duration_s=self.train_s,
+            scenario, train_law, duration_s=tc.train_duration_s,
             law_impl=SurrogateLaw(tc.surrogate_mode, tc.temp_start)))
         self._eps = {}
         self.rollout_episodes = {"train": 0, "eval": 0}   # bookkeeping for episodes/s
@@ -392,7 +379,7 @@ class Runner:
     # ------------------------------------------------------------------ gradients
     def grad_fn(self):
         """``jit(value_and_grad(J_soft))``, shared by every Runner with the same env/space (one compile)."""
-        return _grad_fn(self.train_env_soft, self.space, self.tc.weights, self.train_s,
+        return _grad_fn(self.train_env_soft, self.space, self.tc.weights, self.tc.train_duration_s,
                         self.tc.remat_ticks)
 
 
@@ -747,7 +734,7 @@ def _run(scenario: ScenarioConfig, tc: TuneConfig, rf: "outputs.RunFolder", base
     log(f"      alpha_fit = {paper['alpha_fit']:.3f}, R^2 = {paper['r2_zero_intercept']:.3f}")
     theta0 = paper["theta"]
     log(f"[2/6] gradient descent ({tc.surrogate_mode}, alpha model {tc.alpha_model}): "
-        f"{tc.iterations} x {tc.episodes} episodes of {r.train_s:g} s")
+        f"{tc.iterations} x {tc.episodes} episodes of {tc.train_duration_s:g} s")
     grad = gradient_stage(r, stages, theta0, progress=progress, stop_after=stop_after, log=log)
     stamps["tuned_params_s"] = time.perf_counter() - t_start
     budget = int(grad["budget_episodes"])
