@@ -46,6 +46,9 @@ def parse_args(argv):
                    help="α constant or α(N) = alpha_factor·α_0(N) (α_0: fixed-gain K_cr/λ)")
     p.add_argument("--mode", choices=("soft", "st"), help="surrogate: smooth or straight-through")
     p.add_argument("--no-compare-alpha", action="store_true", help="skip the α-model comparison")
+    p.add_argument("--ship", choices=("best_validation", "gradient"),
+                   help="which tuned law tuned_params.json carries: the lowest validation objective among "
+                        "gradient, random search and CMA-ES (default), or always the gradient")
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--jax-cache", default=os.environ.get("DIFFSCALE_JAX_CACHE", "~/.cache/diffscale/jax"),
                    help="persistent XLA compilation cache ('' disables)")
@@ -67,7 +70,8 @@ def main(argv=None) -> int:
         base = config.load_law(a.law) if a.law else (config.load_profile_law(a.scenarios) or config.LawConfig())
         over = {k: v for k, v in (("episodes", a.episodes), ("iterations", a.iterations),
                                    ("test_episodes", a.test_episodes), ("val_episodes", a.val_episodes),
-                                   ("alpha_model", a.alpha_model), ("surrogate_mode", a.mode)) if v is not None}
+                                   ("alpha_model", a.alpha_model), ("surrogate_mode", a.mode),
+                                   ("ship", a.ship)) if v is not None}
         over["seed"] = a.seed
         if a.no_compare_alpha:
             over["compare_alpha_models"] = False
@@ -86,7 +90,9 @@ def main(argv=None) -> int:
     from diffscale.tune_report import markdown_table
     print(markdown_table(res["summaries"]))
     # natural parameter names (diffscale.tune.Space.labels): the delay model's multiplier is alpha_factor
-    print("tuned (gradient): " + ", ".join(f"{k} = {v:.4g}" for k, v in res["summaries"]["gradient"]["params"].items()))
+    ship = res["ship"]
+    print(f"tuned ({ship}, shipped in tuned_params.json): "
+          + ", ".join(f"{k} = {v:.4g}" for k, v in res["summaries"][ship]["params"].items()))
     t = res["timings"]
     print(f"wall {t['wall_s']:.0f} s (tuned params after {t['wall_to_tuned_params_s']:.0f} s), "
           f"{t['episodes_per_s']:.1f} episodes/s; wrote {out / 'tuned_params.json'}, {out / 'report.html'}")

@@ -171,3 +171,14 @@ def test_tuned_params_carry_the_delay_model(tmp_path):
     lp = params.law_params(params.read_tuned(p), [3, 5])
     np.testing.assert_allclose(lp.alpha, 1.1 * tab[[3, 5]], rtol=1e-9)
     np.testing.assert_allclose(lp.d_thr, [2.0, 2.0], rtol=1e-9)
+
+
+def test_shipped_method_is_the_best_validated_one():
+    from diffscale.tune import TuneConfig, select_method
+    res = {"gradient": {"val": 0.124}, "random": {"val": 0.0125}, "cma": {"val": 0.0136}}
+    assert select_method(res) == ("random", {"gradient": 0.124, "random": 0.0125, "cma": 0.0136})
+    assert select_method(res, "gradient")[0] == "gradient"
+    assert select_method({"gradient": {"val": 0.01}, "random": {"val": 0.01}})[0] == "gradient"     # ties
+    assert select_method({"gradient": {"val": 0.02}, "cma": {"val": float("nan")}})[0] == "gradient"
+    with pytest.raises(ValueError, match="ship"):
+        TuneConfig(ship="test")

@@ -94,6 +94,7 @@ class TuneConfig:
     eval_chunk: int = 128              # episodes per compiled hard-evaluation call
     tuned: tuple = TUNABLE
     alpha_model: str = "delay"         # α(N) = alpha_factor α_0(N) (alpha_table), or "constant" (the paper's)
+    ship: str = "best_validation"      # which tuned law tuned_params.json carries (select_method)
     surrogate_mode: str = "soft"       # or "st"
     temp_start: float = 0.1
     temp_end: float = 0.02
@@ -122,6 +123,8 @@ class TuneConfig:
             raise ValueError(f"alpha_model = {self.alpha_model!r}: expected 'constant' or 'delay'")
         if self.surrogate_mode not in ("soft", "st"):
             raise ValueError(f"surrogate_mode = {self.surrogate_mode!r}: expected 'soft' or 'st'")
+        if self.ship not in ("best_validation", "gradient"):
+            raise ValueError(f"ship = {self.ship!r}: expected 'best_validation' or 'gradient'")
         for k in ("episodes", "iterations", "val_episodes", "test_episodes", "calibration_episodes",
                   "eval_chunk", "val_every", "checkpoint_every", "remat_ticks", "cma_popsize",
                   "baseline_episodes"):
@@ -785,12 +788,18 @@ def _run(scenario: ScenarioConfig, tc: TuneConfig, rf: "outputs.RunFolder", base
         timings = prev
     stages.put("timings", timings)
     # outputs
-    metrics = {k: v for k, v in summaries["gradient"].items()}
+    ship, vals = select_method(res, tc.ship)
+    if ship != "gradient":
+        log(f"shipping {ship}: its validation objective {vals[ship]:.4g} is below the gradient's "
+            f"{vals['gradient']:.4g} (--ship {tc.ship})")
+    metrics = {k: v for k, v in summaries[ship].items()}
     paper_med = summaries["paper"]["median_abs_scale_error"]
     metrics["reduction_vs_paper"] = 1.0 - metrics["median_abs_scale_error"] / paper_med if paper_med else None
     metrics["test_episodes"] = tc.test_episodes
-    write_tuned(out / "tuned_params.json", make_tuned_params(scenario, r.space, grad["theta"], metrics, prov,
-                                                             method="gradient", objective="see diffscale.tune"))
+    metrics["selected_by"] = tc.ship
+    metrics["validation_objectives"] = vals
+    write_tuned(out / "tuned_params.json", make_tuned_params(scenario, r.space, res[ship]["theta"], metrics, prov,
+                                                             method=ship, objective="see diffscale.tune"))
     for k in ("random", "cma"):
         if k in res:
             write_tuned(out / f"params_{k}.json", make_tuned_params(scenario, r.space, res[k]["theta"],
@@ -808,11 +817,34 @@ def _run(scenario: ScenarioConfig, tc: TuneConfig, rf: "outputs.RunFolder", base
     dio.write_json_atomic(out / "summary.json", summary)
     dio.write_json_atomic(out / "timings.json", timings)
     result = {"res": res, "tests": tests, "summaries": summaries, "alpha_models": alpha_cmp, "timings": timings,
+              "ship": ship,
               "space": r.space, "config": cfg, "provenance": prov}
     if report:
         from .tune_report import write_report
         write_report(out, result)
     return result
+
+
+SHIP_RULES = ("best_validation", "gradient")
+
+
+def select_method(res: dict, rule: str = "best_validation") -> tuple:
+    """Which tuned law ``tuned_params.json`` ships: ``(method, {method: validation objective})``.
+
+    ``best_validation``: the lowest validation objective among the gradient, the random search and CMA-ES
+    (same budget, same validation episodes; ties go to the gradient); the test episodes play no part.
+    The gradient cannot see failures (the hard completion flag has no gradient), and on a profile where
+    late estimates are failures it can drift into a law that times out (SITL profile with k_up_weight 0:
+    12.6 % test failures while the random search found none). ``gradient``: always the gradient.
+    """
+    if rule not in SHIP_RULES:
+        raise ValueError(f"ship = {rule!r}: expected one of {SHIP_RULES}")
+    vals = {k: float(res[k]["val"]) for k in ("gradient", "random", "cma") if k in res}
+    if rule == "gradient":
+        return "gradient", vals
+    finite = {k: v for k, v in vals.items() if math.isfinite(v)}
+    best = min(finite, key=lambda k: (finite[k], k != "gradient")) if finite else "gradient"
+    return best, vals
 
 
 def _alpha_cmp_summary(a: dict) -> dict:
