@@ -63,20 +63,49 @@ def evaluate(scenario: ScenarioConfig, law: LawConfig, episodes: int, seed: int,
 
 
 def paper_law(scenario: ScenarioConfig, seed: int, *, calibration_episodes: int = 256, base: LawConfig | None = None,
-              chunk_size: int | None = None, progress=None) -> tuple[LawConfig, dict]:
-    """The paper's parameters with α fitted on a calibration batch (seed + offset). Returns (law, info)."""
+              chunk_size: int | None = None, progress=None, cache_dir=None) -> tuple[LawConfig, dict]:
+    """The paper's parameters with α fitted on a calibration batch (seed + offset). Returns (law, info).
+
+    ``info`` names the calibration ``calibration_alpha_fit``, ``calibration_r2_zero_intercept``,
+    ``calibration_episodes``, ``calibration_seed`` and ``calibration_wall_s`` (0 when reused): the test
+    episodes' own fit is :func:`summarize`'s ``alpha_fit``. ``cache_dir``: the calibration episodes are kept
+    there (``calibration_<hash>.npz``, keyed by scenario, law, count and seed), so a resumed run reuses them.
+    """
+    import time
+    from io import BytesIO
+    from pathlib import Path
+    from . import io as dio
+    from .config import to_dict
     base = base or LawConfig()
     law = dataclasses.replace(base, d_thr=PAPER_D_THR[scenario.control])
-    cal = evaluate(scenario, law, calibration_episodes, seed + CALIBRATION_SEED_OFFSET, chunk_size=chunk_size,
-                   progress=progress)
+    cal_seed = seed + CALIBRATION_SEED_OFFSET
+    t0 = time.time()
+    f = None
+    if cache_dir is not None:
+        key = dio.config_hash({"scenarios": scenario.to_dict(), "law": to_dict(law), "episodes": calibration_episodes,
+                               "seed": cal_seed, "what": "paper alpha calibration"})
+        f = Path(cache_dir) / f"calibration_{key}.npz"
+    if f is not None and f.exists():
+        with np.load(f) as z:
+            cal = {k: z[k] for k in z.files}
+        if progress is not None:
+            progress(calibration_episodes)
+        wall = 0.0
+    else:
+        cal = evaluate(scenario, law, calibration_episodes, cal_seed, chunk_size=chunk_size, progress=progress)
+        wall = time.time() - t0
+        if f is not None:
+            buf = BytesIO()
+            np.savez(buf, **cal)
+            dio.write_bytes_atomic(f, buf.getvalue())
     ok = cal["estimated"].astype(bool)
     alpha, r2 = fit_alpha(cal["k_cr_est"][ok], cal["scale"][ok])
     if not np.isfinite(alpha) or alpha <= 0:
         raise RuntimeError(f"alpha calibration failed: only {int(ok.sum())} of {len(ok)} calibration "
                            "episodes produced an estimate")
-    return dataclasses.replace(law, alpha=alpha), {"alpha_fit": alpha, "r2_zero_intercept": r2,
+    return dataclasses.replace(law, alpha=alpha), {"calibration_alpha_fit": alpha, "calibration_r2_zero_intercept": r2,
                                                    "calibration_episodes": calibration_episodes,
-                                                   "calibration_seed": seed + CALIBRATION_SEED_OFFSET}
+                                                   "calibration_seed": cal_seed, "calibration_wall_s": wall}
 
 
 def valid_estimates(ep: dict[str, np.ndarray]) -> np.ndarray:
@@ -134,7 +163,7 @@ def bootstrap_median(a: np.ndarray, b: np.ndarray | None = None, *, n_boot: int 
 
 
 def resolve_law(spec: str | None, scenario: ScenarioConfig, seed: int, *, calibration_episodes: int = 256,
-                chunk_size: int | None = None, progress=None) -> tuple[LawConfig, dict]:
+                chunk_size: int | None = None, progress=None, cache_dir=None) -> tuple[LawConfig, dict]:
     """``spec`` = ``"paper"`` (or None), a ``tuned_params.json`` (:func:`diffscale.params.read_tuned`; its
     control mode and rate must be the scenario's) or a law TOML (:func:`diffscale.config.load_law`).
     Returns (law, info); a delay-aware document puts its α(N) table in ``info["alpha_by_delay"]``."""
@@ -142,7 +171,7 @@ def resolve_law(spec: str | None, scenario: ScenarioConfig, seed: int, *, calibr
     from .params import read_tuned
     if spec in (None, "paper"):
         return paper_law(scenario, seed, calibration_episodes=calibration_episodes, chunk_size=chunk_size,
-                         progress=progress)
+                         progress=progress, cache_dir=cache_dir)
     info = {"params_file": str(spec)}
     if not str(spec).endswith(".json"):
         return load_law(spec), info
@@ -157,25 +186,33 @@ def resolve_law(spec: str | None, scenario: ScenarioConfig, seed: int, *, calibr
 
 
 def run_to_dir(out, scenario: ScenarioConfig, law: LawConfig, *, episodes: int, seed: int, chunk_size: int = 512,
-               law_info: dict | None = None, argv: list[str] | None = None, progress_factory=None) -> dict:
+               law_info: dict | None = None, argv: list[str] | None = None, progress_factory=None,
+               started_at: float | None = None, n_traces: int = 8) -> dict:
     """Evaluate ``episodes`` episodes in resumable chunks and write ``out``.
 
     ``out`` receives ``episodes.csv``, ``summary.json``, figures, ``report.html``, ``config.json`` and
     ``provenance.json``. Finished chunks are kept in ``out/chunks/`` (atomic ``.npz``), keyed by the
     config hash, so an interrupted run picks up where it stopped; same seed, same numbers.
+    ``started_at`` (``time.time()`` when the job began, e.g. before the α calibration) makes ``wall_s`` the
+    whole invocation's; ``n_traces`` episodes are recorded tick by tick for Fig. 6 and Fig. 9.
     """
+    import logging
     import time
     from io import BytesIO
     from pathlib import Path
     from . import io as dio
     from .config import to_dict
+    log = logging.getLogger(__name__)
     out = Path(out)
+    t0 = time.time()
+    started_at = t0 if started_at is None else started_at
     config = {"scenarios": scenario.to_dict(), "law": to_dict(law), "episodes": episodes, "seed": seed,
-              "chunk_size": chunk_size, "law_info": law_info or {}}
+              "chunk_size": chunk_size, "law_info": {k: v for k, v in (law_info or {}).items()
+                                                     if k != "calibration_wall_s"}}
     key = dio.config_hash(config)
     chunk_dir = out / "chunks"
     chunk_dir.mkdir(parents=True, exist_ok=True)
-    parts, t0, done_new = [], time.time(), 0
+    parts, done_new = [], 0
     bar = progress_factory(episodes) if progress_factory else None
     for lo in range(0, episodes, chunk_size):
         n = min(chunk_size, episodes - lo)
@@ -197,18 +234,28 @@ def run_to_dir(out, scenario: ScenarioConfig, law: LawConfig, *, episodes: int, 
     elapsed = time.time() - t0
     ep = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
     summary = summarize(ep)
-    summary.update({"episodes_per_s": done_new / elapsed if done_new else None, "wall_s": elapsed,
+    summary.update({"episodes_per_s": done_new / elapsed if done_new else None, "episodes_wall_s": elapsed,
                     "alpha_used": law.alpha, "alpha_model": "delay" if (law_info or {}).get("alpha_by_delay") else "constant",
                     **{k: v for k, v in (law_info or {}).items() if k not in ("params_file", "alpha_by_delay")}})
-    # one episode's time evolution for Fig. 6 (the first episode of the stream)
+    # the first n_traces episodes of the stream, tick by tick: Fig. 6 (episode 0) and Fig. 9 (VO error by distance)
+    t1 = time.time()
+    log.info("recording %d episodes tick by tick for Fig. 6 and Fig. 9 ...", n_traces)
     from . import rollout, scenarios as scn
     env = rollout.make_env(scenario, law)
-    _, trace = rollout.run_batch(env, scn.sample(scenario, seed, 1), law, record=True)
-    trace = {k: np.asarray(v)[0] for k, v in trace.items()}
+    tr_ep = scn.sample(scenario, seed, n_traces)
+    _, tr = rollout.run_batch(env, tr_ep, law, record=True)
+    traces = {k: np.asarray(v) for k, v in tr.items()}
+    traces.update(delay_steps=np.asarray(tr_ep.delay_steps), scene_distance_m=np.asarray(tr_ep.scene_distance_m),
+                  scale=np.asarray(tr_ep.scale))
+    trace = {k: np.asarray(v)[0] for k, v in traces.items()}
+    summary["traces_wall_s"] = time.time() - t1
+    log.info("  recorded in %.1f s", summary["traces_wall_s"])
     dio.write_csv_atomic(out / "episodes.csv", ep)
-    dio.write_json_atomic(out / "summary.json", summary)
     prov = dio.write_resolved_config(out, config, argv)
+    summary["wall_s"] = time.time() - started_at
     from .report import write_montecarlo_report
     write_montecarlo_report(out, ep, summary, trace, law, scenario, meta={"git_rev": prov["git_rev"],
-                                                                          "config_hash": prov["config_hash"]})
+                                                                          "config_hash": prov["config_hash"]},
+                            law_info=law_info, traces=traces)
+    dio.write_json_atomic(out / "summary.json", summary)
     return summary

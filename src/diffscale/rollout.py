@@ -196,7 +196,8 @@ def env_step(env: Env, ep: EpisodeParams, lp: L.LawParams, s: EnvState, record: 
     trace = None
     if record:
         trace = dict(t_s=s.tick * dt, z_m=z, vz_mps=qvel[2], x_m=qpos[0], y_m=qpos[1], k=cmd.k, d=cmd.d,
-                     phase=cmd.phase, u_z=cmd.u_z, scale_est=s.law.scale_est, vz_vo=v_vo[2], valid=valid)
+                     phase=cmd.phase, u_z=cmd.u_z, scale_est=s.law.scale_est, vz_vo=v_vo[2], valid=valid,
+                     scale_t=lam_t)
     return new, trace
 
 
