@@ -2,3 +2,65 @@ import os
 
 os.environ.setdefault("MPLBACKEND", "Agg")
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
+
+
+import shutil  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import pytest  # noqa: E402
+
+
+@pytest.fixture(scope="session")
+def browser():
+    """Headless Chromium for the report tests. Missing: the tests skip, or fail where
+    ``DIFFSCALE_REQUIRE_BROWSER=1`` (CI installs Chromium and sets it, so a report check never skips silently)."""
+    from diffscale.report_check import find_chromium
+    exe = find_chromium()
+    if exe is None:
+        msg = "no Chromium (apt-get install chromium, or set DIFFSCALE_CHROMIUM)"
+        if os.environ.get("DIFFSCALE_REQUIRE_BROWSER") == "1":
+            pytest.fail(msg + " but DIFFSCALE_REQUIRE_BROWSER=1")
+        pytest.skip(msg)
+    return exe
+
+
+@pytest.fixture
+def open_in_browser(browser, tmp_path):
+    """``open_in_browser(report, name)``: the report in headless Chromium; returns the check result (see
+    :func:`diffscale.report_check.check_report`) with a full-page screenshot in the test's folder
+    (``name.png``; also copied to ``$DIFFSCALE_SCREENSHOT_DIR`` when set)."""
+    from diffscale.report_check import check_report
+
+    def run(report, name: str) -> dict:
+        shot = tmp_path / f"{name}.png"
+        res = check_report(report, screenshot=shot, chromium=browser)
+        res["screenshot"] = shot
+        if os.environ.get("DIFFSCALE_SCREENSHOT_DIR"):
+            d = Path(os.environ["DIFFSCALE_SCREENSHOT_DIR"])
+            d.mkdir(parents=True, exist_ok=True)
+            shutil.copy(shot, d / shot.name)
+        return res
+    return run
+
+
+def assert_clean(res: dict) -> None:
+    """A report as a reader sees it: every image loaded, with alt text, and no console error."""
+    assert res["images"], "no images on the page"
+    assert not res["broken_images"], res["broken_images"]
+    assert not res["missing_alt"], res["missing_alt"]
+    assert not res["console_errors"], res["console_errors"]
+    assert res["screenshot"].stat().st_size > 20_000
+
+
+@pytest.fixture(scope="session")
+def mc_run(tmp_path_factory):
+    """A small Monte-Carlo run of the paper law (calibrated α, cached) with its report: shared by the report
+    tests and the browser test. Short windows so that its few episodes give a real Fig. 7."""
+    from diffscale import montecarlo
+    from diffscale.config import LawConfig, ScenarioConfig
+    law0 = LawConfig(window_samples=10, n_windows=2, n_windows_stable=2, timeout_s=11.0, max_step_ratio=0.3)
+    sc = ScenarioConfig(duration_s=12.0, scale=(0.5, 3.0))
+    out = tmp_path_factory.mktemp("mc")
+    law, info = montecarlo.paper_law(sc, 5, calibration_episodes=16, base=law0, cache_dir=out / "chunks")
+    summary = montecarlo.run_to_dir(out, sc, law, episodes=24, seed=5, chunk_size=16, law_info=info, n_traces=3)
+    return {"out": out, "law": law, "info": info, "summary": summary, "scenario": sc, "base": law0}

@@ -15,17 +15,13 @@ from diffscale import montecarlo, report  # noqa: E402
 from diffscale.config import LawConfig, ScenarioConfig  # noqa: E402
 from diffscale.io import read_csv  # noqa: E402
 
-# short windows: estimates within a few seconds, so a small run has a real Fig. 7
-LAW = LawConfig(window_samples=10, n_windows=2, n_windows_stable=2, timeout_s=11.0, max_step_ratio=0.3)
+LAW = LawConfig(window_samples=10, n_windows=2, n_windows_stable=2, timeout_s=11.0, max_step_ratio=0.3)   # = mc_run's
 SC = ScenarioConfig(duration_s=12.0, scale=(0.5, 3.0))
 
 
 @pytest.fixture(scope="module")
-def run(tmp_path_factory):
-    out = tmp_path_factory.mktemp("mc")
-    law, info = montecarlo.paper_law(SC, 5, calibration_episodes=16, base=LAW, cache_dir=out / "chunks")
-    summary = montecarlo.run_to_dir(out, SC, law, episodes=24, seed=5, chunk_size=16, law_info=info, n_traces=3)
-    return out, law, info, summary
+def run(mc_run):
+    return mc_run["out"], mc_run["law"], mc_run["info"], mc_run["summary"]
 
 
 def test_fig7_numbers_equal_a_fit_recomputed_from_episodes_csv(run):
@@ -136,3 +132,25 @@ def test_resumed_run_reuses_the_calibration(run, monkeypatch):
     law2, info2 = montecarlo.paper_law(SC, 5, calibration_episodes=16, base=LAW, cache_dir=out / "chunks")
     assert law2 == law and info2["calibration_wall_s"] == 0.0
     assert info2["calibration_alpha_fit"] == info["calibration_alpha_fit"]
+
+
+def test_report_in_a_browser_and_a_broken_one_fails(run, open_in_browser, tmp_path):
+    """Headless Chromium: every figure of the report loads; the same page with one figure missing and one
+    corrupt data URI is caught (the check can fail)."""
+    from conftest import assert_clean
+    out = run[0]
+    assert_clean(open_in_browser(out / "report.html", "montecarlo_report"))
+    page = (out / "report.html").read_text()
+    first = re.search(r"<img src='data:image/png;base64,[^']+'", page).group(0)
+    broken = page.replace(first, "<img src='fig_not_there.png'", 1)
+    second = re.findall(r"data:image/png;base64,[^']+'", broken)[0]
+    broken = broken.replace(second, "data:image/png;base64,iVBORw0KGgoAAAA'", 1)     # a truncated PNG
+    (tmp_path / "broken").mkdir()
+    (tmp_path / "broken" / "report.html").write_text(broken)
+    res = open_in_browser(tmp_path / "broken" / "report.html", "broken_report")
+    assert not res["ok"]
+    assert len(res["broken_images"]) == 2, res["broken_images"]
+    assert any("fig_not_there.png" in i["src"] for i in res["broken_images"])
+    assert any("ERR_FILE_NOT_FOUND" in e for e in res["console_errors"]), res["console_errors"]
+    with pytest.raises(AssertionError):
+        assert_clean(res)

@@ -207,7 +207,7 @@ def vo_error_plot(errors: list[tuple[float, np.ndarray]]):
     bins = np.linspace(-lim, lim, 61) if lim > 0 else 61
     for i, (d, e) in enumerate(sorted(errors, key=lambda x: x[0])):
         ax.hist(e, bins=bins, histtype="step", density=True, color=f"C{i % 10}",
-                label=f"d = {d:.2f} m: mean {e.mean():+.4f}, std {e.std():.4f} m/s (n = {len(e)})")
+                label=f"d = {d:.3f} m: mean {e.mean():+.4f}, std {e.std():.4f} m/s (n = {len(e)})")
     ax.set_xlabel("metric VO velocity error λ·V_z^v − V_z [m/s]")
     ax.set_ylabel("probability density [1/(m/s)]")
     ax.legend(fontsize=7)
