@@ -635,7 +635,7 @@ def write_outputs(res: dict, out: Path, *, config: dict, argv) -> dict:
     prov = provenance(config, argv)
     text = profile_toml(res, git_rev=prov["git_rev"], created=prov["created"],
                         position_noise=config.get("profile_position_noise", "measured"))
-    import tomllib
+    from diffscale.config import tomllib                   # tomli on Python 3.10
     try:
         tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:                    # a bug here must not leave a broken profile

@@ -27,7 +27,10 @@ Fit (method of moments on the vertical axis, the one the estimator closes its lo
 from __future__ import annotations
 
 import math
-import tomllib
+try:
+    import tomllib
+except ModuleNotFoundError:          # Python 3.10: the same parser as the tomli package
+    import tomli as tomllib
 from pathlib import Path
 
 import numpy as np

@@ -16,7 +16,10 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import tomllib
+try:
+    import tomllib
+except ModuleNotFoundError:          # Python 3.10: the same parser as the tomli package
+    import tomli as tomllib
 from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any, Mapping

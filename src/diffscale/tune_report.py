@@ -15,17 +15,24 @@ import numpy as np
 
 from . import io as dio
 
+# units of the tuned parameters (thrust mode; velocity mode: D_thr in m/s, alpha in 1/s)
+PARAM_UNITS = {"d_thr": "m/s²", "p_gain": "–", "alpha": "N·s/m", "alpha_factor": "–", "k0": "N·s / VO unit",
+               "decrease_rate_per_s": "1/s"}
+
 METHOD_LABEL = {"paper": "paper defaults (D_thr 1.5, α regression)",
                 "paper_delay": "paper defaults + α(N) (alpha_factor by regression)", "random": "random search",
                 "cma": "CMA-ES", "gradient": "gradient (surrogate, optax)"}
 
 
-def _png(fig) -> str:
+def _png(fig, alt: str, caption: str = "") -> str:
+    """The figure as an embedded PNG with alt text and a caption."""
     import matplotlib.pyplot as plt
     buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
+    fig.savefig(buf, format="png", dpi=100, bbox_inches="tight")
     plt.close(fig)
-    return "<img src='data:image/png;base64," + base64.b64encode(buf.getvalue()).decode() + "'/>"
+    return ("<figure><img src='data:image/png;base64," + base64.b64encode(buf.getvalue()).decode()
+            + f"' alt='{html.escape(alt, quote=True)}' style='max-width:100%'/>"
+            + (f"<figcaption>{caption}</figcaption>" if caption else "") + "</figure>")
 
 
 def loss_figure(result: dict):
@@ -43,15 +50,16 @@ def loss_figure(result: dict):
         tr = result["res"]["cma"]["trace"]
         per = result["config"]["tune"]["baseline_episodes"] * result["config"]["tune"]["cma_popsize"]
         ax[0].plot([t["gen"] * per for t in tr], [t["best_f"] for t in tr], "^:", label="CMA-ES: generation best (hard)")
-    ax[0].set_xlabel("training episodes used")
-    ax[0].set_ylabel("objective J")
+    ax[0].set_xlabel("training episodes used [episodes]")
+    ax[0].set_ylabel("objective J [–]")
     ax[0].set_yscale("log")
     ax[0].legend(fontsize=8)
     if h:
         ax[1].plot([r["iteration"] for r in h], [r["temperature"] for r in h], label="temperature τ")
         ax[1].plot([r["iteration"] for r in h], [r["grad_norm"] for r in h], label="|grad|")
         ax[1].set_yscale("log")
-        ax[1].set_xlabel("iteration")
+        ax[1].set_xlabel("iteration [–]")
+        ax[1].set_ylabel("τ, |∇J| in log-parameter space [–]")
         ax[1].legend(fontsize=8)
     return fig
 
@@ -72,8 +80,10 @@ def params_figure(result: dict):
             if k in result["res"]:
                 ax.axhline(float(np.exp(result["res"][k]["theta"][i])), color=sty[0], ls=sty[1:], label=k)
         factor = n == "alpha_factor" or (n == "alpha" and sp.alpha_model == "delay")
-        ax.set_title("alpha_factor (α(N) = alpha_factor·α_0(N))" if factor else n, fontsize=9)
-        ax.set_xlabel("iteration")
+        unit = PARAM_UNITS.get("alpha_factor" if factor else n, "")
+        ax.set_title(("alpha_factor (α(N) = alpha_factor·α_0(N))" if factor else n) + (f" [{unit}]" if unit else ""),
+                     fontsize=9)
+        ax.set_xlabel("iteration [–]")
         ax.set_yscale("log")
     axs[0].legend(fontsize=7)
     fig.tight_layout()
@@ -90,7 +100,7 @@ def error_figure(result: dict):
     for j, m in enumerate(methods):
         t = tests[m]
         ok = t["estimated"].astype(bool) & np.isfinite(t["scale_error"])
-        e = np.abs(t["scale_error"])
+        e = 100 * np.abs(t["scale_error"])
         dd = np.asarray(t["delay_steps"]).astype(int)
         data = [e[ok & (dd == d)] for d in delays]
         pos = np.arange(len(delays)) * 3 + j
@@ -102,12 +112,12 @@ def error_figure(result: dict):
         ax[1].boxplot(data, positions=pos, widths=0.8, showfliers=False, patch_artist=True,
                       boxprops=dict(facecolor=("C0" if m == "paper" else "C1"), alpha=0.6))
     ax[0].set_xticks(np.arange(len(delays)) * 3 + 0.5, [str(d) for d in delays])
-    ax[0].set_xlabel("delay N (samples)")
+    ax[0].set_xlabel("delay N [control ticks]")
     ax[1].set_xticks(np.arange(len(bands)) * 3 + 0.5, [f"{a}-{b}" for a, b in bands])
-    ax[1].set_xlabel("scene distance (m)")
+    ax[1].set_xlabel("scene distance [m]")
     for a in ax:
-        a.set_ylabel("|scale error|")
-        a.axhline(0.05, color="k", lw=0.8, ls=":")
+        a.set_ylabel("|scale error| [%]")
+        a.axhline(5.0, color="k", lw=0.8, ls=":")
     ax[0].set_title("blue: paper defaults, orange: tuned (test episodes, hard law)", fontsize=9)
     return fig
 
@@ -121,11 +131,16 @@ def alpha_figure(result: dict):
         ok = t["estimated"].astype(bool) & np.isfinite(t["scale_error"])
         dd = np.asarray(t["delay_steps"]).astype(int)
         ds = sorted(set(dd.tolist()))
-        med = [np.median(np.abs(t["scale_error"][ok & (dd == d)])) if (ok & (dd == d)).any() else np.nan
+        med = [100 * np.median(np.abs(t["scale_error"][ok & (dd == d)])) if (ok & (dd == d)).any() else np.nan
                for d in ds]
+        n = [int((ok & (dd == d)).sum()) for d in ds]
         ax.plot(ds, med, "o-", color=c, label=f"{k} α")
-    ax.set_xlabel("delay N (samples)")
-    ax.set_ylabel("median |scale error|")
+        for x, y, m in zip(ds, med, n):
+            if np.isfinite(y):
+                ax.annotate(f"n={m}", (x, y), textcoords="offset points", xytext=(0, 5), ha="center", fontsize=7,
+                            color=c)
+    ax.set_xlabel("delay N [control ticks]")
+    ax.set_ylabel("median |scale error| [%]")
     ax.set_yscale("log")
     ax.legend()
     return fig
@@ -190,7 +205,8 @@ def band_table(summaries: dict) -> str:
                                           for b in summaries["paper"]["distance_bands"]) + "</tr>"]
     for k, s in summaries.items():
         rows.append(f"<tr><td>{METHOD_LABEL[k]}</td>" + "".join(
-            f"<td>{_fmt(b['median_abs_scale_error'], True)} (fail {_fmt(b['failure_rate'], True)})</td>"
+            f"<td>{_fmt(b['median_abs_scale_error'], True)} (fail {_fmt(b['failure_rate'], True)}"
+            + (f", n = {b['episodes']}" if "episodes" in b else "") + ")</td>"
             for b in s["distance_bands"]) + "</tr>")
     return "<table border=1 cellspacing=0 cellpadding=3>" + "".join(rows) + "</table>"
 
@@ -202,7 +218,9 @@ def write_report(out, result: dict) -> Path:
     s = result["summaries"]
     tc = result["config"]["tune"]
     t = result["timings"]
-    parts = ["<html><head><meta charset='utf-8'><title>diffscale tuning</title></head><body>",
+    parts = ["<!doctype html><html lang='en'><head><meta charset='utf-8'><title>diffscale tuning</title>"
+             "<style>body{font-family:sans-serif;max-width:1100px;margin:2em auto;line-height:1.4}"
+             "figcaption{font-size:0.9em;color:#333}td,th{text-align:right}</style></head><body>",
              "<h1>Tuning D_thr, P, α (diffscale)</h1>",
              f"<p>git {html.escape(result['provenance']['git_rev'])}, config {result['provenance']['config_hash']}, "
              f"created {result['provenance']['created']}. Devices: {html.escape(', '.join(t['devices']))}. "
@@ -213,10 +231,28 @@ def write_report(out, result: dict) -> Path:
              f"selection on {tc['val_episodes']} validation episodes, test on {tc['test_episodes']} held-out "
              f"episodes of {tc['eval_duration_s']:g} s (hard law, disjoint seeds).</p>",
              "<h2>Baselines at equal rollout budget (test episodes, hard law)</h2>", baseline_table(s),
-             "<h2>Median |scale error| per scene distance</h2>", band_table(s),
-             "<h2>Loss curves</h2>", _png(loss_figure(result)),
-             "<h2>Parameter trajectories</h2>", _png(params_figure(result)),
-             "<h2>Scale-error distributions before/after</h2>", _png(error_figure(result))]
+             "<p>Errors are |λ̂/λ − 1| in percent over the test episodes that gave an estimate; failures (no "
+             "estimate, crash, NaN) in percent of all test episodes; J is the hard objective (dimensionless).</p>",
+             "<h2>Median |scale error| per scene distance (thesis per-band table)</h2>", band_table(s),
+             "<h2>Loss curves</h2>", _png(loss_figure(result),
+                                           "Objective J against the training episodes used, log scale, for the gradient "
+                                           "and CMA-ES; temperature and gradient norm per iteration.",
+                                           "Left: the gradient's soft training loss and hard validation objective, "
+                                           "CMA-ES's best per generation, against the training episodes used. Right: "
+                                           "the surrogate's temperature τ and the gradient norm per iteration."),
+             "<h2>Parameter trajectories</h2>", _png(params_figure(result),
+                                                      "One small plot per tuned parameter showing its value per "
+                                                      "gradient iteration, with the random-search and CMA-ES results as "
+                                                      "horizontal lines.",
+                                                      "Tuned parameters per gradient iteration (log scale); dashed: "
+                                                      "CMA-ES's, dotted: random search's final value."),
+             "<h2>Scale-error distributions before/after (thesis Fig. 8)</h2>", _png(
+                 error_figure(result),
+                 "Box plots of the absolute scale error in percent per delay and per scene-distance band, paper "
+                 "defaults in blue and the tuned law in orange.",
+                 "|scale error| of the held-out test episodes (hard law) per delay and per scene-distance band, paper "
+                 "defaults (blue) against the gradient-tuned law (orange); boxes: quartiles, whiskers 1.5 IQR, outliers "
+                 "hidden; dotted: 5 %.")]
     a = result.get("alpha_models")
     if a is not None:
         from .montecarlo import summarize
@@ -233,7 +269,11 @@ def write_report(out, result: dict) -> Path:
                   f"<td>{_fmt(sc['p90_abs_scale_error'], True)}</td><td>{_fmt(sc['failure_rate'], True)}</td></tr>"
                   f"<tr><td>delay-aware</td><td>{_fmt(sd['median_abs_scale_error'], True)}</td>"
                   f"<td>{_fmt(sd['p90_abs_scale_error'], True)}</td><td>{_fmt(sd['failure_rate'], True)}</td></tr>"
-                  "</table>", _png(alpha_figure(result))]
+                  "</table>", _png(alpha_figure(result),
+                                   "Median absolute scale error in percent per delay for one constant alpha and the "
+                                   "delay-aware alpha, log scale.",
+                                   "Median |scale error| per delay N (n = valid episodes per point), constant α against "
+                                   "α(N).")]
     parts += ["<h2>Markdown (README)</h2><pre>", html.escape(markdown_table(s)), "</pre></body></html>"]
     path = out / "report.html"
     dio.write_text_atomic(path, "\n".join(parts))

@@ -118,6 +118,8 @@ def test_freeze_cli(tmp_path):
 @pytest.mark.parametrize("case", ["corrupted", "mismatched_rate", "mismatched_mode"])
 def test_fly_refuses_to_arm(tmp_path, frozen, case):
     args = ["--artifact", str(frozen)]
+    if case != "corrupted":      # the preflight against a vehicle: the SITL one needs MuJoCo ([sim], not [deploy])
+        pytest.importorskip("mujoco")
     if case == "corrupted":
         _edit(frozen, lambda o: o["law"].__setitem__("k0", 3.0), rehash=False)
         expect = "does not match the content"

@@ -46,6 +46,7 @@ def _inputs(n_seq=120, n_t=400, seed=0):
 
 
 def test_runtime_matches_jax_law(tmp_path):
+    pytest.importorskip("jax", reason="the parity reference is the study's JAX law ([sim]); .[deploy] has no JAX")
     art = _parity_artifact()
     static = law_static(art)
     pos, vel, valid, params = _inputs()
