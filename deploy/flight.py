@@ -196,6 +196,8 @@ class Flight:
             self.vehicle.set_offboard()
             self.est.reset(s.pos)
             self.t_offboard = t
+            log.info("take-over at t = %.2f s flight time (every t = below is flight time; the law's t_est_s "
+                     "counts from here)", t)
             self._set_mode("adapt")
         elif t - self._t_init0 > self.cfg.vo_init_timeout_s:
             raise PreflightError(f"VO not initialized {self.cfg.vo_init_timeout_s} s after the sway began "
@@ -253,8 +255,8 @@ class Flight:
         self._rtf_hover_end = t + self.cfg.rtf_hover_s
         ph = PHASE_NAMES[self.est.phase]
         if self.est.estimated:
-            self._event("estimate", f"scale {self.est.scale:.5g} m/VO after {self.est.t_est_s:.2f} s "
-                                    f"(k_cr {self.est.k_cr:.4g}) -> RTF")
+            self._event("estimate", f"scale {self.est.scale:.5g} m/VO (k_cr {self.est.k_cr:.4g}), "
+                                    f"{self.est.t_est_s:.2f} s after the take-over -> RTF")
         else:
             self._event("estimate_failed", f"phase {ph}: no estimate within the law's timeout; RTF on λ' "
                                            f"{self.est.scale:.5g} then land", failsafe=True)
@@ -367,7 +369,7 @@ class Flight:
                  events=[ev.as_dict() for ev in self.events],
                  landed=bool(self.st.landed) if self.st is not None else False,
                  wall_time_s=time.monotonic() - self._wall0,
-                 sim_time_s=(self.st.t_s if self.st is not None else 0.0),
+                 sim_time_s=(self.st.t_s if self.st is not None else 0.0), t_takeover_s=self.t_offboard,
                  peak_oscillation_m=self.safety.peak_amp_m)
         if est.state is not None:
             s.update(phase=PHASE_NAMES[est.phase], estimated=est.estimated,

@@ -140,8 +140,8 @@ class Estimator:
             clamped.append("gain")
         if not was_rtf and new.phase >= L.DONE:
             self._rtf_base = (np.asarray(new.xy_ref, float).copy(), float(new.z_hold))
-            log.info("RTF: phase %s, scale %.4g m/VO at t = %.2f s (k_cr %.4g)", PHASE_NAMES[int(new.phase)],
-                     float(new.scale_est), float(new.t_s), 0.5 * float(new.k_up + new.k_down))
+            log.info("RTF: phase %s, scale %.4g m/VO (k_cr %.4g), %.2f s after the take-over", PHASE_NAMES[int(new.phase)],
+                     float(new.scale_est), 0.5 * float(new.k_up + new.k_down), float(new.t_s))
         self.state = new
         u_z = float(cmd.u_z)
         a_xy = np.asarray(cmd.a_xy, float)

@@ -43,13 +43,19 @@ def open_in_browser(browser, tmp_path):
     return run
 
 
-def assert_clean(res: dict) -> None:
+def _assert_clean(res: dict) -> None:
     """A report as a reader sees it: every image loaded, with alt text, and no console error."""
     assert res["images"], "no images on the page"
     assert not res["broken_images"], res["broken_images"]
     assert not res["missing_alt"], res["missing_alt"]
     assert not res["console_errors"], res["console_errors"]
     assert res["screenshot"].stat().st_size > 20_000
+
+
+@pytest.fixture
+def assert_clean():
+    """``assert_clean(result)`` of :func:`open_in_browser`: every image loaded, alt text, no console error."""
+    return _assert_clean
 
 
 @pytest.fixture(scope="session")

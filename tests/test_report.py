@@ -134,10 +134,9 @@ def test_resumed_run_reuses_the_calibration(run, monkeypatch):
     assert info2["calibration_alpha_fit"] == info["calibration_alpha_fit"]
 
 
-def test_report_in_a_browser_and_a_broken_one_fails(run, open_in_browser, tmp_path):
+def test_report_in_a_browser_and_a_broken_one_fails(run, open_in_browser, assert_clean, tmp_path):
     """Headless Chromium: every figure of the report loads; the same page with one figure missing and one
     corrupt data URI is caught (the check can fail)."""
-    from conftest import assert_clean
     out = run[0]
     assert_clean(open_in_browser(out / "report.html", "montecarlo_report"))
     page = (out / "report.html").read_text()

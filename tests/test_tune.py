@@ -117,8 +117,22 @@ def _read_history(out):
     return read_csv(Path(out) / "history.csv")
 
 
-def test_resume_after_interrupt_gives_the_same_run(tmp_path):
-    ref = tune.run(SC, TC, tmp_path / "ref", base=LAW, progress=False, log=lambda s: None, report=False)
+@pytest.fixture(scope="module")
+def ref_run(tmp_path_factory):
+    """One uninterrupted tiny tuning run with its report (the resume test's reference, the browser test's page)."""
+    out = tmp_path_factory.mktemp("tune_ref")
+    return out, tune.run(SC, TC, out, base=LAW, progress=False, log=lambda s: None, report=True)
+
+
+def test_tuning_report_in_a_browser(ref_run, open_in_browser, assert_clean):
+    out, _ = ref_run
+    res = open_in_browser(out / "report.html", "tuning_report")
+    assert_clean(res)
+    assert len(res["images"]) == 3             # loss curves, parameters, error distributions (no α comparison here)
+
+
+def test_resume_after_interrupt_gives_the_same_run(tmp_path, ref_run):
+    ref_dir, ref = ref_run
     with pytest.raises(KeyboardInterrupt):
         tune.run(SC, TC, tmp_path / "cut", base=LAW, progress=False, stop_after=2, log=lambda s: None,
                  report=False)
@@ -129,7 +143,7 @@ def test_resume_after_interrupt_gives_the_same_run(tmp_path):
     res = tune.run(SC, TC, tmp_path / "cut", base=LAW, resume=True, progress=False, log=lambda s: None,
                    report=False)
     np.testing.assert_array_equal(res["res"]["gradient"]["theta"], ref["res"]["gradient"]["theta"])
-    h_ref, h_cut = _read_history(tmp_path / "ref"), _read_history(tmp_path / "cut")
+    h_ref, h_cut = _read_history(ref_dir), _read_history(tmp_path / "cut")
     for k in ("loss_soft", "d_thr", "alpha", "val_hard"):
         np.testing.assert_array_equal(h_cut[k], h_ref[k])
     # tuned_params.json loads as a LawConfig with the tuned values and carries held-out metrics
