@@ -66,19 +66,22 @@ def mavlink_vehicle(args, art, control: str):
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from diffscale.cli import HelpFormatter
     ap = argparse.ArgumentParser(prog="deploy/fly.py", description=__doc__.split("\n\n")[0],
-                                 formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__.split("\n\n", 1)[1])
+                                 formatter_class=HelpFormatter,
+                                 epilog=__doc__.split("\n\n", 1)[1].replace("::", ":"))    # no RST in --help
     ap.add_argument("--artifact", default=None,
                     help="frozen estimator artifact (deploy.freeze); default deploy/estimator_sitl.json with "
                          "--vehicle sim or --camera sim, else deploy/estimator_default.json")
-    ap.add_argument("--vehicle", choices=("sim", "mavlink"), default="sim")
+    ap.add_argument("--vehicle", choices=("sim", "mavlink"), default="sim",
+                    help="sim: the SITL (CPU MuJoCo, rendered wall, real VO); mavlink: a flight controller")
     ap.add_argument("--connect", default="udpout:127.0.0.1:14560", help="pymavlink URL (mavlink vehicle)")
     ap.add_argument("--autopilot", choices=("px4", "ardupilot"), default="px4",
                     help="mode names: PX4 OFFBOARD / ArduPilot GUIDED_NOGPS")
     ap.add_argument("--lockstep", action="store_true",
                     help="mavlink: one tick per autopilot reply (loopback/SITL autopilots), not wall-clock paced")
     ap.add_argument("--vehicle-control", choices=("thrust", "velocity"), default=None,
-                    help="what the vehicle accepts (default thrust); preflight refuses an artifact of another mode")
+                    help="what the vehicle accepts (default: thrust); preflight refuses an artifact of another mode")
     ap.add_argument("--vehicle-mass-kg", type=float, default=None, help="mavlink: vehicle mass for the preflight")
     ap.add_argument("--rate-hz", type=float, default=100.0, help="control/camera loop rate (must equal the artifact's)")
     ap.add_argument("--camera", default=None, help="device index, GStreamer pipeline, video file, or 'sim'")
@@ -90,26 +93,26 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--duration-s", type=float, default=60.0, help="max adaptation + RTF time after take-over, s")
     ap.add_argument("--rtf-hover-s", type=float, default=8.0, help="RTF hover after the estimate, s")
     ap.add_argument("--waypoints", type=_waypoints, default=(), help="RTF waypoints 'x,y,z;x,y,z' metres from hold")
-    ap.add_argument("--waypoint-hold-s", type=float, default=4.0)
+    ap.add_argument("--waypoint-hold-s", type=float, default=4.0, help="hold at each RTF waypoint, s")
     ap.add_argument("--send-vision", action="store_true", help="after the estimate, send scaled VISION_POSITION_ESTIMATE")
     ap.add_argument("--sim-scale", type=float, default=1.0, help="SITL: true world/VO scale λ, m per VO unit")
     ap.add_argument("--sim-scene-distance-m", type=float, default=4.0, help="SITL: distance to the textured wall, m")
-    ap.add_argument("--sim-image-px", type=_pair, default=(320, 240), help="SITL camera size WxH (default 320x240)")
+    ap.add_argument("--sim-image-px", type=_pair, default=(320, 240), help="SITL camera size WxH (default: 320x240)")
     ap.add_argument("--sim-link-loss-at-s", type=float, default=None, help="SITL fault: link dies at this sim time")
     ap.add_argument("--sim-vo-blackout", type=_pair, default=None, help="SITL fault: camera dark 't0,t1' (sim s)")
     ap.add_argument("--sim-gust-mps", type=float, default=0.0, help="SITL: 1-sigma gust per axis (1-s process), m/s")
     ap.add_argument("--sim-wind-mps", type=_pair, default=(0.0, 0.0), help="SITL: constant wind 'east,north' m/s")
-    ap.add_argument("--sim-camera-fps", type=float, default=30.0, help="SITL camera frame rate, frames/s (default 30)")
+    ap.add_argument("--sim-camera-fps", type=float, default=30.0, help="SITL camera frame rate, frames/s")
     ap.add_argument("--sim-camera-latency-ms", type=float, default=50.0,
-                    help="SITL camera capture-to-companion latency, ms (default 50)")
+                    help="SITL camera capture-to-companion latency, ms")
     ap.add_argument("--sim-realism", choices=("on", "off"), default="on",
                     help="SITL effects the study does not model (deploy/vehicles/realism.py); off = the study's twin")
     for eff in EFFECTS:
         ap.add_argument(f"--sim-no-{eff.replace('_', '-')}", dest=f"sim_no_{eff}", action="store_true",
                         help=f"SITL: switch the {eff.replace('_', ' ')} effect off")
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--seed", type=int, default=0, help="SITL: seed of the vehicle, camera and VO noise")
     ap.add_argument("--log", default="runs/flight", help="log directory (flight_log.csv, events.jsonl, summary.json)")
-    ap.add_argument("-v", "--verbose", action="store_true")
+    ap.add_argument("-v", "--verbose", action="store_true", help="debug log output")
     return ap
 
 

@@ -114,7 +114,10 @@ def provisional_tuned(*, control: str = "thrust", rate_hz: float = 100.0, vehicl
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m deploy.freeze", description=__doc__.split("\n\n")[0])
+    from diffscale.cli import HelpFormatter
+    ap = argparse.ArgumentParser(prog="python -m deploy.freeze", formatter_class=HelpFormatter,
+                                 description="Freeze tuned_params.json (the tuning job's output, diffscale.params) into "
+                                             "a versioned, checksummed estimator artifact for deploy/fly.py.")
     ap.add_argument("tuned", nargs="?", help="tuned_params.json from the tuning job")
     ap.add_argument("--out", help="artifact path to write (e.g. estimator.json)")
     ap.add_argument("--hover-thrust-norm", type=float, default=None,
@@ -122,14 +125,15 @@ def main(argv=None) -> int:
     ap.add_argument("--limits", default=None, help="JSON object of limit overrides, e.g. '{\"geofence_radius_m\": 2}'")
     ap.add_argument("--write-provisional", metavar="TUNED_JSON", default=None,
                     help="write a PROVISIONAL tuned_params.json (defaults + theory α) and exit")
-    ap.add_argument("--control", default="thrust", choices=("thrust", "velocity"))
-    ap.add_argument("--rate-hz", type=float, default=100.0)
-    ap.add_argument("--vehicle", default="ardrone")
+    ap.add_argument("--control", default="thrust", choices=("thrust", "velocity"),
+                    help="provisional: the control mode the law is for")
+    ap.add_argument("--rate-hz", type=float, default=100.0, help="provisional: control rate, Hz")
+    ap.add_argument("--vehicle", default="ardrone", help="provisional: vehicle preset (diffscale.config)")
     ap.add_argument("--delay-steps", type=int, default=None,
                     help="the vehicle's VO-to-command delay in control ticks: picks α(N) of a delay-aware "
                          "tuning (default: its nominal delay); provisional: theory α at this delay (default 4)")
     ap.add_argument("--alpha", type=float, default=None, help="provisional: use this α instead of theory")
-    ap.add_argument("--alpha-note", default="", help="provisional: where --alpha came from")
+    ap.add_argument("--alpha-note", default="", help="provisional: where --alpha came from (default: none)")
     ap.add_argument("--metrics", default=None, help="provisional: JSON file of metrics to embed")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")

@@ -169,8 +169,11 @@ def write_flight_report(log_dir: str | Path, png: Path | None = None) -> Path:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m deploy.plot_log", description=__doc__.split("\n\n")[0],
-                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    from diffscale.cli import HelpFormatter
+    ap = argparse.ArgumentParser(prog="python -m deploy.plot_log",
+                                 description="Draw a flight log (LOGDIR/flight.png) and write its report "
+                                             "(LOGDIR/report.html); times are flight time.",
+                                 formatter_class=HelpFormatter)
     ap.add_argument("logdir", help="flight log folder (flight_log.csv, events.jsonl, summary.json)")
     ap.add_argument("--out", default=None, help="figure path (default: LOGDIR/flight.png)")
     ap.add_argument("--no-report", action="store_true", help="draw the figure only, no LOGDIR/report.html")

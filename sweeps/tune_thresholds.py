@@ -22,23 +22,29 @@ from pathlib import Path
 
 
 def parse_args(argv):
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    from diffscale.cli import HelpFormatter
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0], formatter_class=HelpFormatter)
     p.add_argument("--scenarios", help="scenario TOML (default: the embedded default distribution)")
     p.add_argument("--law", help="base law parameters (JSON/TOML; structural W, n, timeout... come from here); "
                                  "default: the [law] table of --scenarios, else LawConfig's defaults")
-    p.add_argument("--preset", choices=("cpu", "gpu"), default="cpu")
-    p.add_argument("--episodes", type=int, help="training episodes per gradient iteration")
-    p.add_argument("--iterations", type=int, help="gradient iterations")
-    p.add_argument("--test-episodes", type=int, help="held-out test episodes (hard law)")
-    p.add_argument("--val-episodes", type=int)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--out", default="runs/tune")
+    p.add_argument("--preset", choices=("cpu", "gpu"), default="cpu",
+                   help="cpu: about 15 min on 2 cores; gpu: thousands of episodes on one GPU")
+    p.add_argument("--episodes", type=int, help="training episodes per gradient iteration (default: the preset's, "
+                                                 "cpu 48, gpu 1024)")
+    p.add_argument("--iterations", type=int, help="gradient iterations (default: the preset's, cpu 24, gpu 30)")
+    p.add_argument("--test-episodes", type=int, help="held-out test episodes, hard law (default: the preset's, "
+                                                      "cpu 1024, gpu 4096)")
+    p.add_argument("--val-episodes", type=int, help="validation episodes that select each method's winner "
+                                                     "(default: the preset's)")
+    p.add_argument("--seed", type=int, default=0, help="seed of every episode stream (train/val/test disjoint)")
+    p.add_argument("--out", default="runs/tune", help="output folder")
     p.add_argument("--resume", action="store_true", help="continue an interrupted run in --out")
     p.add_argument("--alpha-model", choices=("constant", "delay"),
-                   help="α constant or α(N) = alpha_factor·α_0(N) (α_0: fixed-gain K_cr/λ)")
-    p.add_argument("--mode", choices=("soft", "st"), help="surrogate: smooth or straight-through")
+                   help="α constant or α(N) = alpha_factor·α_0(N) (α_0: fixed-gain K_cr/λ); default: the preset's")
+    p.add_argument("--mode", choices=("soft", "st"), help="surrogate: smooth or straight-through (default: the "
+                                                            "preset's)")
     p.add_argument("--no-compare-alpha", action="store_true", help="skip the α-model comparison")
-    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.add_argument("--jax-cache", default=os.environ.get("DIFFSCALE_JAX_CACHE", "~/.cache/diffscale/jax"),
                    help="persistent XLA compilation cache ('' disables)")
     return p.parse_args(argv)

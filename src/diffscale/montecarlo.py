@@ -239,17 +239,25 @@ def run_to_dir(out, scenario: ScenarioConfig, law: LawConfig, *, episodes: int, 
                     **{k: v for k, v in (law_info or {}).items() if k not in ("params_file", "alpha_by_delay")}})
     # the first n_traces episodes of the stream, tick by tick: Fig. 6 (episode 0) and Fig. 9 (VO error by distance)
     t1 = time.time()
-    log.info("recording %d episodes tick by tick for Fig. 6 and Fig. 9 ...", n_traces)
-    from . import rollout, scenarios as scn
-    env = rollout.make_env(scenario, law)
-    tr_ep = scn.sample(scenario, seed, n_traces)
-    _, tr = rollout.run_batch(env, tr_ep, law, record=True)
-    traces = {k: np.asarray(v) for k, v in tr.items()}
-    traces.update(delay_steps=np.asarray(tr_ep.delay_steps), scene_distance_m=np.asarray(tr_ep.scene_distance_m),
-                  scale=np.asarray(tr_ep.scale))
+    f = chunk_dir / f"{key}_traces_{n_traces}.npz"
+    if f.exists():
+        with np.load(f) as z:
+            traces = {k: z[k] for k in z.files}
+    else:
+        log.info("recording %d episodes tick by tick for Fig. 6 and Fig. 9 ...", n_traces)
+        from . import rollout, scenarios as scn
+        env = rollout.make_env(scenario, law)
+        tr_ep = scn.sample(scenario, seed, n_traces)
+        _, tr = rollout.run_batch(env, tr_ep, law, record=True)
+        traces = {k: np.asarray(v) for k, v in tr.items()}
+        traces.update(delay_steps=np.asarray(tr_ep.delay_steps), scene_distance_m=np.asarray(tr_ep.scene_distance_m),
+                      scale=np.asarray(tr_ep.scale))
+        buf = BytesIO()
+        np.savez(buf, **traces)
+        dio.write_bytes_atomic(f, buf.getvalue())
     trace = {k: np.asarray(v)[0] for k, v in traces.items()}
     summary["traces_wall_s"] = time.time() - t1
-    log.info("  recorded in %.1f s", summary["traces_wall_s"])
+    log.info("  traces: %.1f s", summary["traces_wall_s"])
     dio.write_csv_atomic(out / "episodes.csv", ep)
     prov = dio.write_resolved_config(out, config, argv)
     summary["wall_s"] = time.time() - started_at

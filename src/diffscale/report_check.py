@@ -218,8 +218,9 @@ def check_report(path: str | Path, *, screenshot: str | Path | None = None, widt
 
 
 def main(argv=None) -> int:
+    from diffscale.cli import HelpFormatter
     ap = argparse.ArgumentParser(prog="python -m diffscale.report_check", description=__doc__.split("\n\n")[0],
-                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                                 formatter_class=HelpFormatter)
     ap.add_argument("report", nargs="+", help="HTML report(s) to open")
     ap.add_argument("--screenshot", default=None,
                     help="PNG path of the full-page screenshot (several reports: a folder)")

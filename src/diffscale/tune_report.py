@@ -85,7 +85,8 @@ def params_figure(result: dict):
                      fontsize=9)
         ax.set_xlabel("iteration [–]")
         ax.set_yscale("log")
-    axs[0].legend(fontsize=7)
+    if axs[0].get_legend_handles_labels()[0]:
+        axs[0].legend(fontsize=7)
     fig.tight_layout()
     return fig
 
