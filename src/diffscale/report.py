@@ -399,8 +399,7 @@ def write_montecarlo_report(out: Path, ep: dict, summary: dict, trace: dict | No
     u = units(scenario.control)
     s = summary
     n_valid = s["valid_episodes"]
-    sections: list = [("Summary", unit_table(summary_rows(s, scenario.control))),
-                      ("Settings", settings_tables(scenario, law, law_info))]
+    sections: list = [("Summary", unit_table(summary_rows(s, scenario.control)))]
     if trace is not None:
         title = (f"episode 0: λ = {float(trace['scale']):.3g} m/VO, N = {int(trace['delay_steps'])} ticks, "
                  f"wall at {float(trace['scene_distance_m']):.2f} m") if "scale" in trace else ""
@@ -478,6 +477,7 @@ def write_montecarlo_report(out: Path, ep: dict, summary: dict, trace: dict | No
         f"VO (λ = 1, m = {veh.mass_kg:g} kg, T_s = {veh.ctrl_dt_s:g} s, N = {n_mid} ticks: the middle of the "
         f"scenario's delay range) as the gain K grows; K_cr = {locus.k_cr:.4g} {u['K']} where a pair crosses "
         f"the unit circle (diffscale.theory).")))
+    sections.append(("Settings", settings_tables(scenario, law, law_info)))
     for _, body in sections:
         if isinstance(body, Figure):
             from .io import write_bytes_atomic

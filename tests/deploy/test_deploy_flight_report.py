@@ -45,3 +45,15 @@ def test_one_time_base_flight_time_with_the_take_over_stated_once(flights):
     assert stamps and max(stamps) <= L["t_s"][-1] + 0.02
     assert sum("take-over at t = " in x for x in res["stderr"].splitlines()) == 1
     assert json.loads((log_dir / "summary.json").read_text())["t_takeover_s"] == s["t_takeover_s"]
+
+
+def test_flight_summary_keys_are_documented(flights):
+    """Every key a SITL flight's summary.json holds is in the README's output reference."""
+    import importlib.util
+    spec = importlib.util.spec_from_file_location("_outref", ROOT / "tests" / "test_output_reference.py")
+    ref = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(ref)
+    documented = set(ref.readme_names("flight summary.json"))
+    for name in ("sitl_lam1.1_d4.5", "mav_lam2_d5.5"):
+        keys = set(flights.get(name)["summary"])
+        assert keys <= documented, sorted(keys - documented)
