@@ -110,15 +110,17 @@ def test_fig9_vo_error_is_the_measurement_noise():
     """Without VO noise the error is zero (the delay alignment is right); with noise its spread is σ(d)."""
     from diffscale import rollout, scenarios
     law = LawConfig(alpha=10.0, timeout_s=4.0)
-    for sigma in (0.0, 0.05):
-        sc = ScenarioConfig(duration_s=5.0, vo_velocity_noise_mps=sigma, noise_distance_exponent=0.0,
-                            delay_steps=(4, 4), scale_drift_per_min=(0.5, 0.5))
-        ep = scenarios.sample(sc, 3, 2)
-        _, tr = rollout.run_batch(rollout.make_env(sc, law), ep, law, record=True)
+    sigma = 0.05
+    sc = ScenarioConfig(duration_s=5.0, vo_velocity_noise_mps=sigma, noise_distance_exponent=0.0,
+                        delay_steps=(4, 4), scale_drift_per_min=(0.5, 0.5))
+    env = rollout.make_env(sc, law)
+    noisy = scenarios.sample(sc, 3, 2)
+    for ep, s in ((scenarios.with_overrides(noisy, vel_sigma_mps=0.0), 0.0), (noisy, sigma)):   # one compile
+        _, tr = rollout.run_batch(env, ep, law, record=True)
         for i in range(2):
             e = report.vo_velocity_errors({k: np.asarray(v)[i] for k, v in tr.items()}, 4)
             assert len(e) > 400
-            if sigma == 0:
+            if s == 0:
                 assert np.max(np.abs(e)) < 1e-4, np.max(np.abs(e))
             else:
                 assert np.std(e) == pytest.approx(sigma, rel=0.12)
