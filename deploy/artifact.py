@@ -64,6 +64,7 @@ def law_units(control: str) -> dict:
         alpha = "1/s"
     return {"d_thr": d, "p_gain": "1", "alpha": alpha, "k0": k, "decrease_rate_per_s": "1/s",
             "window_samples": "samples", "n_windows": "1", "n_windows_stable": "1", "max_step_ratio": "1",
+            "k_up_weight": "1",
             "k_max": k, "timeout_s": "s", "xy_kp_per_s2": "1/s^2", "xy_kd_per_s": "1/s",
             "rtf_z_kp_per_s2": "1/s^2", "rtf_z_kd_per_s": "1/s", "rtf_z_kp_vel_per_s": "1/s",
             "rtf_settle_s": "s"}
@@ -122,8 +123,17 @@ def checksum(obj: Mapping) -> str:
     return hashlib.sha256(canonical_json({k: v for k, v in obj.items() if k != "sha256"})).hexdigest()
 
 
+#: law parameters added after artifacts were first frozen, with the value every older artifact's law used
+#: (an artifact without the key was frozen before the parameter existed and flies as it always did)
+LAW_ADDED_LATER = {"k_up_weight": 0.5}
+
+
 def _body(law: LawConfig, control, rate_hz, vehicle, limits, metrics, provenance, camera=None) -> dict:
-    obj = {"schema": SCHEMA, "schema_version": SCHEMA_VERSION, "law": to_dict(law), "units": law_units(control),
+    # a law parameter added later is written only where it differs from what older artifacts flew with, so
+    # they keep their checksum and round-trip (validate() reads the absent key as that value)
+    law_d = {k: v for k, v in to_dict(law).items() if not (k in LAW_ADDED_LATER and v == LAW_ADDED_LATER[k])}
+    units = {k: v for k, v in law_units(control).items() if k in law_d}
+    obj = {"schema": SCHEMA, "schema_version": SCHEMA_VERSION, "law": law_d, "units": units,
            "control": control, "rate_hz": float(rate_hz), "vehicle": dict(vehicle), "limits": dict(limits),
            "metrics": dict(metrics), "provenance": dict(provenance)}
     if camera is not None:             # absent (not null) when unknown: old artifacts keep their checksum
@@ -233,6 +243,7 @@ def _validate(obj: Any, path: str) -> Artifact:
     if not isinstance(law_raw, Mapping):
         raise ArtifactError(f"law = {law_raw!r}: expected a table")
     known = set(to_dict(LawConfig()))
+    law_raw = {**LAW_ADDED_LATER, **law_raw}
     missing = sorted(known - set(law_raw))
     if missing:
         raise ArtifactError(f"law.{missing[0]} is missing (a frozen artifact lists every law parameter)")
@@ -242,10 +253,11 @@ def _validate(obj: Any, path: str) -> Artifact:
         elif k in known:
             _num(f"law.{k}", v)
     law = law_from_dict(law_raw)
-    if obj["units"] != law_units(control):
-        bad = sorted(k for k in set(law_units(control)) | set(obj["units"])
-                     if obj["units"].get(k) != law_units(control).get(k))
-        raise ArtifactError(f"units.{bad[0]} = {obj['units'].get(bad[0])!r}: expected "
+    units = {**{k: law_units(control)[k] for k in LAW_ADDED_LATER if k not in obj["law"]}, **obj["units"]}
+    if units != law_units(control):
+        bad = sorted(k for k in set(law_units(control)) | set(units)
+                     if units.get(k) != law_units(control).get(k))
+        raise ArtifactError(f"units.{bad[0]} = {units.get(bad[0])!r}: expected "
                             f"{law_units(control).get(bad[0])!r} for control = {control!r}")
     veh = obj["vehicle"]
     if not isinstance(veh, Mapping):

@@ -67,6 +67,15 @@ def mc_run(tmp_path_factory):
     law0 = LawConfig(window_samples=10, n_windows=2, n_windows_stable=2, timeout_s=11.0, max_step_ratio=0.3)
     sc = ScenarioConfig(duration_s=12.0, scale=(0.5, 3.0))
     out = tmp_path_factory.mktemp("mc")
-    law, info = montecarlo.paper_law(sc, 5, calibration_episodes=16, base=law0, cache_dir=out / "chunks")
-    summary = montecarlo.run_to_dir(out, sc, law, episodes=24, seed=5, chunk_size=16, law_info=info, n_traces=3)
-    return {"out": out, "law": law, "info": info, "summary": summary, "scenario": sc, "base": law0}
+    # as sweeps/monte_carlo.py does: claim the folder (diffscale.outputs), then calibrate into its chunks/
+    from diffscale import outputs
+    from diffscale.config import to_dict
+    with outputs.claim(out, "monte_carlo", {"scenarios": sc.to_dict(), "params": {"paper": True, "base": to_dict(law0),
+                                                                                 "calibration_episodes": 16},
+                                            "episodes": 24, "seed": 5, "chunk_size": 16}) as rf:
+        law, info = montecarlo.paper_law(sc, 5, calibration_episodes=16, base=law0, cache_dir=out / "chunks",
+                                         run_key=rf.run_key)
+        summary = montecarlo.run_to_dir(out, sc, law, episodes=24, seed=5, chunk_size=16, law_info=info, n_traces=3,
+                                        run=rf)
+    return {"out": out, "law": law, "info": info, "summary": summary, "scenario": sc, "base": law0,
+            "run_key": rf.run_key}

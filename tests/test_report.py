@@ -127,11 +127,12 @@ def test_fig9_vo_error_is_the_measurement_noise():
                 assert abs(np.mean(e)) < 0.01
 
 
-def test_resumed_run_reuses_the_calibration(run, monkeypatch):
+def test_resumed_run_reuses_the_calibration(run, mc_run, monkeypatch):
     out, law, info, summary = run
     assert info["calibration_wall_s"] > 0
     monkeypatch.setattr(montecarlo, "evaluate", lambda *a, **k: pytest.fail("calibration recomputed"))
-    law2, info2 = montecarlo.paper_law(SC, 5, calibration_episodes=16, base=LAW, cache_dir=out / "chunks")
+    law2, info2 = montecarlo.paper_law(SC, 5, calibration_episodes=16, base=LAW, cache_dir=out / "chunks",
+                                       run_key=mc_run["run_key"])
     assert law2 == law and info2["calibration_wall_s"] == 0.0
     assert info2["calibration_alpha_fit"] == info["calibration_alpha_fit"]
 

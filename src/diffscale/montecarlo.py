@@ -17,7 +17,7 @@ from typing import Callable
 
 import numpy as np
 
-from .config import LawConfig, ScenarioConfig
+from .config import LawConfig, ScenarioConfig, to_dict
 
 # the paper's threshold is for thrust mode (m/s²); velocity mode's D is in m/s (eq. 28) — ours:
 PAPER_D_THR = {"thrust": 1.5, "velocity": 0.3}
@@ -63,13 +63,15 @@ def evaluate(scenario: ScenarioConfig, law: LawConfig, episodes: int, seed: int,
 
 
 def paper_law(scenario: ScenarioConfig, seed: int, *, calibration_episodes: int = 256, base: LawConfig | None = None,
-              chunk_size: int | None = None, progress=None, cache_dir=None) -> tuple[LawConfig, dict]:
+              chunk_size: int | None = None, progress=None, cache_dir=None,
+              run_key: str | None = None) -> tuple[LawConfig, dict]:
     """The paper's parameters with α fitted on a calibration batch (seed + offset). Returns (law, info).
 
     ``info`` names the calibration ``calibration_alpha_fit``, ``calibration_r2_zero_intercept``,
     ``calibration_episodes``, ``calibration_seed`` and ``calibration_wall_s`` (0 when reused): the test
     episodes' own fit is :func:`summarize`'s ``alpha_fit``. ``cache_dir``: the calibration episodes are kept
-    there (``calibration_<hash>.npz``, keyed by scenario, law, count and seed), so a resumed run reuses them.
+    there (``calibration_<hash>.npz``, keyed by scenario, law, count, seed and the run folder's ``run_key``
+    from :mod:`diffscale.outputs`, i.e. the code), so a resumed run reuses them.
     """
     import time
     from io import BytesIO
@@ -83,7 +85,8 @@ def paper_law(scenario: ScenarioConfig, seed: int, *, calibration_episodes: int 
     f = None
     if cache_dir is not None:
         key = dio.config_hash({"scenarios": scenario.to_dict(), "law": to_dict(law), "episodes": calibration_episodes,
-                               "seed": cal_seed, "what": "paper alpha calibration"})
+                               "seed": cal_seed, "what": "paper alpha calibration",
+                               **({"run_key": run_key} if run_key is not None else {})})
         f = Path(cache_dir) / f"calibration_{key}.npz"
     if f is not None and f.exists():
         with np.load(f) as z:
@@ -163,7 +166,8 @@ def bootstrap_median(a: np.ndarray, b: np.ndarray | None = None, *, n_boot: int 
 
 
 def resolve_law(spec: str | None, scenario: ScenarioConfig, seed: int, *, calibration_episodes: int = 256,
-                chunk_size: int | None = None, progress=None, cache_dir=None) -> tuple[LawConfig, dict]:
+                chunk_size: int | None = None, progress=None, cache_dir=None,
+                run_key: str | None = None) -> tuple[LawConfig, dict]:
     """``spec`` = ``"paper"`` (or None), a ``tuned_params.json`` (:func:`diffscale.params.read_tuned`; its
     control mode and rate must be the scenario's) or a law TOML (:func:`diffscale.config.load_law`).
     Returns (law, info); a delay-aware document puts its α(N) table in ``info["alpha_by_delay"]``."""
@@ -171,7 +175,7 @@ def resolve_law(spec: str | None, scenario: ScenarioConfig, seed: int, *, calibr
     from .params import read_tuned
     if spec in (None, "paper"):
         return paper_law(scenario, seed, calibration_episodes=calibration_episodes, chunk_size=chunk_size,
-                         progress=progress, cache_dir=cache_dir)
+                         progress=progress, cache_dir=cache_dir, run_key=run_key)
     info = {"params_file": str(spec)}
     if not str(spec).endswith(".json"):
         return load_law(spec), info
@@ -181,35 +185,56 @@ def resolve_law(spec: str | None, scenario: ScenarioConfig, seed: int, *, calibr
             raise ConfigError(f"{spec}: {k} = {getattr(tp, k)!r} but the scenario has {k} = "
                               f"{getattr(scenario, k)!r}")
     if tp.alpha_model is not None and tp.alpha_model.mode == "delay":
-        info["alpha_by_delay"] = list(tp.alpha_model.alpha_by_delay_steps)
+        from .scenarios import max_delay_steps
+        tab = list(tp.alpha_model.alpha_by_delay_steps)
+        if max_delay_steps(scenario) >= len(tab):      # every episode's delay needs its α (refused before any work)
+            raise ConfigError(f"{spec}: alpha_model.alpha_by_delay_steps has {len(tab)} entries (delays "
+                              f"0..{len(tab) - 1}) but the scenario's delays reach {max_delay_steps(scenario)} ticks")
+        info["alpha_by_delay"] = tab
     return tp.law, info
 
 
 def run_to_dir(out, scenario: ScenarioConfig, law: LawConfig, *, episodes: int, seed: int, chunk_size: int = 512,
                law_info: dict | None = None, argv: list[str] | None = None, progress_factory=None,
-               started_at: float | None = None, n_traces: int = 8) -> dict:
+               started_at: float | None = None, n_traces: int = 8, run=None, overwrite: bool = False,
+               allow_code_change: bool = False) -> dict:
     """Evaluate ``episodes`` episodes in resumable chunks and write ``out``.
 
     ``out`` receives ``episodes.csv``, ``summary.json``, figures, ``report.html``, ``config.json`` and
     ``provenance.json``. Finished chunks are kept in ``out/chunks/`` (atomic ``.npz``), keyed by the
-    config hash, so an interrupted run picks up where it stopped; same seed, same numbers.
-    ``started_at`` (``time.time()`` when the job began, e.g. before the α calibration) makes ``wall_s`` the
-    whole invocation's; ``n_traces`` episodes are recorded tick by tick for Fig. 6 and Fig. 9.
+    config and the run folder's code (:mod:`diffscale.outputs`), so an interrupted run picks up where it
+    stopped; same seed, same numbers. ``run``: the folder already claimed by the caller (the CLI claims it
+    before the α calibration); else it is claimed here on this config (``overwrite``, ``allow_code_change``:
+    :func:`diffscale.outputs.claim`). ``started_at`` (``time.time()`` when the job began, e.g. before the α
+    calibration) makes ``wall_s`` the whole invocation's; ``n_traces`` episodes are recorded tick by tick for
+    Fig. 6 and Fig. 9.
     """
-    import logging
     import time
-    from io import BytesIO
-    from pathlib import Path
-    from . import io as dio
-    from .config import to_dict
-    log = logging.getLogger(__name__)
-    out = Path(out)
-    t0 = time.time()
-    started_at = t0 if started_at is None else started_at
+    from . import outputs
+    started_at = time.time() if started_at is None else started_at
     config = {"scenarios": scenario.to_dict(), "law": to_dict(law), "episodes": episodes, "seed": seed,
               "chunk_size": chunk_size, "law_info": {k: v for k, v in (law_info or {}).items()
                                                      if k != "calibration_wall_s"}}
-    key = dio.config_hash(config)
+    kw = dict(episodes=episodes, seed=seed, chunk_size=chunk_size, law_info=law_info, argv=argv,
+              progress_factory=progress_factory, started_at=started_at, n_traces=n_traces)
+    if run is not None:
+        return _run_to_dir(run, config, scenario, law, **kw)
+    with outputs.claim(out, "monte_carlo", config, overwrite=overwrite, allow_code_change=allow_code_change,
+                       argv=argv) as rf:
+        return _run_to_dir(rf, config, scenario, law, **kw)
+
+
+def _run_to_dir(rf, config: dict, scenario: ScenarioConfig, law: LawConfig, *, episodes: int, seed: int,
+                chunk_size: int, law_info: dict | None, argv, progress_factory, started_at: float,
+                n_traces: int) -> dict:
+    import logging
+    import time
+    from io import BytesIO
+    from . import io as dio
+    log = logging.getLogger(__name__)
+    out = rf.path
+    t0 = time.time()
+    key = dio.config_hash({"config": config, "run_key": rf.run_key})
     chunk_dir = out / "chunks"
     chunk_dir.mkdir(parents=True, exist_ok=True)
     parts, done_new = [], 0
@@ -259,7 +284,7 @@ def run_to_dir(out, scenario: ScenarioConfig, law: LawConfig, *, episodes: int, 
     summary["traces_wall_s"] = time.time() - t1
     log.info("  traces: %.1f s", summary["traces_wall_s"])
     dio.write_csv_atomic(out / "episodes.csv", ep)
-    prov = dio.write_resolved_config(out, config, argv)
+    prov = dio.write_resolved_config(out, config, argv, run=rf)
     summary["wall_s"] = time.time() - started_at
     from .report import write_montecarlo_report
     write_montecarlo_report(out, ep, summary, trace, law, scenario, meta={"git_rev": prov["git_rev"],

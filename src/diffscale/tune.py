@@ -55,6 +55,7 @@ import numpy as np
 
 from . import io as dio
 from . import law as L
+from . import outputs
 from .config import TUNABLE, LawConfig, ScenarioConfig, to_dict
 from .montecarlo import (CALIBRATION_SEED_OFFSET, PAPER_D_THR, abs_errors_with_failures, bootstrap_median,
                          fit_alpha, valid_estimates)
@@ -66,6 +67,7 @@ ALPHA_TABLE_MARGIN = 8
 BOUNDS = {"d_thr": (0.1, 20.0), "p_gain": (0.02, 3.0), "alpha": (0.3, 1000.0), "k0": (0.05, 100.0),
           "decrease_rate_per_s": (0.002, 2.0)}
 ALPHA_FACTOR_BOUNDS = (0.1, 10.0)    # the delay model's alpha_factor
+SEED_MAX = 2 ** 31 - 1               # seeds(): seed * 10_007 + offsets stays a valid PRNG seed
 
 
 @dataclass(frozen=True)
@@ -125,6 +127,13 @@ class TuneConfig:
                   "baseline_episodes"):
             if int(getattr(self, k)) < 1:
                 raise ValueError(f"{k} = {getattr(self, k)!r}: expected >= 1")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or not 0 <= self.seed <= SEED_MAX:
+            raise ValueError(f"seed = {self.seed!r}: expected an integer 0..{SEED_MAX}")
+        for k in ("train_duration_s", "eval_duration_s", "temp_start", "temp_end", "lr", "clip_norm", "cma_sigma",
+                  "rs_box"):
+            v = getattr(self, k)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
+                raise ValueError(f"{k} = {v!r}: expected a finite number > 0")
 
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
@@ -287,7 +296,7 @@ def _soft_episode(env, ep, lp, temp, remat_ticks: int):
         s = jax.checkpoint(lambda s, ep, lp: chunk(s, ep, lp, rem))(s, ep, lp)
     ls = s.law
     finite = jnp.all(jnp.isfinite(s.qpos)) & jnp.isfinite(ls.k)
-    return dict(k_cr=ls.k_cr, t_est=ls.t_est_s, done=(ls.phase == L.DONE) & ~s.met.crashed & finite,
+    return dict(k_cr=L.critical_gain(env.ls, ls.k_up, ls.k_down), t_est=ls.t_est_s, done=(ls.phase == L.DONE) & ~s.met.crashed & finite,
                 peak=s.met.peak_amp, w_done=ls.w_done)
 
 
@@ -311,6 +320,19 @@ def soft_objective_fn(env, space: Space, w: ObjectiveWeights, t_max_s: float, re
 
 
 # =========================================================================== the runner
+def train_duration_s(tc: TuneConfig, base: LawConfig) -> float:
+    """Length of the training episodes (and the law's timeout in them), s.
+
+    ``tc.train_duration_s``, except where the law's own ``timeout_s`` binds the test (it is shorter than the
+    evaluation episodes, as in an identified profile that asks for an estimate within 30 s): then the training
+    runs to that timeout, so it sees the late estimates the test counts — with 25-s training episodes every
+    estimate between 25 s and the timeout was a training failure without a gradient, and the tuning gave up
+    the largest scales (12.6 % failures at λ > 2.4 on the SITL profile)."""
+    if base.timeout_s < tc.eval_duration_s:
+        return float(max(tc.train_duration_s, base.timeout_s))
+    return float(tc.train_duration_s)
+
+
 class Runner:
     """Holds the scenario, environments and cached episode sets of one tuning run."""
 
@@ -321,12 +343,12 @@ class Runner:
         self.seeds = seeds(tc.seed)
         self.space = make_space(scenario, base, tc)
         self.eval_env = rollout.materialize(rollout.make_env(scenario, base, duration_s=tc.eval_duration_s))
-        train_law = dataclasses.replace(base, timeout_s=tc.train_duration_s)
+        self.train_s = train_duration_s(tc, base)
+        train_law = dataclasses.replace(base, timeout_s=self.train_s)
         self.train_law = train_law
-        self.train_env_hard = rollout.materialize(rollout.make_env(scenario, train_law,
-                                                                   duration_s=tc.train_duration_s))
+        self.train_env_hard = rollout.materialize(rollout.make_env(scenario, train_law, duration_s=self.train_s))
         self.train_env_soft = rollout.materialize(rollout.make_env(
-            scenario, train_law, duration_s=tc.train_duration_s,
+            scenario, train_law, duration_s=self.train_s,
             law_impl=SurrogateLaw(tc.surrogate_mode, tc.temp_start)))
         self._eps = {}
         self.rollout_episodes = {"train": 0, "eval": 0}   # bookkeeping for episodes/s
@@ -370,7 +392,7 @@ class Runner:
     # ------------------------------------------------------------------ gradients
     def grad_fn(self):
         """``jit(value_and_grad(J_soft))``, shared by every Runner with the same env/space (one compile)."""
-        return _grad_fn(self.train_env_soft, self.space, self.tc.weights, self.tc.train_duration_s,
+        return _grad_fn(self.train_env_soft, self.space, self.tc.weights, self.train_s,
                         self.tc.remat_ticks)
 
 
@@ -398,12 +420,10 @@ class Stages:
         self.dir = Path(out) / "state"
         self.dir.mkdir(parents=True, exist_ok=True)
         fp = self.dir / "fingerprint.txt"
-        if resume and fp.exists() and fp.read_text() != fingerprint:
-            raise ValueError(f"--resume: {out} holds a run with a different configuration "
-                             f"({fp.read_text()} != {fingerprint}); use a new --out")
-        if not resume:
-            for p in self.dir.glob("*.pkl"):
-                p.unlink()
+        # the run folder's claim (diffscale.outputs) has checked config and code; this is a second guard
+        if fp.exists() and fp.read_text() != fingerprint:
+            raise ValueError(f"{out}: checkpoints of another run ({fp.read_text()} != {fingerprint}); use a new "
+                             "--out")
         dio.write_text_atomic(fp, fingerprint)
 
     def get(self, name):
@@ -440,6 +460,14 @@ def paper_stage(r: Runner, stages: Stages) -> dict:
     return res
 
 
+def lr_schedule(tc: TuneConfig):
+    """Adam's learning rate per iteration: linear warmup to ``lr``, cosine decay to ``lr/10`` at the last
+    iteration (a run of no more iterations than the warmup is all warmup: optax needs decay_steps > warmup)."""
+    import optax
+    warm = max(tc.warmup_iterations, 1)
+    return optax.warmup_cosine_decay_schedule(0.25 * tc.lr, tc.lr, warm, max(tc.iterations, warm + 1), tc.lr * 0.1)
+
+
 def gradient_stage(r: Runner, stages: Stages, theta0, *, progress=True, stop_after: int | None = None,
                    log: Callable[[str], None] = print) -> dict:
     """Adam (warmup + cosine decay, global-norm clipping) on the soft objective; temperature annealed
@@ -452,8 +480,7 @@ def gradient_stage(r: Runner, stages: Stages, theta0, *, progress=True, stop_aft
     done = stages.get("gradient")
     if done is not None:
         return done
-    sched = optax.warmup_cosine_decay_schedule(0.25 * tc.lr, tc.lr, max(tc.warmup_iterations, 1), max(tc.iterations, 2),
-                                               tc.lr * 0.1)
+    sched = lr_schedule(tc)
     opt = optax.chain(optax.clip_by_global_norm(tc.clip_norm), optax.adam(sched))
     lo, hi = jnp.asarray(r.space.lo, jnp.float32), jnp.asarray(r.space.hi, jnp.float32)
     ck = stages.get("gradient_ckpt")
@@ -689,15 +716,29 @@ def method_summary(r: Runner, m: dict) -> dict:
 
 
 def run(scenario: ScenarioConfig, tc: TuneConfig, out, *, base: LawConfig | None = None, resume: bool = False,
-        argv=None, progress: bool = True, stop_after: int | None = None, log: Callable[[str], None] = print,
-        report: bool = True) -> dict:
-    """The whole tuning job; writes ``out/`` (see ``sweeps/tune_thresholds.py``). Returns the results."""
-    t_start = time.perf_counter()
+        overwrite: bool = False, allow_code_change: bool = False, argv=None, progress: bool = True,
+        stop_after: int | None = None, log: Callable[[str], None] = print, report: bool = True) -> dict:
+    """The whole tuning job; writes ``out/`` (see ``sweeps/tune_thresholds.py``). Returns the results.
+
+    ``out`` is claimed first (:func:`diffscale.outputs.claim`): a folder another process writes, or one
+    holding another run, is refused before anything is written; ``resume`` continues the run of the same
+    configuration and code in it (``allow_code_change``: also after a code change); ``overwrite`` moves
+    what the folder holds aside."""
     base = base or LawConfig()
-    out = Path(out)
     cfg = {"scenarios": scenario.to_dict(), "law_base": to_dict(base), "tune": tc.to_dict()}
-    prov = dio.write_resolved_config(out, cfg, argv)
-    stages = Stages(out, resume, prov["config_hash"])
+    with outputs.claim(out, "tune", cfg, resume=resume, overwrite=overwrite, allow_code_change=allow_code_change,
+                       argv=argv) as rf:
+        return _run(scenario, tc, rf, base, cfg, resume=resume, argv=argv, progress=progress,
+                    stop_after=stop_after, log=log, report=report)
+
+
+def _run(scenario: ScenarioConfig, tc: TuneConfig, rf: "outputs.RunFolder", base: LawConfig, cfg: dict, *,
+         resume: bool, argv, progress: bool, stop_after: int | None, log: Callable[[str], None],
+         report: bool) -> dict:
+    t_start = time.perf_counter()
+    out = rf.path
+    prov = dio.write_resolved_config(out, cfg, argv, run=rf)
+    stages = Stages(out, resume, rf.run_key)
     r = Runner(scenario, base, tc)
     stamps = {}
 
@@ -706,7 +747,7 @@ def run(scenario: ScenarioConfig, tc: TuneConfig, out, *, base: LawConfig | None
     log(f"      alpha_fit = {paper['alpha_fit']:.3f}, R^2 = {paper['r2_zero_intercept']:.3f}")
     theta0 = paper["theta"]
     log(f"[2/6] gradient descent ({tc.surrogate_mode}, alpha model {tc.alpha_model}): "
-        f"{tc.iterations} x {tc.episodes} episodes of {tc.train_duration_s:g} s")
+        f"{tc.iterations} x {tc.episodes} episodes of {r.train_s:g} s")
     grad = gradient_stage(r, stages, theta0, progress=progress, stop_after=stop_after, log=log)
     stamps["tuned_params_s"] = time.perf_counter() - t_start
     budget = int(grad["budget_episodes"])

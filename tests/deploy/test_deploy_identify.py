@@ -210,6 +210,12 @@ def test_sitl_identification_recovers_latency_and_noise(tmp_path):
     from diffscale.config import scenarios_from_dict
     sc = scenarios_from_dict(prof)
     assert sc.vo_velocity == "filter" and sc.vo_noise.position_sigma_m
+    # the law starts from the hover's own (VO-measured) velocity, not the default 0.05 m/s kick
+    assert sc.initial_velocity_mps == pytest.approx(ident["per_flight"][0]["noise"]["velocity_std_hover_mps"], rel=1e-3)
+    assert sc.initial_velocity_mps < 0.01
+    law = prof["law"]
+    assert law["timeout_s"] == 30.0 and law["n_windows"] == ident["law"]["n_windows"] and law["max_step_ratio"] == 0.3
+    assert law["k_up_weight"] == 0.0
     # the SITL's thrust slope at hover (realism thrust curve; test-only truth): the metric scale's correction
     from deploy.vehicles.realism import RealismConfig, rotor_forces
     f_max, f_h = 2.5, M * 9.81 / 4
@@ -224,3 +230,18 @@ def test_sitl_identification_recovers_latency_and_noise(tmp_path):
     assert abs(noise["position_sigma_m"] / truth_p - 1) < 0.35, (noise["position_sigma_m"], truth_p)
     assert (out / "report.html").stat().st_size > 10000
     assert ident["provenance"]["git_rev"] and ident["config"]["sim_camera_latency_ms"] == 70.0
+
+
+def test_law_structure_fits_the_rise_over_the_envelope_into_the_time_limit():
+    from deploy.identify import RISE_SHARE, law_structure
+    from deploy.ident_fit import IdentError
+    s = law_structure((0.3, 5.0), 100.0, 30.0)
+    # ceil(ln(16.7)/ln(1.3)) = 11 capped rises of n x 0.5 s within 0.6 x 30 s -> n = 3
+    assert (s["rise_windows"], s["n_windows"], s["timeout_s"], s["max_step_ratio"], s["k_up_weight"]) == (11, 3, 30.0, 0.3, 0.0)
+    assert s["rise_s"] <= RISE_SHARE * 30.0
+    assert law_structure((0.3, 5.0), 100.0, 30.0 * 4)["n_windows"] == 4          # never longer than the default
+    assert law_structure((1.0, 2.0), 100.0, 30.0)["n_windows"] == 4
+    with pytest.raises(IdentError, match="cannot be estimated within 10 s"):
+        law_structure((0.1, 10.0), 100.0, 10.0)
+    with pytest.raises(IdentError, match="--estimate-within-s"):
+        law_structure((0.3, 5.0), 100.0, float("nan"))
