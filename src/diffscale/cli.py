@@ -1,9 +1,11 @@
-"""Command-line plumbing shared by the CLIs: one-line errors and argument types that validate at the door.
+"""Command-line plumbing shared by the CLIs: one-line errors, argument types that validate at the door, and
+``--help`` that shows every option's default.
 
 Every CLI fails on bad input with exit status 2 and exactly one line on stderr, ``error: <what> = <value>:
 <expected>``, before it computes or writes anything. :class:`ArgumentParser` gives argparse's own errors
 (unknown flag, a value of the wrong type) that shape; the types below reject non-finite and out-of-range
-numbers while parsing. numpy-free (``deploy/fly.py`` uses it on the drone).
+numbers while parsing. :class:`HelpFormatter` (the parser's default ``formatter_class``) keeps descriptions
+as written and ends each option's help with its default. numpy-free (``deploy/fly.py`` uses it on the drone).
 """
 from __future__ import annotations
 
@@ -15,10 +17,25 @@ SEED_MAX = 2 ** 31 - 1
 EXIT_ERROR = 2
 
 
+class HelpFormatter(argparse.RawDescriptionHelpFormatter):
+    """Descriptions as written; each option's help ends with ``(default: X)`` unless its text already states
+    the default or there is none (``None`` / ``False``: the option is off or derived, which the help says)."""
+
+    def _get_help_string(self, action):
+        h = action.help or ""
+        if "%(default)" in h or "default" in h.lower() or not action.option_strings:
+            return h
+        if action.default is None or action.default is False or action.default == argparse.SUPPRESS:
+            return h
+        return h + " (default: %(default)s)"
+
+
 class ArgumentParser(argparse.ArgumentParser):
-    """argparse with a one-line ``error: ...`` (no usage block) and exit status ``exit_code`` (default 2)."""
+    """argparse with a one-line ``error: ...`` (no usage block) and exit status ``exit_code`` (default 2);
+    ``--help`` formatted by :class:`HelpFormatter` unless ``formatter_class`` is given."""
 
     def __init__(self, *args, exit_code: int = EXIT_ERROR, **kwargs):
+        kwargs.setdefault("formatter_class", HelpFormatter)
         super().__init__(*args, **kwargs)
         self.exit_code = exit_code
 
