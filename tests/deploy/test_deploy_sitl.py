@@ -103,8 +103,7 @@ def test_pipeline_artifact_flies_the_default_sitl(flights, name):
     _check_pipeline_estimate(_ok(flights.get(name)))
 
 
-@pytest.mark.xfail(strict=True, reason="issue 12 open: beyond ~6 m the rolling shutter makes the VO over-read the "
-                                        "vertical oscillation (λ̂ 25-35 % low at 6.8 m; without rolling shutter "
-                                        "-0.4 ... -9.9 %), which the study does not model")
 def test_pipeline_artifact_far_wall(flights):
+    """6.5 m with the rolling shutter on: the VO's compensation (gyro + filter velocity) keeps the horizontal
+    hold's pitch rate out of the depth (it read λ 25-35 % low there without it)."""
     _check_pipeline_estimate(_ok(flights.get("pipe_lam1.4_d6.5")))
