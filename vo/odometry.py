@@ -467,14 +467,16 @@ class MonocularVO:
 
     def _rolling_shutter(self, X, px):
         """Map points and pixels of this frame as a global-shutter camera at the stamp would see them
-        (``camera.readout_s > 0``: the gyro's rotation and the filter's velocity during the readout)."""
+        (``camera.readout_s > 0`` and a gyro rate: the camera's rotation during the readout)."""
         ro = self.camera.readout_s
         if ro <= 0:
             return X, px
-        w_c = None if self._body_rate is None else self.R_body_cam.T @ self._body_rate
-        v_map = self._R_out_c0.T @ self._vel.x[:, 1] if self._vel.initialized else None
-        px_c, X_c = rs_compensate(self.K, px, X, height_px=self.camera.height_px, readout_s=ro, omega_c=w_c,
-                                  v_map=v_map)
+        if self._body_rate is None:
+            return X, px
+        # the rotation only: moving the map points by the VO filter's own velocity fed its noise back into the
+        # positions (SITL hover at 3 m: VO velocity noise 0.96 -> 1.03 mm/s, identification 1.34 mm/s)
+        px_c, X_c = rs_compensate(self.K, px, X, height_px=self.camera.height_px, readout_s=ro,
+                                  omega_c=self.R_body_cam.T @ self._body_rate)
         return X_c, px_c.astype(np.float32)
 
     def _lose(self, gray, pyr, t_s, events, why):
