@@ -44,7 +44,6 @@ from __future__ import annotations
 
 import enum
 import logging
-from collections import deque
 from dataclasses import dataclass, field
 
 import cv2
@@ -60,9 +59,6 @@ from vo.pose import fuse_attitude, reprojection_errors, solve_pnp
 from vo.refine import bundle_adjust
 from vo.relocalize import KeyframeDatabase
 from vo.rolling_shutter import compensate as rs_compensate
-
-#: the rolling-shutter translation uses the VO filter velocity averaged over this many frames
-RS_VELOCITY_FRAMES = 4
 from vo.velocity import ConstantVelocityFilter
 
 log = logging.getLogger(__name__)
@@ -180,7 +176,6 @@ class MonocularVO:
         self._pose_prev = None
         self._init_baseline = float("nan")
         self._vel.reset()
-        self._rs_vel = deque(maxlen=RS_VELOCITY_FRAMES)
         self._prev_pyr = None
         self._median_depth = 1.0
         self._lost_since_s = None
@@ -206,7 +201,6 @@ class MonocularVO:
         if self._pose_prev is not None:
             self._pose_prev = (self._pose_prev[0], self._pose_prev[1] * factor)
         self._vel.scale(factor)
-        self._rs_vel = deque((v * factor for v in self._rs_vel), maxlen=RS_VELOCITY_FRAMES)
         self._init_baseline *= factor
         self._median_depth *= factor
 
@@ -468,23 +462,19 @@ class MonocularVO:
         if self._need_keyframe(R, t):
             self._insert_keyframe(gray, pyr, t_s, R, t)
             events.append("keyframe")
-        self._rs_vel.append(self._vel.update(self._R_out_c0 @ (-self._pose[0].T @ self._pose[1]), t_s))
+        self._vel.update(self._R_out_c0 @ (-self._pose[0].T @ self._pose[1]), t_s)
         return rms
 
     def _rolling_shutter(self, X, px):
         """Map points and pixels of this frame as a global-shutter camera at the stamp would see them
-        (``camera.readout_s > 0`` and a gyro rate: the camera's rotation during the readout)."""
+        (``camera.readout_s > 0``: the gyro's rotation and the filter's velocity during the readout)."""
         ro = self.camera.readout_s
         if ro <= 0:
             return X, px
-        if self._body_rate is None:
-            return X, px
-        # the translation with the filter velocity averaged over the last RS_VELOCITY_FRAMES frames: the filter's
-        # own frame-to-frame velocity fed its noise back into the positions (SITL hover at 3 m: VO velocity noise
-        # 0.96 -> 1.03 mm/s, identification 1.34 mm/s), the rotation alone let a 6 m flight's oscillation grow
-        v_map = (self._R_out_c0.T @ np.mean(self._rs_vel, axis=0)) if len(self._rs_vel) else None
-        px_c, X_c = rs_compensate(self.K, px, X, height_px=self.camera.height_px, readout_s=ro,
-                                  omega_c=self.R_body_cam.T @ self._body_rate, v_map=v_map)
+        w_c = None if self._body_rate is None else self.R_body_cam.T @ self._body_rate
+        v_map = self._R_out_c0.T @ self._vel.x[:, 1] if self._vel.initialized else None
+        px_c, X_c = rs_compensate(self.K, px, X, height_px=self.camera.height_px, readout_s=ro, omega_c=w_c,
+                                  v_map=v_map)
         return X_c, px_c.astype(np.float32)
 
     def _lose(self, gray, pyr, t_s, events, why):
@@ -537,7 +527,6 @@ class MonocularVO:
         self._lost_since_s = None
         C = self._R_out_c0 @ (-R.T @ t)
         self._vel.reset()
-        self._rs_vel.clear()
         self._vel.update(C, t_s)
         self._att.reset()
         events.append("relocalized")

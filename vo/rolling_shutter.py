@@ -11,9 +11,8 @@ First order in ``δ`` (exact enough for ``|ω δ| ≪ 1``), the row's camera is 
 ``exp([ω_c] δ)`` and moved by ``v δ``: a feature's bearing is turned back into the stamp's camera
 (:func:`derotate`) and its map point is moved by ``-v δ`` (:func:`compensate`), after which the
 ordinary global-shutter PnP gives the pose at the stamp. ``ω_c`` is the camera-frame angular velocity
-(a gyro: :func:`body_rate_from_attitudes`), ``v`` the camera centre's velocity in map units. The VO uses the
-rotation only: ``v`` from its own filter fed the filter's noise back into the positions (SITL hover at
-3 m: VO velocity noise +7 %), while the translational stretch (``v·T/2``, < 1 mm) is below what matters.
+(a gyro: :func:`body_rate_from_attitudes`), ``v`` the camera centre's velocity in map units (the VO's
+own constant-velocity filter).
 """
 from __future__ import annotations
 
