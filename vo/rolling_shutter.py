@@ -18,6 +18,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from vo.geometry import rotvec
+
 
 def row_time_offsets(py: np.ndarray, height_px: int, readout_s: float) -> np.ndarray:
     """Readout time of pixel rows ``py`` relative to the frame stamp (the middle row), seconds."""
@@ -70,18 +72,9 @@ def compensate(K, px, X, *, height_px: int, readout_s: float, omega_c=None, v_ma
     return px, X
 
 
-def _log_so3(R: np.ndarray) -> np.ndarray:
-    c = np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)
-    th = float(np.arccos(c))
-    w = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
-    if th < 1e-9:
-        return 0.5 * w
-    return th / (2.0 * np.sin(th)) * w
-
-
 def body_rate_from_attitudes(R_wb_a, t_a_s: float, R_wb_b, t_b_s: float) -> np.ndarray:
     """Body-frame angular velocity (rad/s) between two body-to-world attitudes (``dR/dt = R [ω]``)."""
     dt = float(t_b_s - t_a_s)
     if not dt > 0:
         raise ValueError(f"body_rate_from_attitudes: t_b - t_a = {dt!r} s, expected > 0")
-    return _log_so3(np.asarray(R_wb_a, float).T @ np.asarray(R_wb_b, float)) / dt
+    return rotvec(np.asarray(R_wb_a, float).T @ np.asarray(R_wb_b, float)) / dt

@@ -12,6 +12,7 @@ import pytest
 from deploy.artifact import ArtifactError, build_artifact, check_matches, load_artifact, validate, write_artifact
 from deploy.frame_feed import FrameFeed
 from deploy.vehicles.realism import RealismConfig
+from vo.geometry import rodrigues
 from deploy.vehicles.sim import SimVehicle
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -199,18 +200,13 @@ def test_capture_frames_stamps_a_real_camera_at_read_time_minus_latency(tmp_path
     assert np.all(np.diff([fr[1] for _, fr in got]) > 0)
 
 
-def _rot(w):
-    import cv2
-    return cv2.Rodrigues(np.asarray(w, float).reshape(3, 1))[0]
-
-
 def test_attitude_buffer_gives_the_gyro_rate_at_a_capture_stamp():
     from deploy.frame_feed import AttitudeBuffer
     w = np.array([0.3, -1.1, 0.6])                  # body rate, rad/s
     buf = AttitudeBuffer()
-    R0 = _rot([0.05, 0.1, -0.2])
+    R0 = rodrigues([0.05, 0.1, -0.2])
     for i in range(40):                              # 100 Hz ticks
-        buf.record(i * 0.01, R0 @ _rot(w * i * 0.01))
+        buf.record(i * 0.01, R0 @ rodrigues(w * i * 0.01))
     np.testing.assert_allclose(buf.rate_at(0.2), w, rtol=1e-6)
     np.testing.assert_allclose(buf.rate_at(0.39), w, rtol=1e-6)      # newest record: one-sided
     assert AttitudeBuffer().rate_at(0.0) is None
@@ -233,7 +229,7 @@ def test_frame_feed_hands_the_vo_the_body_rate_only_for_a_rolling_shutter_camera
     for readout in (0.0, 0.02):
         feed = FrameFeed(lambda st: (np.zeros((48, 64), np.uint8), st.t_s - 0.05, None), VO(readout))
         for i in range(10):
-            st = SimpleNamespace(t_s=i * 0.01, R_wb=_rot(w * i * 0.01))
+            st = SimpleNamespace(t_s=i * 0.01, R_wb=rodrigues(w * i * 0.01))
             feed.record_attitude(st)
             feed.update(st)
     assert all(b is None for b in seen[:10])

@@ -7,19 +7,11 @@ import numpy as np
 import pytest
 
 from vo.camera import PinholeCamera
+from vo.geometry import rodrigues
 from vo.pose import solve_pnp, translation_given_rotation
 from vo.rolling_shutter import (body_rate_from_attitudes, compensate, derotate, row_time_offsets)
 
 READOUT_S = 0.02
-
-
-def _rodrigues(w):
-    th = np.linalg.norm(w)
-    if th < 1e-15:
-        return np.eye(3)
-    k = w / th
-    Kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + np.sin(th) * Kx + (1 - np.cos(th)) * Kx @ Kx
 
 
 def _rs_observe(cam, X, R0, C0, omega_c, v, readout_s):
@@ -31,7 +23,7 @@ def _rs_observe(cam, X, R0, C0, omega_c, v, readout_s):
         y = cam.cy_px
         for _ in range(30):
             dt = row_time_offsets(np.array([y]), cam.height_px, readout_s)[0]
-            R = _rodrigues(-np.asarray(omega_c) * dt) @ R0
+            R = rodrigues(-np.asarray(omega_c) * dt) @ R0
             Xc = R @ (x - (C0 + v * dt))
             u = K @ (Xc / Xc[2])
             y = u[1]
@@ -47,7 +39,7 @@ def scene():
     uv = rng.uniform([10, 10], [310, 230], size=(200, 2))
     rays = np.column_stack([(uv - cam.K[[0, 1], [2, 2]]) / cam.K[[0, 1], [0, 1]], np.ones(len(uv))])
     X = rays * d
-    R0 = _rodrigues(np.array([0.01, -0.02, 0.005]))
+    R0 = rodrigues(np.array([0.01, -0.02, 0.005]))
     C0 = np.array([0.03, -0.05, 0.1])
     omega_c = np.array([1.5, -0.8, 0.4])       # rad/s: a pitching, yawing camera
     v = np.array([0.05, -0.12, 0.08])          # map units / s
@@ -102,15 +94,15 @@ def test_derotate_inverts_a_pure_rotation():
     w, dt = np.array([0.3, -2.0, 1.0]), rng.uniform(-0.01, 0.01, 50)
     # the same bearings as seen by the camera turned by exp(-[w] dt): X_c' = exp(-[w]dt) X_c
     b = np.column_stack([(px - cam.K[[0, 1], [2, 2]]) / cam.K[[0, 1], [0, 1]], np.ones(50)])
-    seen = np.array([cam.K @ (_rodrigues(-w * d) @ bi) for bi, d in zip(b, dt)])
+    seen = np.array([cam.K @ (rodrigues(-w * d) @ bi) for bi, d in zip(b, dt)])
     seen = seen[:, :2] / seen[:, 2:3]
     np.testing.assert_allclose(derotate(cam.K, seen, w, dt), px, atol=1e-6)
 
 
 def test_body_rate_from_attitudes():
     w = np.array([0.4, -1.2, 2.5])
-    R_a = _rodrigues(np.array([0.1, 0.2, -0.3]))
-    R_b = R_a @ _rodrigues(w * 0.02)             # dR/dt = R [w]: body-frame rate
+    R_a = rodrigues(np.array([0.1, 0.2, -0.3]))
+    R_b = R_a @ rodrigues(w * 0.02)             # dR/dt = R [w]: body-frame rate
     np.testing.assert_allclose(body_rate_from_attitudes(R_a, 1.0, R_b, 1.02), w, rtol=1e-9)
     with pytest.raises(ValueError, match="t_b - t_a"):
         body_rate_from_attitudes(R_a, 1.0, R_b, 1.0)
