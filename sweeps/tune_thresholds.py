@@ -53,6 +53,9 @@ def parse_args(argv):
     p.add_argument("--ship", choices=("best_validation", "gradient"),
                    help="which tuned law tuned_params.json carries: the lowest validation objective among "
                         "gradient, random search and CMA-ES (default: best_validation), or always the gradient")
+    p.add_argument("--detector", choices=("floor", "paper"), default="floor",
+                   help="floor: the detector removes the VO noise floor measured at K0 (noise_floor_gain tuned); "
+                        "paper: the thesis' detector (noise_floor_gain 0)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.add_argument("--jax-cache", default=os.environ.get("DIFFSCALE_JAX_CACHE", "~/.cache/diffscale/jax"),
                    help="persistent XLA compilation cache ('' disables)")
@@ -77,6 +80,9 @@ def main(argv=None) -> int:
                                    ("alpha_model", a.alpha_model), ("surrogate_mode", a.mode),
                                    ("ship", a.ship)) if v is not None}
         over["seed"] = a.seed
+        over["tuned"] = config.TUNABLE if a.detector == "floor" else config.PAPER_TUNABLE
+        if a.detector == "paper" and base.noise_floor_gain != 0:
+            base = dataclasses.replace(base, noise_floor_gain=0.0)
         if a.no_compare_alpha:
             over["compare_alpha_models"] = False
         tc = dataclasses.replace(tune.PRESETS[a.preset], **over)

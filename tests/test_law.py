@@ -116,3 +116,47 @@ def test_lost_vo_skips_the_detector_and_entering_rtf_holds_position():
     np.testing.assert_allclose(s.xy_ref, [0.1, -0.2])
     u, _ = L.command(p, st, s, _meas(z=0.25, xy=(0.1, -0.2)), np)
     assert u == pytest.approx(0.0, abs=1e-12)                          # at the hold point: no correction
+
+
+def _fly_open_loop(p, st, v_frames, hold):
+    """estimator_step on VO velocities ``v_frames`` held for ``hold`` ticks each (a camera slower than the
+    loop); returns the final state and the per-tick detector value of the state before each tick."""
+    s = L.init(p, st, np)
+    ds = []
+    for v in np.repeat(v_frames, hold):
+        meas = L.Measurement(pos=np.zeros(3), vel=np.array([0.0, 0.0, v]), valid=True)
+        s, cmd = L.estimator_step(p, st, s, meas, np)
+        ds.append(cmd.d)
+    return s, np.array(ds)
+
+
+@pytest.mark.parametrize("hold", [1, 3])
+def test_noise_floor_is_the_mean_abs_noise_measured_on_new_frames(hold):
+    """ν̂ = mean |Δe| / √2 over the frames of the first W ticks equals E|n| = σ √(2/π) for white frame noise,
+    whatever the camera's rate (frames held for `hold` ticks): 6 % at 400 frames (sampling error ~3.5 %)."""
+    rng = np.random.default_rng(3)
+    sigma = 0.05
+    W = 1200
+    p, st, _ = make(window_samples=W, n_windows=1, noise_floor_gain=1.0)
+    s, _ = _fly_open_loop(p, st, sigma * rng.standard_normal(W // hold + 5), hold)
+    assert s.fl_ticks == W                    # measured over the first W ticks only, then frozen
+    nu = s.fl_sum / s.fl_n / np.sqrt(2.0)
+    assert nu == pytest.approx(sigma * np.sqrt(2 / np.pi), rel=0.06)
+    assert s.fl_n == pytest.approx(W / hold - 1, abs=1)   # one difference per new frame, not per tick
+    floor = L.noise_floor(p, st, s, np)
+    assert floor == pytest.approx(1.0 * min(float(s.k) * nu, st.u_max) / st.mass_kg)
+
+
+def test_noise_floor_detector_ignores_noise_that_fires_the_paper_detector_and_still_sees_oscillation():
+    """VO noise alone whose D (K E|n| / m) exceeds D_thr: the paper's detector (κ = 0) detects in the first
+    window; with κ = 1.5 it does not. A growing oscillation on top of the same noise is detected by both."""
+    rng = np.random.default_rng(4)
+    T, W = 600, 20
+    noise = 0.05 * rng.standard_normal(T)        # K0 = 80, m = 2: D_noise = 80 * 0.04 / 2 = 1.6 > D_thr 1.5
+    t = np.arange(T) * DT
+    growing = noise + 0.01 * np.exp(1.2 * t) * np.sin(2 * np.pi * 3 * t) * (t > 0.5)
+    for kappa, v, detects in ((0.0, noise, True), (1.5, noise, False), (0.0, growing, True), (1.5, growing, True)):
+        p, st, _ = make(window_samples=W, n_windows=3, k0=80.0, max_step_ratio=1e-3, noise_floor_gain=kappa)
+        s, d = _fly_open_loop(p, st, v, 1)
+        fell = s.phase != L.RISING or float(s.k_up) > 0
+        assert fell == detects, f"kappa {kappa}, {'noise' if v is noise else 'growing'}: detected={fell}"

@@ -28,19 +28,21 @@ def _sequences():
     return {"silent": 0.0 * t, "noise": noise, "burst": burst, "growing": growing, "late": late}
 
 
-def _run(impl, v, temp=None, static=STATIC):
-    f = jax.jit(lambda v, temp: S.run_law_sequence(impl, LP, static, v, temp=temp))
+def _run(impl, v, temp=None, static=STATIC, lp=LP):
+    f = jax.jit(lambda v, temp: S.run_law_sequence(impl, lp, static, v, temp=temp))
     return f(jnp.asarray(v, jnp.float32), jnp.float32(1.0 if temp is None else temp))
 
 
 @pytest.mark.parametrize("name", list(_sequences()))
 @pytest.mark.parametrize("mode,temp,rtol", [("soft", 1e-5, 1e-3), ("st", 0.2, 1e-6)])
-@pytest.mark.parametrize("k_up_weight", [0.5, 0.0])
-def test_limit_reproduces_hard_law_open_loop(name, mode, temp, rtol, k_up_weight):
+@pytest.mark.parametrize("k_up_weight,kappa", [(0.5, 0.0), (0.0, 0.0), (0.5, 1.5)])
+def test_limit_reproduces_hard_law_open_loop(name, mode, temp, rtol, k_up_weight, kappa):
+    """Also with the noise-floor detector (κ > 0): the floor is measured the same way in both laws."""
     v = _sequences()[name]
     static = STATIC._replace(k_up_weight=k_up_weight)
-    sh, (kh, ph, dh) = _run(None, v, static=static)
-    ss, (ks, ps, ds) = _run(S.SurrogateLaw(mode), v, temp, static=static)
+    lp = LP._replace(noise_floor_gain=jnp.float32(kappa))
+    sh, (kh, ph, dh) = _run(None, v, static=static, lp=lp)
+    ss, (ks, ps, ds) = _run(S.SurrogateLaw(mode), v, temp, static=static, lp=lp)
     # same phase switches at the same ticks, same gains, same K_cr
     np.testing.assert_array_equal(np.asarray(ph), np.asarray(ps))
     np.testing.assert_allclose(np.asarray(ks), np.asarray(kh), rtol=rtol)

@@ -13,22 +13,24 @@ import jax.numpy as jnp  # noqa: E402
 
 from diffscale import config, params, tune  # noqa: E402
 
-LAW = config.LawConfig(alpha=10.0, window_samples=10, n_windows=2, n_windows_stable=2, timeout_s=3.0)
+LAW = config.LawConfig(alpha=10.0, window_samples=10, n_windows=2, n_windows_stable=2, timeout_s=3.0,
+                       noise_floor_gain=0.8)
+PAPER_LAW = dataclasses.replace(LAW, noise_floor_gain=0.0)
 SC = config.ScenarioConfig(duration_s=3.0)
 TC = tune.TuneConfig(episodes=4, iterations=4, train_duration_s=3.0, eval_duration_s=3.0, val_episodes=4,
                      test_episodes=8, calibration_episodes=16, eval_chunk=8, baseline_episodes=2, cma_popsize=4,
                      val_every=2, checkpoint_every=1, remat_ticks=100, compare_episodes=8,
                      compare_delay_steps=(0, 6), baselines=(), compare_alpha_models=False, temp_start=0.1,
-                     temp_end=0.05, alpha_model="constant")
+                     temp_end=0.05, alpha_model="constant", tuned=config.PAPER_TUNABLE)
 
 
 @pytest.fixture(scope="module")
 def runner():
-    return tune.Runner(SC, LAW, TC)
+    return tune.Runner(SC, PAPER_LAW, TC)
 
 
-def test_space_roundtrip_and_bounds(runner):
-    sp = runner.space
+def test_space_roundtrip_and_bounds():
+    sp = tune.make_space(SC, LAW, dataclasses.replace(TC, tuned=config.TUNABLE))
     th = sp.theta0(LAW)
     law = sp.law_config(th)
     for k in config.TUNABLE:
@@ -36,6 +38,15 @@ def test_space_roundtrip_and_bounds(runner):
     assert np.all(sp.lo < th) and np.all(th < sp.hi)
     lp = sp.law_params(th, np.array([3, 4, 5]), np)
     assert lp.alpha.shape == (3,) and np.allclose(lp.alpha, LAW.alpha)
+    # κ = 0 (the paper's detector) cannot be a log value: θ starts at THETA_START_IF_ZERO, and the paper's
+    # rows drop the entry so that they run with κ = 0 exactly
+    paper = dataclasses.replace(LAW, noise_floor_gain=0.0)
+    th0 = sp.theta0(paper)
+    assert sp.law_config(th0).noise_floor_gain == pytest.approx(tune.THETA_START_IF_ZERO["noise_floor_gain"])
+    sp2, th2 = dataclasses.replace(sp, base=paper).without("noise_floor_gain", th0)
+    assert "noise_floor_gain" not in sp2.names and len(th2) == len(th0) - 1
+    assert sp2.law_config(th2).noise_floor_gain == 0.0
+    assert float(sp2.law_params(th2, np.array([3]), np).noise_floor_gain[0]) == 0.0
 
 
 def _kcr_linear(m, tau, n_delay, h=0.005, dt=0.01):
@@ -89,7 +100,7 @@ def test_gradient_matches_central_differences(runner):
     """d J_soft / dθ_i from backprop through the checkpointed MJX scan vs central differences of the same
     smoothed objective (float32, step 0.02 in log units): relative error <= 10 % per component."""
     g_fn = runner.grad_fn()
-    th = jnp.asarray(runner.space.theta0(LAW), jnp.float32)
+    th = jnp.asarray(runner.space.theta0(PAPER_LAW), jnp.float32)
     ep = runner.episodes("train", TC.episodes)
     temp = jnp.float32(0.3)
     (j0, _), g = g_fn(th, ep, temp)
@@ -112,6 +123,31 @@ def test_gradient_matches_central_differences(runner):
     assert g_fn._cache_size() == compiled, "the gradient recompiled for new parameter or temperature values"
 
 
+def test_gradient_through_the_noise_floor_matches_central_differences():
+    """The same check with the noise-floor detector tuned (κ = noise_floor_gain in θ), on noisy VO where the
+    floor matters: every component that is not (near) zero, κ's included, within 10 % of central FD."""
+    sc = config.ScenarioConfig(duration_s=6.0, vo_velocity_noise_mps=0.05)
+    law = dataclasses.replace(LAW, timeout_s=6.0, noise_floor_gain=0.5)
+    tc = dataclasses.replace(TC, tuned=config.TUNABLE, train_duration_s=6.0, eval_duration_s=6.0)
+    r = tune.Runner(sc, law, tc)
+    g_fn = r.grad_fn()
+    th = jnp.asarray(r.space.theta0(law), jnp.float32)
+    ep = r.episodes("train", tc.episodes)
+    temp = jnp.float32(0.3)
+    (_, _), g = g_fn(th, ep, temp)
+    g = np.asarray(g, float)
+    assert np.all(np.isfinite(g))
+    i_k = r.space.names.index("noise_floor_gain")
+    assert abs(g[i_k]) >= 1e-3 * np.abs(g).max(), "the objective does not depend on κ"
+    h = 0.02
+    for i, name in enumerate(r.space.names):
+        if abs(g[i]) < 1e-3 * np.abs(g).max():
+            continue
+        e = jnp.zeros_like(th).at[i].set(h)
+        fd = (float(g_fn(th + e, ep, temp)[0][0]) - float(g_fn(th - e, ep, temp)[0][0])) / (2 * h)
+        assert abs(fd - g[i]) <= 0.10 * abs(fd), f"{name}: backprop {g[i]:.6g} vs central FD {fd:.6g}"
+
+
 def _read_history(out):
     from diffscale.io import read_csv
     return read_csv(Path(out) / "history.csv")
@@ -121,7 +157,7 @@ def _read_history(out):
 def ref_run(tmp_path_factory):
     """One uninterrupted tiny tuning run with its report (the resume test's reference, the browser test's page)."""
     out = tmp_path_factory.mktemp("tune_ref")
-    return out, tune.run(SC, TC, out, base=LAW, progress=False, log=lambda s: None, report=True)
+    return out, tune.run(SC, TC, out, base=PAPER_LAW, progress=False, log=lambda s: None, report=True)
 
 
 def test_tuning_report_in_a_browser(ref_run, open_in_browser, assert_clean):
@@ -134,13 +170,13 @@ def test_tuning_report_in_a_browser(ref_run, open_in_browser, assert_clean):
 def test_resume_after_interrupt_gives_the_same_run(tmp_path, ref_run):
     ref_dir, ref = ref_run
     with pytest.raises(KeyboardInterrupt):
-        tune.run(SC, TC, tmp_path / "cut", base=LAW, progress=False, stop_after=2, log=lambda s: None,
+        tune.run(SC, TC, tmp_path / "cut", base=PAPER_LAW, progress=False, stop_after=2, log=lambda s: None,
                  report=False)
     assert not (tmp_path / "cut" / "tuned_params.json").exists()
     ck = tune.Stages(tmp_path / "cut", True, json.loads((tmp_path / "cut" / "provenance.json").read_text())
                      ["run_key"]).get("gradient_ckpt")
     assert ck["it"] == 2                       # work before the interruption was kept
-    res = tune.run(SC, TC, tmp_path / "cut", base=LAW, resume=True, progress=False, log=lambda s: None,
+    res = tune.run(SC, TC, tmp_path / "cut", base=PAPER_LAW, resume=True, progress=False, log=lambda s: None,
                    report=False)
     np.testing.assert_array_equal(res["res"]["gradient"]["theta"], ref["res"]["gradient"]["theta"])
     h_ref, h_cut = _read_history(ref_dir), _read_history(tmp_path / "cut")

@@ -272,6 +272,7 @@ class ScenarioConfig:
     vo_overestimation_mps: float = 0.0         # mean one-sided |v| over-estimation at 2 m (Fig. 9)
     overestimation_distance_exponent: float = 2.0
     vo_position_noise_m: float = 0.002         # 1-sigma VO position noise at 2 m (same distance law)
+    vo_noise_factor: tuple = (1.0, 1.0)        # per-episode multiplier of all VO noise (log-uniform): other VOs
     scale_drift_per_min: tuple = (0.0, 0.0)    # relative VO scale drift rate, uniform
     dropout_rate_per_s: float = 0.0            # tracking-loss events per second
     dropout_duration_s: float = 0.3            # mean tracking-loss duration (exponential)
@@ -321,6 +322,8 @@ class ScenarioConfig:
             object.__setattr__(self, k, _check_range(w, k, getattr(self, k), lo=0.0, lo_open=True))
         for k in ("scale_drift_per_min",):
             object.__setattr__(self, k, _check_range(w, k, getattr(self, k)))
+        object.__setattr__(self, "vo_noise_factor", _check_range(w, "vo_noise_factor", self.vo_noise_factor,
+                                                                 lo=0.0, lo_open=True))
         for k in ("wind_mps", "vertical_wind_mps"):
             object.__setattr__(self, k, _check_range(w, k, getattr(self, k),
                                                      lo=0.0 if k == "wind_mps" else None))
@@ -429,6 +432,7 @@ class LawConfig:
     n_windows_stable: int = 2               # step 2: a window this many sub-windows long with D < D_thr ends it
     max_step_ratio: float = 1.0             # eq. 29 step limited to K <- K * (1 + max_step_ratio)
     k_up_weight: float = 0.5                # K_cr = w k_up + (1 - w) k_down (the paper's midpoint: 0.5)
+    noise_floor_gain: float = 0.0           # κ: D − κ K ν̂ / m against D_thr (ν̂ = VO noise floor at K0; 0 = paper)
     k_max: float = 1e4
     timeout_s: float = 45.0                 # no estimate by then -> failure
     # horizontal PID on unscaled X, Y (metric gains, scaled by the pseudo-scale, eq. 30)
@@ -445,7 +449,7 @@ class LawConfig:
         for k in ("d_thr", "p_gain", "alpha", "k0", "max_step_ratio", "k_max", "timeout_s", "xy_kp_per_s2",
                   "xy_kd_per_s", "rtf_z_kp_per_s2", "rtf_z_kd_per_s", "rtf_z_kp_vel_per_s"):
             _check_number(w, k, getattr(self, k), lo=0.0, lo_open=True)
-        for k in ("decrease_rate_per_s", "rtf_settle_s"):
+        for k in ("decrease_rate_per_s", "rtf_settle_s", "noise_floor_gain"):
             _check_number(w, k, getattr(self, k), lo=0.0)
         _check_number(w, "k_up_weight", self.k_up_weight, lo=0.0, hi=1.0)
         for k in ("window_samples", "n_windows", "n_windows_stable"):
@@ -454,7 +458,9 @@ class LawConfig:
             raise ConfigError(f"{w}.k0 = {self.k0!r}: must not exceed k_max ({self.k_max})")
 
 
-TUNABLE = ("d_thr", "p_gain", "alpha", "k0", "decrease_rate_per_s")
+TUNABLE = ("d_thr", "p_gain", "alpha", "k0", "decrease_rate_per_s", "noise_floor_gain")
+#: the thesis' law (its detector has no noise floor): ``TuneConfig(tuned=PAPER_TUNABLE)`` keeps κ at 0
+PAPER_TUNABLE = TUNABLE[:5]
 
 
 def law_from_dict(data: Mapping[str, Any], base: LawConfig | None = None) -> LawConfig:

@@ -43,6 +43,7 @@ class LawParams(NamedTuple):
     alpha: object
     k0: object
     decrease_rate_per_s: object
+    noise_floor_gain: object = 0.0   # κ of the noise-floor detector (0 = the paper's detector)
 
 
 class LawStatic(NamedTuple):
@@ -81,6 +82,11 @@ class LawState(NamedTuple):
     z_ref: object        # adaptive vertical reference in VO units (velocity mode: Z*)
     z_hold: object       # RTF metric height hold (λ̂-scaled VO units)
     xy_ref: object       # [2] horizontal reference, VO units
+    # noise floor (:func:`floor_update`): mean |Δe| over the new frames of the first W valid ticks
+    e_prev: object       # detector input e of the previous valid tick (VO units)
+    fl_sum: object       # Σ |Δe| over frames that changed e
+    fl_n: object         # number of such frames
+    fl_ticks: object     # valid ticks seen (the floor is measured over the first W)
 
 
 class Measurement(NamedTuple):
@@ -100,7 +106,7 @@ class Command(NamedTuple):
 
 def params_from_config(cfg: LawConfig) -> LawParams:
     return LawParams(float(cfg.d_thr), float(cfg.p_gain), float(cfg.alpha), float(cfg.k0),
-                     float(cfg.decrease_rate_per_s))
+                     float(cfg.decrease_rate_per_s), float(cfg.noise_floor_gain))
 
 
 def static_from_config(cfg: LawConfig, *, control: str, dt_s: float, mass_kg: float,
@@ -137,7 +143,36 @@ def init(params: LawParams, static: LawStatic, xp=np, *, pos0=None) -> LawState:
         k=params.k0 + zero, phase=xp.asarray(RISING), count=xp.asarray(0),
         ring=xp.zeros(static.window_samples), d=zero, k_up=zero, k_down=zero,
         scale_est=params.k0 / params.alpha + zero, t_s=zero, t_est_s=zero + np.inf, n_adapt=xp.asarray(0),
-        z_ref=pos0[2] + zero, z_hold=zero, xy_ref=pos0[:2] + zero)
+        z_ref=pos0[2] + zero, z_hold=zero, xy_ref=pos0[:2] + zero,
+        e_prev=zero, fl_sum=zero, fl_n=zero, fl_ticks=xp.asarray(0))
+
+
+def detector_input(static: LawStatic, state, meas: Measurement):
+    """``e`` with ``u_adapt = K e``: ``−V_z^v`` (thrust mode) or ``Z* − Z^v`` (velocity mode), VO units."""
+    return 0.0 - meas.vel[2] if static.control == THRUST else state.z_ref - meas.pos[2]
+
+
+def floor_update(static: LawStatic, state, e, xp=np):
+    """Measure the VO noise floor of the detector input over the first ``W`` valid ticks (at ``K0``).
+
+    The VO sample is held between camera frames, so a change of ``e`` marks a new frame; frame-to-frame
+    differences ``|Δe|`` are dominated by the measurement noise (``E|Δn| = √2 E|n|`` for white noise) and
+    hardly by the slow true motion at the initial gain. After ``W`` ticks the sums stay as they are."""
+    W = static.window_samples
+    calibrating = state.fl_ticks < W
+    add = calibrating & (state.fl_ticks > 0) & (e != state.e_prev)
+    return state._replace(
+        e_prev=e, fl_sum=state.fl_sum + xp.where(add, xp.abs(e - state.e_prev), 0.0),
+        fl_n=state.fl_n + xp.where(add, 1.0, 0.0), fl_ticks=state.fl_ticks + xp.where(calibrating, 1, 0))
+
+
+def noise_floor(params: LawParams, static: LawStatic, state, xp=np):
+    """``κ min(K ν̂, u_max) / m``: what VO noise alone adds to ``D`` at the current gain (``ν̂ = mean|Δe| / √2``;
+    the command is clamped at ``u_max``; ``m`` = 1 in velocity mode). The detector compares ``D − floor`` with
+    ``D_thr``."""
+    nu = state.fl_sum / xp.maximum(state.fl_n, 1.0) / np.sqrt(2.0)
+    m = static.mass_kg if static.control == THRUST else 1.0
+    return params.noise_floor_gain * xp.minimum(state.k * nu, static.u_max) / m
 
 
 def command(params: LawParams, static: LawStatic, state: LawState, meas: Measurement, xp=np) -> tuple:
@@ -172,7 +207,7 @@ def detector_update(params: LawParams, static: LawStatic, state: LawState, u_abs
     ring = xp.where(xp.arange(W) == idx, u_abs, state.ring)
     count = state.count + 1
     norm = static.mass_kg * W if static.control == THRUST else float(W)
-    d_now = xp.sum(ring) / norm
+    d_now = xp.sum(ring) / norm - noise_floor(params, static, state, xp)
     d = xp.where(count >= W, xp.maximum(state.d, d_now), state.d)
     rising = state.phase == RISING
     falling = state.phase == FALLING
@@ -224,10 +259,11 @@ def estimator_step(params: LawParams, static: LawStatic, state: LawState, meas: 
     """
     u_z, a_xy = command(params, static, state, meas, xp)
     was_active = state.phase < DONE
+    measured = floor_update(static, state, detector_input(static, state, meas), xp)
     if update is None:
-        new = detector_update(params, static, state, xp.abs(u_z), xp)
+        new = detector_update(params, static, measured, xp.abs(u_z), xp)
     else:
-        new = update(params, static, state, u_z, xp)
+        new = update(params, static, measured, u_z, xp)
     # VO not tracking: the detector skips the tick (only the clock runs on)
     skipped = state._replace(t_s=new.t_s, phase=xp.where(new.phase == FAILED, FAILED, state.phase),
                              scale_est=new.scale_est)

@@ -65,6 +65,10 @@ def _one(cfg: ScenarioConfig, key) -> EpisodeParams:
     dist = u(ks[2], cfg.scene_distance_m)                                           # uniform
     vel_sigma, over, drop_rate, drop_dur = noise_at_distance(cfg, dist, jnp)
     pos_sigma = position_sigma_at_distance(cfg, dist, jnp)
+    if cfg.vo_noise_factor != (1.0, 1.0):      # another VO's noise level (the stream of older files unchanged)
+        f_lo, f_hi = cfg.vo_noise_factor
+        f = jnp.exp(u(ks[9], (np.log(f_lo), np.log(f_hi))))
+        vel_sigma, over, pos_sigma = f * vel_sigma, f * over, f * pos_sigma
     drift = u(ks[3], cfg.scale_drift_per_min) / 60.0
     wspeed = u(ks[4], cfg.wind_mps)
     wdir = jax.random.uniform(ks[5], (), minval=0.0, maxval=2 * np.pi)

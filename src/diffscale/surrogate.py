@@ -71,6 +71,10 @@ class SurrogateState(NamedTuple):
     kdn_den: object
     t_num: object        # Σ Δw_done · t
     temp: object         # temperature τ (relative to D_thr); carried so annealing does not recompile
+    e_prev: object       # noise floor (law.floor_update), as in LawState
+    fl_sum: object
+    fl_n: object
+    fl_ticks: object
 
     @property
     def k_up(self):
@@ -142,7 +146,8 @@ class SurrogateLaw:
             k=h.k, phase=h.phase, count=h.count, ring=h.ring, d=h.d, scale_est=h.scale_est, t_s=h.t_s,
             n_adapt=h.n_adapt, z_ref=h.z_ref, z_hold=h.z_hold, xy_ref=h.xy_ref,
             w_rise=one, w_fall=zero, w_done=zero, w_rise0=one, kup_num=zero, kup_den=zero,
-            kdn_num=zero, kdn_den=zero, t_num=zero, temp=zero + self.temperature)
+            kdn_num=zero, kdn_den=zero, t_num=zero, temp=zero + self.temperature,
+            e_prev=h.e_prev, fl_sum=h.fl_sum, fl_n=h.fl_n, fl_ticks=h.fl_ticks)
 
     def detector_update(self, params: LawParams, static: LawStatic, s: SurrogateState, u_abs,
                         xp) -> SurrogateState:
@@ -153,7 +158,7 @@ class SurrogateLaw:
         ring = xp.where(xp.arange(W) == idx, u_abs, s.ring)
         count = s.count + 1
         norm = static.mass_kg * W if static.control == THRUST else float(W)
-        d_now = xp.sum(ring) / norm
+        d_now = xp.sum(ring) / norm - L.noise_floor(params, static, s, xp)
         d = xp.where(count >= W, self.soft_max(s.d, d_now, tau * LSE_FRAC * thr, xp), s.d)
 
         # hard skeleton (timing), exactly as law.detector_update but on the smooth D

@@ -65,7 +65,10 @@ from .params import AlphaModel, TunedParams, write_tuned
 ALPHA_TABLE_MARGIN = 8
 # box of each parameter (natural units; thrust-mode D_thr in m/s²); alpha's box is for "constant"
 BOUNDS = {"d_thr": (0.1, 20.0), "p_gain": (0.02, 3.0), "alpha": (0.3, 1000.0), "k0": (0.05, 100.0),
-          "decrease_rate_per_s": (0.002, 2.0)}
+          "decrease_rate_per_s": (0.002, 2.0), "noise_floor_gain": (0.05, 5.0)}
+# where θ starts for a parameter whose base value is 0 (log units cannot hold it): κ = 1 removes the
+# white-noise floor estimate once
+THETA_START_IF_ZERO = {"noise_floor_gain": 1.0}
 ALPHA_FACTOR_BOUNDS = (0.1, 10.0)    # the delay model's alpha_factor
 SEED_MAX = 2 ** 31 - 1               # seeds(): seed * 10_007 + offsets stays a valid PRNG seed
 
@@ -230,6 +233,12 @@ class Space:
         """θ → {label: value} (:attr:`labels`: the delay model's multiplier is ``alpha_factor``, never ``alpha``)."""
         return {n: float(np.exp(t)) for n, t in zip(self.labels, np.asarray(theta, float))}
 
+    def without(self, name: str, theta) -> tuple:
+        """``(space, θ)`` with ``name`` fixed at the base's value (e.g. the paper's rows: κ = 0)."""
+        keep = [i for i, n in enumerate(self.names) if n != name]
+        sp = dataclasses.replace(self, names=tuple(self.names[i] for i in keep))
+        return sp, np.asarray(theta, float)[keep]
+
     def law_config(self, theta) -> LawConfig:
         """The LawConfig of θ. Delay model: ``alpha`` = α at the table's middle delay (the JSON also
         carries ``alpha_model`` with ``alpha_factor`` and the table)."""
@@ -242,7 +251,7 @@ class Space:
         vals = []
         for n in self.names:
             v = alpha_factor if (n == "alpha" and self.alpha_model == "delay") else getattr(law, n)
-            vals.append(math.log(v))
+            vals.append(math.log(v if v > 0 else THETA_START_IF_ZERO[n]))
         return np.clip(np.array(vals), self.lo, self.hi)
 
     def law_params(self, theta, delay_steps, xp=np) -> L.LawParams:
@@ -431,7 +440,7 @@ def paper_stage(r: Runner, stages: Stages) -> dict:
     got = stages.get("paper")
     if got is not None:
         return got
-    law = dataclasses.replace(r.base, d_thr=PAPER_D_THR[r.sc.control])
+    law = dataclasses.replace(r.base, d_thr=PAPER_D_THR[r.sc.control], noise_floor_gain=0.0)   # the thesis: no floor
     cspace = Space(base=law, names=("d_thr",), alpha_model="constant", table=())
     ep = r.episodes("calibration", r.tc.calibration_episodes)
     m = r.hard_eval(cspace.theta0(law), ep, space=cspace)
@@ -752,9 +761,13 @@ def _run(scenario: ScenarioConfig, tc: TuneConfig, rf: "outputs.RunFolder", base
     paper_space = Space(base=paper["law"], names=("d_thr",), alpha_model="constant", table=(),
                         n_nominal=r.space.n_nominal)
     tests = {"paper": test_stage(r, stages, "paper", paper_space.theta0(paper["law"]), paper_space)}
+    spaces = {k: r.space for k in res}
+    spaces["paper"] = paper_space
     if r.space.alpha_model == "delay":   # separates the α model's share of the gain from the tuning's
-        tests["paper_delay"] = test_stage(r, stages, "paper_delay", paper["theta"])
-        res["paper_delay"] = {"theta": paper["theta"], "val": float("nan"), "budget_episodes": tc.calibration_episodes}
+        pd_space, pd_theta = r.space.without("noise_floor_gain", paper["theta"])   # the paper's detector: κ = 0
+        tests["paper_delay"] = test_stage(r, stages, "paper_delay", pd_theta, pd_space)
+        res["paper_delay"] = {"theta": pd_theta, "val": float("nan"), "budget_episodes": tc.calibration_episodes}
+        spaces["paper_delay"] = pd_space
     for name in ("random", "cma", "gradient"):
         if name in res:
             tests[name] = test_stage(r, stages, name, res[name]["theta"])
@@ -769,7 +782,7 @@ def _run(scenario: ScenarioConfig, tc: TuneConfig, rf: "outputs.RunFolder", base
         s["budget_episodes"] = res[k]["budget_episodes"] if k not in ("paper", "paper_delay") else \
             tc.calibration_episodes
         s["params"] = (paper_space.natural(paper_space.theta0(paper["law"])) | {"alpha": paper["alpha_fit"]}
-                       if k == "paper" else r.space.natural(res[k]["theta"]))
+                       if k == "paper" else spaces[k].natural(res[k]["theta"]))
         if k not in ("paper", "paper_delay"):
             s["val_objective"] = res[k]["val"]
     alpha_cmp = None

@@ -17,7 +17,7 @@ from . import io as dio
 
 # units of the tuned parameters (thrust mode; velocity mode: D_thr in m/s, alpha in 1/s)
 PARAM_UNITS = {"d_thr": "m/s²", "p_gain": "–", "alpha": "N·s/m", "alpha_factor": "–", "k0": "N·s / VO unit",
-               "decrease_rate_per_s": "1/s"}
+               "decrease_rate_per_s": "1/s", "noise_floor_gain": "–"}
 
 METHOD_LABEL = {"paper": "paper defaults (D_thr 1.5, α regression)",
                 "paper_delay": "paper defaults + α(N) (alpha_factor by regression)", "random": "random search",
