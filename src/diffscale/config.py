@@ -433,6 +433,7 @@ class LawConfig:
     max_step_ratio: float = 1.0             # eq. 29 step limited to K <- K * (1 + max_step_ratio)
     k_up_weight: float = 0.5                # K_cr = w k_up + (1 - w) k_down (the paper's midpoint: 0.5)
     noise_floor_gain: float = 0.0           # κ: D − κ K ν̂ / m against D_thr (ν̂ = VO noise floor at K0; 0 = paper)
+    noise_bias_gain: float = 0.0            # β: λ̂ = K_cr / α · exp(β ρ), ρ = K_cr ν̂ / (m D_thr) (calibrated; 0 = paper)
     k_max: float = 1e4
     timeout_s: float = 45.0                 # no estimate by then -> failure
     # horizontal PID on unscaled X, Y (metric gains, scaled by the pseudo-scale, eq. 30)
@@ -452,6 +453,7 @@ class LawConfig:
         for k in ("decrease_rate_per_s", "rtf_settle_s", "noise_floor_gain"):
             _check_number(w, k, getattr(self, k), lo=0.0)
         _check_number(w, "k_up_weight", self.k_up_weight, lo=0.0, hi=1.0)
+        _check_number(w, "noise_bias_gain", self.noise_bias_gain, lo=-10.0, hi=10.0)
         for k in ("window_samples", "n_windows", "n_windows_stable"):
             _check_number(w, k, getattr(self, k), lo=1, integer=True)
         if self.k0 > self.k_max:

@@ -44,6 +44,7 @@ class LawParams(NamedTuple):
     k0: object
     decrease_rate_per_s: object
     noise_floor_gain: object = 0.0   # κ of the noise-floor detector (0 = the paper's detector)
+    noise_bias_gain: object = 0.0    # β: λ̂ = K_cr / α · exp(β ρ) (calibrated with α; 0 = the paper's estimate)
 
 
 class LawStatic(NamedTuple):
@@ -106,7 +107,7 @@ class Command(NamedTuple):
 
 def params_from_config(cfg: LawConfig) -> LawParams:
     return LawParams(float(cfg.d_thr), float(cfg.p_gain), float(cfg.alpha), float(cfg.k0),
-                     float(cfg.decrease_rate_per_s), float(cfg.noise_floor_gain))
+                     float(cfg.decrease_rate_per_s), float(cfg.noise_floor_gain), float(cfg.noise_bias_gain))
 
 
 def static_from_config(cfg: LawConfig, *, control: str, dt_s: float, mass_kg: float,
@@ -133,6 +134,21 @@ def critical_gain(static: LawStatic, k_up, k_down):
     where the slow decrease found the loop stable again; the paper takes the midpoint (``w = 1/2``)."""
     w = static.k_up_weight
     return w * k_up + (1.0 - w) * k_down
+
+
+def noise_ratio(params: LawParams, static: LawStatic, state, k, xp=np):
+    """``ρ = min(K ν̂, u_max) / (m D_thr)``: the measured VO noise floor of ``D`` at gain ``K`` relative to the
+    threshold (dimensionless; 0 without noise)."""
+    nu = state.fl_sum / xp.maximum(state.fl_n, 1.0) / np.sqrt(2.0)
+    m = static.mass_kg if static.control == THRUST else 1.0
+    return xp.minimum(k * nu, static.u_max) / (m * params.d_thr)
+
+
+def scale_estimate(params: LawParams, static: LawStatic, state, k_cr, xp=np):
+    """``λ̂ = K_cr / α · exp(β ρ(K_cr))``: eq. 22 with a first-order correction for the measured noise level
+    (noise seeds the near-critical response, so the detection comes at a lower K/K_cr the noisier the VO);
+    ``β = noise_bias_gain`` is calibrated together with α (:func:`diffscale.tune.calibrate_stage`)."""
+    return k_cr / params.alpha * xp.exp(params.noise_bias_gain * noise_ratio(params, static, state, k_cr, xp))
 
 
 def init(params: LawParams, static: LawStatic, xp=np, *, pos0=None) -> LawState:
@@ -170,9 +186,7 @@ def noise_floor(params: LawParams, static: LawStatic, state, xp=np):
     """``κ min(K ν̂, u_max) / m``: what VO noise alone adds to ``D`` at the current gain (``ν̂ = mean|Δe| / √2``;
     the command is clamped at ``u_max``; ``m`` = 1 in velocity mode). The detector compares ``D − floor`` with
     ``D_thr``."""
-    nu = state.fl_sum / xp.maximum(state.fl_n, 1.0) / np.sqrt(2.0)
-    m = static.mass_kg if static.control == THRUST else 1.0
-    return params.noise_floor_gain * xp.minimum(state.k * nu, static.u_max) / m
+    return params.noise_floor_gain * params.d_thr * noise_ratio(params, static, state, state.k, xp)
 
 
 def command(params: LawParams, static: LawStatic, state: LawState, meas: Measurement, xp=np) -> tuple:
@@ -236,8 +250,8 @@ def detector_update(params: LawParams, static: LawStatic, state: LawState, u_abs
     phase = xp.where(stable, DONE, phase)
     phase = xp.where(timeout, FAILED, phase)
     restart = detect | end_rise | end_fall
-    scale_est = xp.where(stable, k_cr / params.alpha, xp.where(active & ~timeout, k / params.alpha,
-                                                                state.scale_est))
+    scale_est = xp.where(stable, scale_estimate(params, static, state, k_cr, xp),
+                         xp.where(active & ~timeout, k / params.alpha, state.scale_est))
     inactive_next = phase >= DONE
     return state._replace(
         k=xp.where(stable, k_cr, k), phase=phase,

@@ -42,7 +42,7 @@ from typing import Any, Mapping
 import numpy as np
 
 from . import law as L
-from .config import (TUNABLE, VEHICLE_PRESETS, ConfigError, LawConfig, ScenarioConfig, VehicleConfig, law_from_dict,
+from .config import (VEHICLE_PRESETS, ConfigError, LawConfig, ScenarioConfig, VehicleConfig, law_from_dict,
                      scenarios_from_dict, to_dict)
 
 SCHEMA = "diffscale.tuned_params"
@@ -425,7 +425,7 @@ def law_params(tp: TunedParams, delay_steps, xp=np) -> L.LawParams:
     """Per-episode LawParams (leading axis = episodes) for episodes with these delays (control ticks):
     the law's tuned values, with ``alpha = alpha_for_delay(tp, N)``. For ``rollout.run_batch``."""
     d = np.atleast_1d(np.asarray(delay_steps))
-    vals = {k: np.full(d.shape, float(getattr(tp.law, k))) for k in TUNABLE}
+    vals = {k: np.full(d.shape, float(getattr(tp.law, k))) for k in L.LawParams._fields}
     vals["alpha"] = np.asarray(alpha_for_delay(tp, d), float)
     return L.LawParams(**{k: xp.asarray(v) for k, v in vals.items()})
 

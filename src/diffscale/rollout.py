@@ -212,13 +212,14 @@ def episode_metrics(env: Env, ep: EpisodeParams, lp: L.LawParams, s: EnvState) -
     k_cr = L.critical_gain(env.ls, ls.k_up, ls.k_down)
     finite = jnp.all(jnp.isfinite(s.qpos)) & jnp.isfinite(ls.k)
     nan = ~finite
-    scale_est = jnp.where(done, k_cr / lp.alpha, jnp.nan)
+    scale_est = jnp.where(done, L.scale_estimate(lp, env.ls, ls, k_cr, jnp), jnp.nan)
     rtf_rmse = jnp.where(s.met.rtf_n > 0, jnp.sqrt(s.met.rtf_sq / jnp.maximum(s.met.rtf_n, 1.0)), jnp.nan)
     return dict(
         scale=ep.scale, delay_steps=ep.delay_steps, scene_distance_m=ep.scene_distance_m,
         vel_sigma_mps=ep.vel_sigma_mps, over_mean_mps=ep.over_mean_mps, drift_per_s=ep.drift_per_s,
         k_up=jnp.where(ls.k_up > 0, ls.k_up, jnp.nan), k_down=jnp.where(done, ls.k_down, jnp.nan),
-        k_cr_est=jnp.where(done, k_cr, jnp.nan), scale_est=scale_est, scale_error=scale_est / ep.scale - 1.0,
+        k_cr_est=jnp.where(done, k_cr, jnp.nan), noise_ratio=L.noise_ratio(lp, env.ls, ls, k_cr, jnp),
+        scale_est=scale_est, scale_error=scale_est / ep.scale - 1.0,
         t_est_s=jnp.where(done, ls.t_est_s, jnp.nan), n_adapt=ls.n_adapt,
         peak_amp_m=s.met.peak_amp, drift_xy_m=jnp.sqrt(s.met.max_drift), rtf_rmse_m=rtf_rmse,
         crashed=s.met.crashed | nan, nan=nan, estimated=done & ~s.met.crashed & finite)

@@ -204,7 +204,7 @@ class SurrogateLaw:
         phase = xp.where(detect_h, FALLING, s.phase)
         phase = xp.where(stable_h, DONE, phase)
         phase = xp.where(timeout, FAILED, phase)
-        scale_est = xp.where(stable_h, k_cr / params.alpha,
+        scale_est = xp.where(stable_h, L.scale_estimate(params, static, s, k_cr, xp),
                              xp.where(active & ~timeout, k / params.alpha, s.scale_est))
         inactive_next = phase >= DONE
         reset = restart | inactive_next

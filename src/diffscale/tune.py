@@ -1,7 +1,8 @@
 r"""Tuning the estimator law: objective, gradient descent through MJX rollouts, baselines, checkpoints.
 
 **Parameters and reparametrization.** The tuned parameters are a subset of
-``config.TUNABLE = (d_thr, p_gain, alpha, k0, decrease_rate_per_s)``; all are positive, so the optimizer
+``config.TUNABLE = (d_thr, p_gain, alpha, k0, decrease_rate_per_s, noise_floor_gain)`` (``PAPER_TUNABLE``: the
+first five, the thesis' detector with κ = 0); all are positive, so the optimizer
 works on ``θ = log x`` (``x = exp θ``), projected onto a box ``[log lo, log hi]`` per parameter
 (:data:`BOUNDS`) after each step. With ``alpha_model="delay"`` the ``alpha`` slot holds the
 dimensionless multiplier ``alpha_factor`` (:data:`ALPHA_FACTOR_BOUNDS`; named so in ``Space.natural``, the
@@ -12,6 +13,11 @@ camera rate, the VO's velocity filter) at a camera-to-command delay of ``N`` con
 MJX by :mod:`diffscale.twin`; ``alpha_factor`` absorbs only where the detector fires relative to it. ``N`` is
 the vehicle's identified latency (``deploy.identify``). An earlier closed form, ``α_theory(N + τ_motor/T_s)``,
 counted the motor lag as dead time and was 1.45–2.3× low at N = 0–1 (README, twin agreement).
+
+**Calibration** (``TuneConfig.calibrate``): after each search, the method's α(N) and ``noise_bias_gain`` β are
+fitted on the calibration episodes (:func:`calibrate_stage`: ``log(K_cr/λ) = log α(N) − β ρ``, ρ the law's measured
+noise-to-threshold ratio), as the thesis calibrates α, but per delay and with the noise level; every method is
+re-validated and tested with its calibration.
 
 **Objective** (per episode ``i``, averaged over the scenario distribution):
 
@@ -114,6 +120,7 @@ class TuneConfig:
     rs_box: float = 1.4                # random search: θ0 ± rs_box (log units, ×/÷ 4)
     baselines: tuple = ("paper", "random", "cma")
     compare_alpha_models: bool = True  # α(N) vs constant α on a wide-delay distribution
+    calibrate: bool = True             # per-delay α(N) and noise_bias_gain calibrated after each search
     compare_delay_steps: tuple = (0, 12)
     compare_episodes: int = 128
     weights: ObjectiveWeights = field(default_factory=ObjectiveWeights)
@@ -213,6 +220,7 @@ class Space:
     alpha_model: str
     table: tuple          # α_0(N), fixed-gain K_cr/λ per delay N (delay model)
     n_nominal: int = 0    # the delay whose α goes into LawConfig.alpha (delay model)
+    calibrated: bool = False   # table = calibrated α(N) / alpha_factor (calibrate_stage), not the fixed-gain α_0
 
     @property
     def lo(self) -> np.ndarray:
@@ -258,7 +266,7 @@ class Space:
         """Per-episode LawParams (leading axis = episodes) for θ; differentiable under jax.numpy."""
         delay_steps = xp.asarray(delay_steps)
         n = delay_steps.shape[0]
-        vals = {k: getattr(self.base, k) for k in TUNABLE}
+        vals = {k: getattr(self.base, k) for k in L.LawParams._fields}
         for i, name in enumerate(self.names):
             vals[name] = xp.exp(theta[i])
         out = {k: xp.zeros(n) + v for k, v in vals.items()}
@@ -308,7 +316,8 @@ def _soft_episode(env, ep, lp, temp, remat_ticks: int):
         s = jax.checkpoint(lambda s, ep, lp: chunk(s, ep, lp, rem))(s, ep, lp)
     ls = s.law
     finite = jnp.all(jnp.isfinite(s.qpos)) & jnp.isfinite(ls.k)
-    return dict(k_cr=L.critical_gain(env.ls, ls.k_up, ls.k_down), t_est=ls.t_est_s, done=(ls.phase == L.DONE) & ~s.met.crashed & finite,
+    k_cr = L.critical_gain(env.ls, ls.k_up, ls.k_down)
+    return dict(k_cr=k_cr, est_per_scale=L.scale_estimate(lp, env.ls, ls, k_cr, jnp) / ep.scale, t_est=ls.t_est_s, done=(ls.phase == L.DONE) & ~s.met.crashed & finite,
                 peak=s.met.peak_amp, w_done=ls.w_done)
 
 
@@ -321,7 +330,7 @@ def soft_objective_fn(env, space: Space, w: ObjectiveWeights, t_max_s: float, re
         lp = space.law_params(theta, ep.delay_steps, jnp)
         out = jax.vmap(lambda e, p: _soft_episode(env, e, p, temp, remat_ticks))(ep, lp)
         est = out["done"]
-        ratio = jnp.where(est, out["k_cr"] / (lp.alpha * ep.scale), 1.0)
+        ratio = jnp.where(est, out["est_per_scale"], 1.0)
         le2 = jnp.where(est, jnp.minimum(jnp.log(jnp.maximum(ratio, 1e-6)) ** 2, w.err_cap), 0.0)
         t = jnp.where(est & jnp.isfinite(out["t_est"]), out["t_est"], t_max_s)
         fail = 1.0 - est.astype(le2.dtype)
@@ -431,6 +440,81 @@ class Stages:
 
     def put(self, name, obj) -> None:
         _save_pickle(self.dir / f"{name}.pkl", obj)
+
+
+# =========================================================================== calibration
+CALIBRATED_NOTE = ("alpha(N) calibrated per delay N (control ticks) after the tuning: log(K_cr / lambda) = log alpha(N) - "
+                   "noise_bias_gain * rho, least squares on the calibration episodes (diffscale.tune.calibrate_stage); "
+                   "delays without calibration episodes follow the fixed-gain shape; alpha_factor is the tuned multiplier "
+                   "before calibration")
+CAL_MIN_EPISODES = 8      # a delay needs this many estimated calibration episodes for its own α(N)
+
+
+def fit_delay_calibration(k_cr, scale, delay, rho, ok, base_table) -> tuple[np.ndarray, float]:
+    """``(α(N) table, β)`` from ``log(K_cr / λ) = log α(N) − β ρ`` (per-delay intercepts, one noise slope),
+    least squares over the estimated episodes ``ok``, refitted once without the residuals beyond 4 MADs.
+
+    Delays with fewer than :data:`CAL_MIN_EPISODES` episodes keep ``base_table``'s shape, scaled by the ratio of
+    the nearest calibrated delay; with none at all the table is ``base_table`` and β = 0."""
+    base = np.asarray(base_table, float)
+    ok = np.asarray(ok, bool) & np.isfinite(k_cr) & (np.asarray(k_cr) > 0)
+    y = np.log(np.where(ok, k_cr, 1.0) / np.asarray(scale, float))
+    n = np.asarray(delay, int)
+    rho = np.nan_to_num(np.asarray(rho, float))
+    use = [d for d in range(len(base)) if np.sum(ok & (n == d)) >= CAL_MIN_EPISODES]
+    if not use:
+        return base.copy(), 0.0
+    sel = ok & np.isin(n, use)
+    for _ in range(2):
+        X = np.column_stack([(n[sel] == d).astype(float) for d in use] + [-rho[sel]])
+        coef, *_ = np.linalg.lstsq(X, y[sel], rcond=None)
+        r = y - (np.array([coef[use.index(d)] if d in use else 0.0 for d in n]) - coef[-1] * rho)
+        mad = np.median(np.abs(r[sel] - np.median(r[sel]))) + 1e-12
+        sel = sel & (np.abs(r) <= 4.0 * 1.4826 * mad)
+    a = {d: float(np.exp(coef[i])) for i, d in enumerate(use)}
+    tab = base.copy()
+    for d in range(len(base)):
+        near = min(use, key=lambda u: (abs(u - d), u))
+        tab[d] = a[d] if d in a else base[d] * a[near] / base[near]
+    return tab, float(coef[-1])
+
+
+def calibrate_stage(r: Runner, stages: Stages, name: str, theta) -> dict:
+    """Calibrate method ``name``'s α(N) and β (``noise_bias_gain``) on the calibration episodes (the stream the
+    paper's α regression uses), then re-validate: ``{"table", "beta", "val"}`` (cached)."""
+    got = stages.get(f"calibrate_{name}")
+    if got is None:
+        ep = r.episodes("calibration", r.tc.calibration_episodes)
+        m = r.hard_eval(theta, ep)
+        factor = r.space.natural(theta).get("alpha_factor", 1.0) if r.space.alpha_model == "delay" else 1.0
+        base = np.asarray(r.space.table, float) * factor if r.space.alpha_model == "delay" else None
+        if base is None:                    # one α for every delay: a one-entry table at delay 0
+            tab, beta = fit_delay_calibration(m["k_cr_est"], m["scale"], np.zeros_like(m["delay_steps"]),
+                                              m["noise_ratio"], valid_estimates(m), [r.space.law_config(theta).alpha])
+        else:
+            tab, beta = fit_delay_calibration(m["k_cr_est"], m["scale"], m["delay_steps"], m["noise_ratio"],
+                                              valid_estimates(m), base)
+        got = {"table": [float(v) for v in tab], "beta": float(beta)}
+        sp, th = calibrated_space(r.space, theta, got)
+        got["val"] = float(r.objective_on(r.hard_eval(th, r.episodes("val", r.tc.val_episodes), space=sp))[0])
+        stages.put(f"calibrate_{name}", got)
+    return got
+
+
+def calibrated_space(space: Space, theta, cal: dict) -> tuple:
+    """``(space, θ)`` whose law uses the calibrated α(N) (or α) and β."""
+    base = dataclasses.replace(space.base, noise_bias_gain=float(cal["beta"]))
+    if space.alpha_model == "delay":
+        factor = space.natural(theta).get("alpha_factor", 1.0)
+        return dataclasses.replace(space, base=base, table=tuple(np.asarray(cal["table"]) / factor),
+                                   calibrated=True), theta
+    i = list(space.names).index("alpha") if "alpha" in space.names else None
+    th = np.asarray(theta, float).copy()
+    if i is not None:
+        th[i] = math.log(cal["table"][0])
+    else:
+        base = dataclasses.replace(base, alpha=float(cal["table"][0]))
+    return dataclasses.replace(space, base=base, calibrated=True), th
 
 
 # =========================================================================== methods
@@ -679,7 +763,12 @@ def make_tuned_params(scenario: ScenarioConfig, space: Space, theta, metrics: di
     :func:`diffscale.params.write_tuned`): the law (``alpha`` = α at ``space.n_nominal``), the α model
     (delay: ``alpha_factor`` and the tables; constant: one α), the camera it was tuned for (frame rate,
     latency = nominal delay / rate), the resolved scenario, held-out metrics and provenance."""
-    if space.alpha_model == "delay":
+    if space.alpha_model == "delay" and space.calibrated:
+        factor = space.natural(theta).get("alpha_factor", 1.0)
+        am = AlphaModel(mode="delay", alpha_factor=float(factor),
+                        alpha_by_delay_steps=tuple(float(factor) * a for a in space.table),
+                        nominal_delay_steps=int(space.n_nominal), note=CALIBRATED_NOTE)
+    elif space.alpha_model == "delay":
         factor = space.natural(theta).get("alpha_factor", 1.0)
         am = AlphaModel.delay(factor, space.table, space.n_nominal)
     else:
@@ -757,11 +846,19 @@ def _run(scenario: ScenarioConfig, tc: TuneConfig, rf: "outputs.RunFolder", base
     if "cma" in tc.baselines:
         log(f"[4/6] CMA-ES, {budget} episodes")
         res["cma"] = cma_stage(r, stages, theta0, budget)
+    spaces = {k: r.space for k in res}
+    if tc.calibrate:
+        log(f"      calibration of alpha(N) and noise_bias_gain on {tc.calibration_episodes} episodes per method")
+        for name in ("gradient", "random", "cma"):
+            if name in res:
+                cal = calibrate_stage(r, stages, name, res[name]["theta"])
+                spaces[name], res[name]["theta"] = calibrated_space(r.space, res[name]["theta"], cal)
+                res[name]["val_uncalibrated"], res[name]["val"] = res[name]["val"], cal["val"]
+                res[name]["calibration"] = cal
     log(f"[5/6] hard-law test on {tc.test_episodes} held-out episodes")
     paper_space = Space(base=paper["law"], names=("d_thr",), alpha_model="constant", table=(),
                         n_nominal=r.space.n_nominal)
     tests = {"paper": test_stage(r, stages, "paper", paper_space.theta0(paper["law"]), paper_space)}
-    spaces = {k: r.space for k in res}
     spaces["paper"] = paper_space
     if r.space.alpha_model == "delay":   # separates the α model's share of the gain from the tuning's
         pd_space, pd_theta = r.space.without("noise_floor_gain", paper["theta"])   # the paper's detector: κ = 0
@@ -770,7 +867,7 @@ def _run(scenario: ScenarioConfig, tc: TuneConfig, rf: "outputs.RunFolder", base
         spaces["paper_delay"] = pd_space
     for name in ("random", "cma", "gradient"):
         if name in res:
-            tests[name] = test_stage(r, stages, name, res[name]["theta"])
+            tests[name] = test_stage(r, stages, name, res[name]["theta"], spaces[name])
     summaries = {k: method_summary(r, m) for k, m in tests.items()}
     errs = {k: abs_errors_with_failures(m) for k, m in tests.items()}
     for k, s in summaries.items():
@@ -811,11 +908,11 @@ def _run(scenario: ScenarioConfig, tc: TuneConfig, rf: "outputs.RunFolder", base
     metrics["test_episodes"] = tc.test_episodes
     metrics["selected_by"] = tc.ship
     metrics["validation_objectives"] = vals
-    write_tuned(out / "tuned_params.json", make_tuned_params(scenario, r.space, res[ship]["theta"], metrics, prov,
-                                                             method=ship, objective="see diffscale.tune"))
+    write_tuned(out / "tuned_params.json", make_tuned_params(scenario, spaces[ship], res[ship]["theta"], metrics,
+                                                             prov, method=ship, objective="see diffscale.tune"))
     for k in ("random", "cma"):
         if k in res:
-            write_tuned(out / f"params_{k}.json", make_tuned_params(scenario, r.space, res[k]["theta"],
+            write_tuned(out / f"params_{k}.json", make_tuned_params(scenario, spaces[k], res[k]["theta"],
                                                                     summaries[k], prov, method=k))
     write_tuned(out / "params_paper.json", make_tuned_params(scenario, paper_space,
                                                              paper_space.theta0(paper["law"]), summaries["paper"],
