@@ -55,25 +55,44 @@ def fig7_fit(ep: dict) -> dict:
     return {"alpha": alpha, "r2": r2, "n": int(ok.sum())}
 
 
-def distance_bands(ep: dict, edges) -> list[dict]:
-    """The thesis's per-distance table: per band ``[lo, hi)`` (the last closed) the episode count, the
-    valid estimates, the failure fraction and the median / p90 of |scale error| and the median signed error
-    (fractions, not percent)."""
-    from .montecarlo import valid_estimates
-    d = np.asarray(ep["scene_distance_m"], float)
+def bands(ep: dict, key: str, edges, *, ci: bool = False, seed: int = 0) -> list[dict]:
+    """Per band ``[lo, hi)`` of episode field ``key`` (the last band closed): the episode count, the valid
+    estimates, the failure fraction and the median / p90 of |scale error| and the median signed error (fractions,
+    not percent); ``ci``: the 95 % bootstrap interval of the median |error| with failures counted as infinite
+    (:func:`diffscale.montecarlo.bootstrap_median`)."""
+    from .montecarlo import abs_errors_with_failures, bootstrap_median, valid_estimates
+    x = np.asarray(ep[key], float)
     ok = valid_estimates(ep)
     err = np.asarray(ep["scale_error"], float)
+    err_f = abs_errors_with_failures(ep)
     rows = []
     for i, (lo, hi) in enumerate(zip(edges[:-1], edges[1:])):
-        inb = (d >= lo) & ((d <= hi) if i == len(edges) - 2 else (d < hi))
+        inb = (x >= lo) & ((x <= hi) if i == len(edges) - 2 else (x < hi))
         e = err[inb & ok]
         n = int(inb.sum())
-        rows.append({"band_m": (float(lo), float(hi)), "episodes": n, "valid": int(len(e)),
-                     "failure_rate": float(1 - len(e) / n) if n else float("nan"),
-                     "median_abs_scale_error": float(np.median(np.abs(e))) if len(e) else float("nan"),
-                     "p90_abs_scale_error": float(np.percentile(np.abs(e), 90)) if len(e) else float("nan"),
-                     "median_scale_error": float(np.median(e)) if len(e) else float("nan")})
+        row = {"band": (float(lo), float(hi)), "episodes": n, "valid": int(len(e)),
+               "failure_rate": float(1 - len(e) / n) if n else float("nan"),
+               "median_abs_scale_error": float(np.median(np.abs(e))) if len(e) else float("nan"),
+               "p90_abs_scale_error": float(np.percentile(np.abs(e), 90)) if len(e) else float("nan"),
+               "median_scale_error": float(np.median(e)) if len(e) else float("nan")}
+        if ci:
+            row["median_abs_scale_error_ci95"] = bootstrap_median(err_f[inb], seed=seed) if n else (np.nan, np.nan)
+        rows.append(row)
     return rows
+
+
+def distance_bands(ep: dict, edges, **kw) -> list[dict]:
+    """The thesis's per-distance table (:func:`bands` of the scene distance; ``band_m`` = the band in metres)."""
+    return [r | {"band_m": r["band"]} for r in bands(ep, "scene_distance_m", edges, **kw)]
+
+
+def noise_band_edges(ep: dict, n_bins: int = 4) -> np.ndarray:
+    """``n_bins`` bands of the episodes' metric VO velocity noise σ (at their scene distance), split at its
+    quantiles so that every band holds about as many episodes (one band when σ is the same everywhere)."""
+    v = np.asarray(ep["vel_sigma_mps"], float)
+    if np.ptp(v) <= 1e-12:
+        return np.array([v.min(), v.max()])
+    return np.unique(np.quantile(v, np.linspace(0.0, 1.0, n_bins + 1)))
 
 
 def band_edges(scenario, ep: dict, n_bins: int = 4) -> np.ndarray:

@@ -781,18 +781,13 @@ def make_tuned_params(scenario: ScenarioConfig, space: Space, theta, metrics: di
 
 
 # =========================================================================== orchestration
-def distance_bands(m: dict, edges=(2.0, 3.0, 4.0, 5.0, 6.0)) -> list[dict]:
-    """Median |scale error| and failure rate per scene-distance band."""
-    from .montecarlo import summarize
-    out = []
-    d = np.asarray(m["scene_distance_m"])
-    for lo, hi in zip(edges[:-1], edges[1:]):
-        sel = (d >= lo) & (d < hi if hi < edges[-1] else d <= hi)
-        if sel.any():
-            s = summarize({k: np.asarray(v)[sel] for k, v in m.items()})
-            out.append({"band_m": [lo, hi], "episodes": int(sel.sum()), "median_abs_scale_error":
-                        s["median_abs_scale_error"], "failure_rate": s["failure_rate"]})
-    return out
+def band_summary(scenario: ScenarioConfig, m: dict, *, seed: int = 0) -> dict:
+    """Test errors per scene-distance band (4 equal bands over the scenario's range) and per VO-noise band
+    (quantiles of the episodes' σ), each with the signed median and a bootstrap interval (:func:`report.bands`)."""
+    from .report import band_edges, bands, noise_band_edges
+    m = {k: np.asarray(v) for k, v in m.items()}
+    return {"distance_bands": bands(m, "scene_distance_m", band_edges(scenario, m), ci=True, seed=seed),
+            "noise_bands": bands(m, "vel_sigma_mps", noise_band_edges(m), ci=True, seed=seed)}
 
 
 def method_summary(r: Runner, m: dict) -> dict:
@@ -875,7 +870,7 @@ def _run(scenario: ScenarioConfig, tc: TuneConfig, rf: "outputs.RunFolder", base
         s["median_abs_scale_error_ci95"] = bootstrap_median(errs[k], seed=tc.seed)
         if k != "gradient" and "gradient" in errs:
             s["gradient_minus_this_median_ci95"] = bootstrap_median(errs["gradient"], errs[k], seed=tc.seed)
-        s["distance_bands"] = distance_bands(tests[k])
+        s.update(band_summary(scenario, tests[k], seed=tc.seed))
         s["budget_episodes"] = res[k]["budget_episodes"] if k not in ("paper", "paper_delay") else \
             tc.calibration_episodes
         s["params"] = (paper_space.natural(paper_space.theta0(paper["law"])) | {"alpha": paper["alpha_fit"]}

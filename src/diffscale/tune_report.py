@@ -97,7 +97,7 @@ def error_figure(result: dict):
     methods = [m for m in ("paper", "gradient") if m in tests]
     fig, ax = plt.subplots(1, 2, figsize=(11, 3.6))
     delays = sorted(set(np.asarray(tests["paper"]["delay_steps"]).astype(int).tolist()))
-    bands = [(2, 3), (3, 4), (4, 5), (5, 6)]
+    bands = [tuple(b["band"]) for b in result["summaries"]["paper"]["distance_bands"]]   # the scenario's range
     for j, m in enumerate(methods):
         t = tests[m]
         ok = t["estimated"].astype(bool) & np.isfinite(t["scale_error"])
@@ -114,7 +114,7 @@ def error_figure(result: dict):
                       boxprops=dict(facecolor=("C0" if m == "paper" else "C1"), alpha=0.6))
     ax[0].set_xticks(np.arange(len(delays)) * 3 + 0.5, [str(d) for d in delays])
     ax[0].set_xlabel("delay N [control ticks]")
-    ax[1].set_xticks(np.arange(len(bands)) * 3 + 0.5, [f"{a}-{b}" for a, b in bands])
+    ax[1].set_xticks(np.arange(len(bands)) * 3 + 0.5, [f"{a:.3g}-{b:.3g}" for a, b in bands])
     ax[1].set_xlabel("scene distance [m]")
     for a in ax:
         a.set_ylabel("|scale error| [%]")
@@ -201,15 +201,30 @@ def markdown_table(summaries: dict) -> str:
     return "\n".join(lines)
 
 
-def band_table(summaries: dict) -> str:
-    rows = ["<tr><th>method</th>" + "".join(f"<th>{b['band_m'][0]:g}–{b['band_m'][1]:g} m</th>"
-                                          for b in summaries["paper"]["distance_bands"]) + "</tr>"]
+def band_table(summaries: dict, key: str = "distance_bands", unit: str = "m", scale: float = 1.0) -> str:
+    """One row per method, one column per band: median |error| (95 % CI), signed median, failures, n."""
+    ref = summaries["paper"][key]
+    rows = ["<tr><th>method</th>" + "".join(f"<th>{b['band'][0] * scale:.3g}–{b['band'][1] * scale:.3g} {unit}</th>"
+                                          for b in ref) + "</tr>"]
     for k, s in summaries.items():
         rows.append(f"<tr><td>{METHOD_LABEL[k]}</td>" + "".join(
-            f"<td>{_fmt(b['median_abs_scale_error'], True)} (fail {_fmt(b['failure_rate'], True)}"
-            + (f", n = {b['episodes']}" if "episodes" in b else "") + ")</td>"
-            for b in s["distance_bands"]) + "</tr>")
+            f"<td>{_fmt(b['median_abs_scale_error'], True)} ({_ci(b.get('median_abs_scale_error_ci95'))}); "
+            f"signed {_fmt(b['median_scale_error'], True)}; fail {_fmt(b['failure_rate'], True)}; n = {b['episodes']}</td>"
+            for b in s[key]) + "</tr>")
     return "<table border=1 cellspacing=0 cellpadding=3>" + "".join(rows) + "</table>"
+
+
+def band_markdown(summaries: dict, key: str = "distance_bands", unit: str = "m", scale: float = 1.0) -> str:
+    """:func:`band_table` as markdown (README, console)."""
+    ref = summaries["paper"][key]
+    head = "| method | " + " | ".join(f"{b['band'][0] * scale:.3g}–{b['band'][1] * scale:.3g} {unit}" for b in ref) + " |"
+    lines = [head, "|---" * (len(ref) + 1) + "|"]
+    for k, s in summaries.items():
+        lines.append(f"| {METHOD_LABEL[k]} | " + " | ".join(
+            f"{_fmt(b['median_abs_scale_error'], True)} ({_ci(b.get('median_abs_scale_error_ci95'))}), "
+            f"signed {_fmt(b['median_scale_error'], True)}, fail {_fmt(b['failure_rate'], True)}"
+            for b in s[key]) + " |")
+    return "\n".join(lines)
 
 
 def write_report(out, result: dict) -> Path:
@@ -234,7 +249,12 @@ def write_report(out, result: dict) -> Path:
              "<h2>Baselines at equal rollout budget (test episodes, hard law)</h2>", baseline_table(s),
              "<p>Errors are |λ̂/λ − 1| in percent over the test episodes that gave an estimate; failures (no "
              "estimate, crash, NaN) in percent of all test episodes; J is the hard objective (dimensionless).</p>",
-             "<h2>Median |scale error| per scene distance (thesis per-band table)</h2>", band_table(s),
+             "<h2>Median |scale error| per scene distance (thesis per-band table)</h2>",
+             "<p>Test episodes, hard law: median |scale error| (95 % bootstrap interval, failures counted as "
+             "infinite errors); signed median (+ = λ̂ too large); failures; episodes per band.</p>", band_table(s),
+             "<h2>Median |scale error| per VO noise level</h2>",
+             "<p>Bands of the episodes' metric VO velocity noise σ at their scene distance (quantiles: equal "
+             "counts), same columns as above.</p>", band_table(s, "noise_bands", "mm/s", 1000.0),
              "<h2>Loss curves</h2>", _png(loss_figure(result),
                                            "Objective J against the training episodes used, log scale, for the gradient "
                                            "and CMA-ES; temperature and gradient norm per iteration.",
