@@ -26,7 +26,9 @@ it a slowly drifting error of correlation time T s, as an autopilot's attitude e
 
 Outputs in ``--out`` (each written atomically; nothing is written when the input is refused):
 
-* ``metrics.json`` — tracking (frames, tracked_fraction, maps, lost_events), and on the **main map**
+* ``metrics.json`` — tracking (frames, tracked_fraction, maps, lost_events; ``backfilled_frames``: frames
+  before an initialization that got their pose in the new map once it existed, ``VOEstimate.backfill``,
+  counted as tracked and written to the trajectories), and on the **main map**
   (the map with the most tracked frames) restricted to frames with ground truth: ``ate_rmse_m`` after
   Sim(3) Umeyama alignment, ``scale_m_per_unit``, ``scale_drift`` (s2/s1 − 1 between halves),
   ``rpe_trans_frame`` (translation RPE between consecutive frames) and ``rpe_trans_1m`` (over 1 m of
@@ -135,7 +137,8 @@ def compute_metrics(run: VORun, gt_pos: np.ndarray, gt_R: np.ndarray | None = No
                maps=int(len(np.unique(run.map_id[run.ok]))) if run.ok.any() else 0,
                lost_events=sum(1 for e in run.events if e[2] == "lost"), frames_with_gt=int(has_gt.sum()),
                main_map_frames=int(main.sum()), main_map_fraction=float(main.mean()) if n else 0.0,
-               fps=float(run.fps), fps_cpu=float(run.fps_cpu))
+               fps=float(run.fps), fps_cpu=float(run.fps_cpu),
+               backfilled_frames=int(run.backfilled.sum()) if run.backfilled is not None else 0)
     out.update(trajectory_metrics(run, ev, gt_pos, gt_R))
     out["evaluated"] = _frames_named(run, ev, "trajectory_tum.txt") | dict(
         what="main map (most tracked frames) and ground truth")
@@ -270,7 +273,7 @@ def evaluate_sequence(seq: Sequence, out_dir, config: VOConfig | None = None, at
         for i, f in enumerate(seq.images):
             yield seq.t_s[i], (first if i == 0 else _load_image(f, first.shape)), att[i]
 
-    run = run_vo(vo, frames())
+    run = run_vo(vo, frames(), backfill=True)
     gt_R = seq.gt_R_wc if seq.has_gt.any() else None
     metrics = compute_metrics(run, seq.gt_position_m, gt_R)
     metrics["attitude_from_gt"] = dict(enabled=bool(attitude_from_gt), noise_deg=float(attitude_noise_deg),

@@ -53,8 +53,9 @@ from vo.attitude import AttitudePrior
 from vo.camera import PinholeCamera
 from vo.config import VOConfig
 from vo.frontend import build_pyramid, detect_corners, normalize_exposure, to_gray, track_klt
-from vo.geometry import as_rotation, rot_to_quat
+from vo.geometry import as_rotation, rodrigues, rot_to_quat, rotvec
 from vo.initializer import initialize_two_view
+from vo.prediction import RotationPredictor
 from vo.pose import fuse_attitude, reprojection_errors, solve_pnp
 from vo.refine import bundle_adjust
 from vo.relocalize import KeyframeDatabase
@@ -87,6 +88,9 @@ class VOEstimate:
         events: e.g. ["initialized"], ["keyframe"], ["lost"], ["relocalized"] (back in the same map).
         reprojection_rms_px: RMS of PnP inlier reprojection errors, pixels.
         init_baseline_units: length of the first two-view baseline of this map, VO units.
+        backfill: on an initialization frame only, the poses in the new map of the earlier frames
+            the initialization waited through, ``[(t_s, position, R_out_cam)]`` (offline use:
+            trajectories, evaluation; a causal consumer ignores it).
     """
 
     t_s: float
@@ -104,6 +108,7 @@ class VOEstimate:
     events: list = field(default_factory=list)
     reprojection_rms_px: float = float("nan")
     init_baseline_units: float = float("nan")
+    backfill: list = field(default_factory=list)
 
 
 @dataclass
@@ -122,6 +127,7 @@ class _Keyframe:
 
 
 NAN3 = np.full(3, np.nan)
+_MAX_BACKFILL_FRAMES = 300         # initialization frames remembered for VOEstimate.backfill
 
 
 class MonocularVO:
@@ -153,11 +159,13 @@ class MonocularVO:
         self.frame_index = 0
         self._vel = ConstantVelocityFilter(self.cfg.velocity_process_accel, self.cfg.velocity_meas_sigma)
         self._kfdb = KeyframeDatabase(self.cfg.reloc_keyframes, self.cfg.reloc_orb_features)
+        self._rot_pred = RotationPredictor()
         self._att = AttitudePrior(self.cfg.attitude_window_frames, self.cfg.attitude_sigma_deg,
                                   self.cfg.attitude_exact_below_deg)
         self._prev_R_att = None
         self._body_rate = None
         self._first_attitude_s = None
+        self._backfill = []
         self._start_new_map()
 
     # ------------------------------------------------------------------ state
@@ -255,13 +263,16 @@ class MonocularVO:
         self._prev_pyr = pyr
         self._prev_R_att = R_att
         self.frame_index += 1
-        return self._estimate(t_s, events, rms)
+        est = self._estimate(t_s, events, rms)
+        if self._backfill:
+            est.backfill, self._backfill = self._backfill, []
+        return est
 
     # ------------------------------------------------------------------ initialization
     def _set_reference(self, gray, pyr, t_s, R_att):
         c = self.cfg
         px = detect_corners(gray, c.max_features, c.corner_quality, c.min_corner_distance_px)
-        self._ref = dict(t_s=t_s, R_att=R_att, max_flow=0.0)
+        self._ref = dict(t_s=t_s, R_att=R_att, max_flow=0.0, uid=np.arange(len(px)), hist=[])
         self._pyr = {0: pyr}
         self._trk_px = px.copy()
         self._trk_anchor = px.copy()
@@ -277,6 +288,9 @@ class MonocularVO:
         if R_att is not None and self._prev_R_att is not None:
             guess = self._rotate_px(self._relative_rotation(self._prev_R_att, R_att), self._trk_px, gray.shape)
         ok = self._klt_step(pyr, gray.shape, guess=guess)
+        self._ref["uid"] = self._ref["uid"][ok]
+        if len(self._ref["hist"]) < _MAX_BACKFILL_FRAMES:
+            self._ref["hist"].append((t_s, self._ref["uid"].copy(), self._trk_px.copy()))
         if guess is not None and ok.sum() >= 10:
             self._att.observe_derotated_flow(np.median(self._trk_px - guess[ok], axis=0), self.K[0, 0])
         elif R_att is not None:
@@ -323,6 +337,7 @@ class MonocularVO:
         self.map_X = X
         keep = res.inlier_index
         n = len(keep)
+        uid_of_pid = self._ref["uid"][keep]
         pid = np.arange(n)
         self._trk_px = self._trk_px[keep]
         self._trk_anchor = self._trk_anchor[keep]
@@ -348,6 +363,35 @@ class MonocularVO:
                  res.model, res.score_ratio, n, res.median_parallax_deg)
         if c.ba_window_keyframes >= 2:
             self._run_ba()
+        self._backfill = self._localize_init_frames(uid_of_pid, t_s)
+
+    def _localize_init_frames(self, uid_of_pid, t_init_s):
+        """Poses of the frames the initialization waited through (the reference frame, keyframe 0,
+        and those between it and the initialization frame), in the new map: each is PnP of its KLT
+        positions of the initial map points, seeded by the pose interpolated in time between the
+        two initialization keyframes. They are reported once, on the initialization frame
+        (``VOEstimate.backfill``), because they exist only once the map does; the causal outputs of
+        those frames stay "not tracking". Returns [(t_s, position, R_out_cam)]."""
+        c = self.cfg
+        kf0, kf1 = self.kfs[0], self.kfs[1]
+        out = [(kf0.t_s, self._R_out_c0 @ kf0.center, self._R_out_c0 @ kf0.R_cw.T)]
+        pid_of_uid = dict(zip(uid_of_pid.tolist(), range(len(uid_of_pid))))
+        r1 = rotvec(kf1.R_cw @ kf0.R_cw.T)
+        for t_s, uid, px in self._ref["hist"]:
+            if t_s >= t_init_s:
+                continue
+            sel = np.array([j for j, u in enumerate(uid.tolist()) if u in pid_of_uid], int)
+            if len(sel) < c.min_tracked_points:
+                continue
+            pid = np.array([pid_of_uid[u] for u in uid[sel].tolist()], int)
+            a = (t_s - kf0.t_s) / max(kf1.t_s - kf0.t_s, 1e-9)
+            R0 = rodrigues(a * r1) @ kf0.R_cw
+            C0 = (1 - a) * kf0.center + a * kf1.center
+            R, t, inl = solve_pnp(self.K, self.map_X[pid], px[sel], R0, -R0 @ C0, c.pnp_reproj_px,
+                                  c.min_tracked_points)
+            if inl.sum() >= max(c.min_tracked_points, 0.5 * len(sel)):
+                out.append((t_s, self._R_out_c0 @ (-R.T @ t), self._R_out_c0 @ R.T))
+        return out
 
     # ------------------------------------------------------------------ tracking
     def _predict_pose(self):
@@ -429,8 +473,14 @@ class MonocularVO:
             # increment) applied to the previous pose, the constant-velocity model only moves the
             # camera centre. Increments, not the absolute attitude: the map's frame drifts slowly
             # against the world, and an absolute rotation would put the prediction off by that drift.
+            # Blended with the constant-velocity rotation by their recent accuracy (vo.prediction):
+            # a noisy attitude's increments are worse than constant velocity on smooth motion.
             R_inc = self._relative_rotation(self._prev_R_att, R_att)
-            R_pred, t_pred = R_inc @ self._pose[0], -R_inc @ self._pose[0] @ (-R_pred.T @ t_pred)
+            R_cv, R_att_pred, C_pred = R_pred, R_inc @ self._pose[0], -R_pred.T @ t_pred
+            R_pred = self._rot_pred.predict(R_cv, R_att_pred)
+            t_pred = -R_pred @ C_pred
+        else:
+            R_cv = R_att_pred = None
         guess = self._predict_guess(R_pred, t_pred, gray.shape)
         saved = (self._trk_px, self._trk_pid, self._trk_kf, self._trk_anchor)
         self._klt_step(pyr, gray.shape, guess)
@@ -448,6 +498,8 @@ class MonocularVO:
         R, t, inl = solve_pnp(self.K, X, px, R_pred, t_pred, c.pnp_reproj_px, c.min_tracked_points)
         if inl.sum() < c.min_tracked_points:
             return self._lose(gray, pyr, t_s, events, "too few PnP inliers (%d)" % inl.sum())
+        if R_att_pred is not None:
+            self._rot_pred.score(R, R_cv, R_att_pred)
         if R_a is not None:
             R, t, inl = fuse_attitude(self.K, X, px, R, t, inl, R_a, self._att, c.pnp_reproj_px)
         err = self._reproj_err(R, t, X[inl], px[inl])

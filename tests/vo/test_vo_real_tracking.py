@@ -52,8 +52,10 @@ def _load(name: str, max_frames: int | None = None):
     return images, t, cam, np.array(pos), np.array(Rs)
 
 
-def _run(images, t, cam, R_wc=None, noise_deg=1.0, seed=0, config=None, blank=()):
-    """Run the VO; per frame: ok, map_id, position, events. ``blank``: frame indices replaced by grey."""
+def _run(images, t, cam, R_wc=None, noise_deg=1.0, seed=0, config=None, blank=(), backfill=True):
+    """Run the VO; per frame: ok, map_id, position, events. ``blank``: frame indices replaced by grey.
+    ``backfill``: the frames an initialization waited through get the poses it reports for them
+    (``VOEstimate.backfill``), as ``vo.evaluate`` writes them."""
     cv2.setNumThreads(1)
     vo = MonocularVO(cam, config or VOConfig())
     rng = np.random.default_rng(seed)
@@ -69,6 +71,10 @@ def _run(images, t, cam, R_wc=None, noise_deg=1.0, seed=0, config=None, blank=()
         ok.append(e.ok)
         mid.append(e.map_id)
         pos.append(e.position)
+        for tb, pb, _ in (e.backfill if backfill else []):
+            j = int(np.flatnonzero(np.asarray(t[:i]) == tb)[0])
+            assert not ok[j]
+            ok[j], mid[j], pos[j] = True, e.map_id, pb
         events += [(i, name) for name in e.events if name != "keyframe"]
     return np.array(ok), np.array(mid), np.array(pos), events
 
@@ -163,17 +169,48 @@ def test_fast_rotation_without_attitude_keeps_one_map(teddy):
 
 
 def test_kitti_excerpt_one_map():
-    """KITTI-style excerpt, 50 frames at 10 Hz, no attitude. Goals: one map, ATE <= 0.4 m, |drift| <= 10 %.
-    (The goal of >= 95 % of the frames in that map is not asserted: the two-view initialization needs
-    the parallax of the fourth frame on forward motion, so 47 of 50 frames = 94 % is the most one map
-    can cover here; see the branch report.)"""
+    """KITTI-style excerpt, 50 frames at 10 Hz, no attitude. Goals: one map over >= 95 % of the frames,
+    ATE <= 0.4 m, |drift| <= 10 %. The two-view initialization needs the parallax of a later frame on
+    forward motion; the frames it waited through get their poses in the new map once it exists
+    (``VOEstimate.backfill``), so only frames the initial map cannot localize stay uncovered."""
     images, t, cam, gp, _ = _load("kitti_07", 50)
     ok, mid, pos, events = _run(images, t, cam)
     assert len(np.unique(mid[ok])) == 1, events
+    assert ok.mean() >= 0.95, events
     first = int(np.argmax(ok))
-    assert ok[first:].all() and first <= 4, events
+    assert ok[first:].all(), events
     assert ate_rmse(pos[ok], gp[ok]) <= 0.4
     assert abs(scale_drift(pos[ok], gp[ok])) <= 0.10
+
+
+@pytest.fixture(scope="module")
+def kitti_with_attitude():
+    images, t, cam, gp, gR = _load("kitti_07")
+    return gp, [_run(images, t, cam, gR, noise_deg=1.0, seed=s) for s in SEEDS]
+
+
+def test_vehicle_with_attitude_prior_one_map_and_ate(kitti_with_attitude):
+    """Car-mounted KITTI excerpt (100 frames, a 3.4 deg/frame turn) with the 1-deg-noise attitude prior:
+    one map over >= 90 % of the frames in every noise draw and ATE <= 3 % of the path length in the
+    median draw. (The noisy attitude's increments used to replace the rotation prediction outright;
+    17 px off per KLT seed at this focal length, they lost the map in the turn in one draw of three.)"""
+    gp, runs = kitti_with_attitude
+    ates = []
+    for ok, mid, pos, events in runs:
+        main = _main_map(ok, mid)
+        assert main.mean() >= 0.90, (main.mean(), events)
+        ates.append(ate_rmse(pos[main], gp[main]) / _path_length(gp[main]))
+    assert np.median(ates) <= 0.03, ates
+
+
+@pytest.mark.xfail(strict=True, reason="issue 14 goal |drift| <= 5 % not reached on KITTI 07 (100 frames) with a "
+                                       "1-deg-noise attitude: drift -14.4 / -13.3 / -16.6 % over seeds 0-2 "
+                                       "(+5.8 % without attitude)")
+def test_vehicle_with_attitude_prior_scale_drift(kitti_with_attitude):
+    """Goal: |scale drift| <= 5 % with the attitude prior, in the median of the noise draws."""
+    gp, runs = kitti_with_attitude
+    drifts = [abs(scale_drift(pos[_main_map(ok, mid)], gp[_main_map(ok, mid)])) for ok, mid, pos, _ in runs]
+    assert np.median(drifts) <= 0.05, drifts
 
 
 def test_distorted_mav_camera_with_attitude_prior():
