@@ -65,6 +65,12 @@ class VOConfig:
             less precise than KLT tracks).
         lost_reinit: start a new map when relocalization has failed for ``reloc_timeout_s``;
             False = keep trying to relocalize for ever (the map, and its scale, are never given up).
+        reacquire_keyframes: map points of this many recent keyframes that are no longer tracked are
+            searched for again (:mod:`vo.reacquire`: projected, then KLT from the keyframe) after a
+            relocalization and whenever fewer than twice ``min_tracked_points`` map points survive
+            KLT; 0 disables it. (Not at every keyframe: KLT from an older keyframe's patch is biased
+            once the view has changed much, and on a car those observations in the bundle
+            adjustment made the scale drift more.)
     Attitude prior (when ``MonocularVO.process`` is given ``attitude``)
         attitude_sigma_deg: error of a real (not exact) attitude per axis, 1-sigma (degrees): the
             tracked pose is the maximum a-posteriori fusion of the image and the attitude prior
@@ -119,6 +125,7 @@ class VOConfig:
     reloc_orb_features: int = 1000
     reloc_min_inliers: int = 30
     reloc_reproj_px: float = 4.0
+    reacquire_keyframes: int = 5
     attitude_sigma_deg: float = 1.0
     attitude_exact_below_deg: float = 0.05
     attitude_window_frames: int = 8
@@ -139,7 +146,7 @@ class VOConfig:
             v = getattr(self, key)
             if not isinstance(v, (int, float)) or not np.isfinite(v) or v <= 0:
                 raise ValueError(f"VOConfig.{key}={v!r}: expected a positive number")
-        nonneg = ["klt_fb_max_px", "init_patience_s", "init_min_parallax_deg", "init_min_parallax_px", "ba_window_keyframes", "klt_levels",
+        nonneg = ["klt_fb_max_px", "init_patience_s", "init_min_parallax_deg", "init_min_parallax_px", "ba_window_keyframes", "klt_levels", "reacquire_keyframes",
                   "klt_rescue_levels", "reloc_timeout_s", "attitude_exact_below_deg",
                   "init_attitude_check_max_s"]
         for key in nonneg:
@@ -153,14 +160,14 @@ class VOConfig:
         if self.klt_window_px % 2 == 0:
             raise ValueError(f"VOConfig.klt_window_px={self.klt_window_px}: expected an odd window size")
         for key in ("max_features", "klt_window_px", "klt_levels", "klt_rescue_levels", "min_tracked_points",
-                    "ba_window_keyframes", "ba_max_nfev", "reloc_keyframes", "reloc_orb_features", "reloc_min_inliers",
+                    "ba_window_keyframes", "ba_max_nfev", "reloc_keyframes", "reacquire_keyframes", "reloc_orb_features", "reloc_min_inliers",
                     "attitude_window_frames"):
             v = getattr(self, key)
             if isinstance(v, bool) or int(v) != v:
                 raise ValueError(f"VOConfig.{key}={v!r}: expected an integer count")
-        if not isinstance(self.lost_reinit, bool) or not isinstance(self.anchor_refine, bool):
-            raise ValueError(f"VOConfig.lost_reinit={self.lost_reinit!r}, anchor_refine={self.anchor_refine!r}: "
-                             "expected True or False")
+        for key in ("lost_reinit", "anchor_refine"):
+            if not isinstance(getattr(self, key), bool):
+                raise ValueError(f"VOConfig.{key}={getattr(self, key)!r}: expected True or False")
         if self.ba_window_keyframes == 1:
             raise ValueError("VOConfig.ba_window_keyframes=1: expected 0 (off) or >= 2")
         R = np.asarray(self.R_body_cam, float)

@@ -31,6 +31,12 @@ initialization image, the output is rotated into the world frame (``R_world_body
 so the output z axis is the world vertical; the origin stays the first camera centre. The
 camera-body lever arm is ignored (the camera centre is reported).
 
+Re-acquisition: when fewer than twice ``min_tracked_points`` map points survive KLT (a turn, a
+jerk), and right after a relocalization, map points of the recent keyframes that are not tracked
+any more are projected with the predicted (relocalized) pose and found again by KLT from their
+keyframe (:mod:`vo.reacquire`), before the pose is solved: the map is not given up while it still
+covers the view.
+
 Relocalization: after a loss of tracking (``TrackingState.LOST``, event ``"lost"``) the map is
 kept and every frame is relocalized against the recent keyframes (ORB matches seed KLT from the
 keyframe image, then PnP-RANSAC against its map points, :mod:`vo.relocalize`), the first attempt
@@ -58,6 +64,7 @@ from vo.initializer import initialize_two_view
 from vo.prediction import RotationPredictor
 from vo.pose import fuse_attitude, reprojection_errors, solve_pnp
 from vo.refine import bundle_adjust
+from vo.reacquire import reacquire
 from vo.relocalize import KeyframeDatabase
 from vo.rolling_shutter import compensate as rs_compensate
 from vo.velocity import ConstantVelocityFilter
@@ -492,6 +499,10 @@ class MonocularVO:
             is_map = self._trk_pid >= 0
             log.debug("frame %d: KLT retried with %d extra levels: %d -> %d map points", self.frame_index,
                       c.klt_rescue_levels, n_first, is_map.sum())
+        if is_map.sum() < 2 * c.min_tracked_points and c.reacquire_keyframes > 0:
+            n_re = self._add_reacquired(gray, R_pred, t_pred, gate_px=None)
+            is_map = self._trk_pid >= 0
+            log.debug("frame %d: %d map points re-acquired at the predicted pose", self.frame_index, n_re)
         if is_map.sum() < c.min_tracked_points:
             return self._lose(gray, pyr, t_s, events, "too few tracked map points (%d)" % is_map.sum())
         X, px = self._rolling_shutter(self.map_X[self._trk_pid[is_map]], self._trk_px[is_map])
@@ -565,12 +576,16 @@ class MonocularVO:
         self._trk_pid = res.point_ids.astype(int).copy()
         self._trk_kf = np.full(n, kf_id)
         self._pose, self._pose_prev, self._n_inliers = (R, t), None, n
+        self._pyr = {kf_id: pyr}
+        if c.reacquire_keyframes > 0:
+            # more than the relocalization's own inliers, or the next frame is lost again at once
+            n += self._add_reacquired(gray, R, t, gate_px=c.reloc_reproj_px)
+            px, self._n_inliers = self._trk_px.copy(), n
         rms = float(np.sqrt(np.mean(self._reproj_err(R, t, self.map_X[self._trk_pid], px) ** 2)))
         depths = (self.map_X[self._trk_pid] @ R.T + t)[:, 2]
         self._median_depth = float(np.median(depths))
         kf = _Keyframe(kf_id, t_s, R.copy(), t.copy(), self._trk_pid.copy(), px.copy(), n)
         self.kfs.append(kf)
-        self._pyr = {kf_id: pyr}
         self._add_candidates(gray, kf_id)
         self._kf_live_tracks = len(self._trk_px)
         self._kfdb.add(kf, gray)
@@ -664,6 +679,30 @@ class MonocularVO:
         depths = (self.map_X[self._trk_pid[self._trk_pid >= 0]] @ self._pose[0].T + self._pose[1])[:, 2]
         if len(depths):
             self._median_depth = float(np.median(depths))
+
+    def _add_reacquired(self, gray, R, t, gate_px=None) -> int:
+        """Append map points of the recent keyframes that are not tracked now, found in ``gray`` by KLT
+        from their keyframe near their projection by ``(R, t)`` (:mod:`vo.reacquire`); with
+        ``gate_px``, only those within that reprojection error. Returns the count added."""
+        c = self.cfg
+        entries = self._kfdb.recent(c.reacquire_keyframes)
+        if not entries:
+            return 0
+        pid, px, kf_id, anchor = reacquire(entries, self.map_X, self._trk_pid[self._trk_pid >= 0], R, t, self.K, gray,
+                                           klt_window_px=c.klt_window_px, klt_levels=c.klt_levels)
+        if gate_px is not None and len(pid):
+            good = self._reproj_err(R, t, self.map_X[pid], px) < gate_px
+            pid, px, kf_id, anchor = pid[good], px[good], kf_id[good], anchor[good]
+        if not len(pid):
+            return 0
+        images = {int(e.kf.kf_id): e.gray for e in entries}
+        for k in np.unique(kf_id):
+            self._pyr.setdefault(int(k), images[int(k)])
+        self._trk_px = np.vstack([self._trk_px, px])
+        self._trk_anchor = np.vstack([self._trk_anchor, anchor])
+        self._trk_pid = np.concatenate([self._trk_pid, pid])
+        self._trk_kf = np.concatenate([self._trk_kf, kf_id])
+        return int(len(pid))
 
     def _add_candidates(self, gray, kf_id):
         c = self.cfg

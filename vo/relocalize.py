@@ -94,6 +94,10 @@ class KeyframeDatabase:
         while len(self._kfs) > self.capacity:
             self._kfs.popitem(last=False)
 
+    def recent(self, n: int) -> list:
+        """The ``n`` most recent entries, newest first (each has ``kf`` and its image ``gray``)."""
+        return list(self._kfs.values())[::-1][:max(int(n), 0)]
+
     def _orb_features(self, gray):
         kps, desc = self._orb.detectAndCompute(gray, None)
         if desc is None or not kps:

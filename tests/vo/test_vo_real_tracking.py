@@ -250,7 +250,8 @@ def test_synthetic_lens_covered_relocalizes_same_map():
 
 @pytest.mark.parametrize("key,value", [("reloc_timeout_s", -1.0), ("reloc_min_inliers", 0), ("reloc_keyframes", 2.5),
                                        ("kf_min_live_tracks_ratio", 1.5), ("attitude_sigma_deg", 0.0),
-                                       ("klt_rescue_levels", -1), ("lost_reinit", "yes")])
+                                       ("klt_rescue_levels", -1), ("lost_reinit", "yes"),
+                                       ("reacquire_keyframes", -1), ("reacquire_keyframes", 2.5)])
 def test_new_config_fields_are_validated(key, value):
     with pytest.raises(ValueError, match=key):
         VOConfig(**{key: value})
