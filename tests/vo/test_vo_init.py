@@ -59,3 +59,21 @@ def test_rendered_planar_wall_initializes_quickly():
     X = vo.map_X - vo.map_X.mean(0)
     sv = np.linalg.svd(X, compute_uv=False)
     assert sv[2] / sv[0] < 0.02
+
+
+def test_frames_before_initialization_are_backfilled_on_the_trajectory():
+    """The frames the initialization waited through get poses in the new map (VOEstimate.backfill):
+    the reference frame and those between lie on the true trajectory under the similarity that fits
+    the causally tracked frames, as closely as those do."""
+    from vo.metrics import align
+    from vo.geometry import umeyama_sim3
+    vo, run, traj = run_hover(4.0, duration_s=2.0, backfill=True)
+    i_init = next(i for i, _, name in run.events if name == "initialized")
+    filled = np.flatnonzero(run.backfilled)
+    assert len(filled) >= 2 and filled.max() < i_init and run.ok[:i_init].sum() == len(filled)
+    causal = run.ok & ~run.backfilled
+    s, R, t = umeyama_sim3(run.position[causal], traj.position_m[causal])
+    err = np.linalg.norm(s * run.position[filled] @ R.T + t - traj.position_m[filled], axis=1)
+    *_, fitted = align(run.position[causal], traj.position_m[causal])
+    ate = np.sqrt(np.mean(np.sum((fitted - traj.position_m[causal]) ** 2, 1)))
+    assert err.max() <= max(3 * ate, 1e-3), (err, ate)
