@@ -31,6 +31,12 @@ initialization image, the output is rotated into the world frame (``R_world_body
 so the output z axis is the world vertical; the origin stays the first camera centre. The
 camera-body lever arm is ignored (the camera centre is reported).
 
+Re-acquisition: when fewer than twice ``min_tracked_points`` map points survive KLT (a turn, a
+jerk), and right after a relocalization, map points of the recent keyframes that are not tracked
+any more are projected with the predicted (relocalized) pose and found again by KLT from their
+keyframe (:mod:`vo.reacquire`), before the pose is solved: the map is not given up while it still
+covers the view.
+
 Relocalization: after a loss of tracking (``TrackingState.LOST``, event ``"lost"``) the map is
 kept and every frame is relocalized against the recent keyframes (ORB matches seed KLT from the
 keyframe image, then PnP-RANSAC against its map points, :mod:`vo.relocalize`), the first attempt
@@ -53,10 +59,12 @@ from vo.attitude import AttitudePrior
 from vo.camera import PinholeCamera
 from vo.config import VOConfig
 from vo.frontend import build_pyramid, detect_corners, normalize_exposure, to_gray, track_klt
-from vo.geometry import as_rotation, rot_to_quat
+from vo.geometry import as_rotation, rodrigues, rot_to_quat, rotvec
 from vo.initializer import initialize_two_view
+from vo.prediction import RotationPredictor
 from vo.pose import fuse_attitude, reprojection_errors, solve_pnp
 from vo.refine import bundle_adjust
+from vo.reacquire import reacquire
 from vo.relocalize import KeyframeDatabase
 from vo.rolling_shutter import compensate as rs_compensate
 from vo.velocity import ConstantVelocityFilter
@@ -87,6 +95,9 @@ class VOEstimate:
         events: e.g. ["initialized"], ["keyframe"], ["lost"], ["relocalized"] (back in the same map).
         reprojection_rms_px: RMS of PnP inlier reprojection errors, pixels.
         init_baseline_units: length of the first two-view baseline of this map, VO units.
+        backfill: on an initialization frame only, the poses in the new map of the earlier frames
+            the initialization waited through, ``[(t_s, position, R_out_cam)]`` (offline use:
+            trajectories, evaluation; a causal consumer ignores it).
     """
 
     t_s: float
@@ -104,6 +115,7 @@ class VOEstimate:
     events: list = field(default_factory=list)
     reprojection_rms_px: float = float("nan")
     init_baseline_units: float = float("nan")
+    backfill: list = field(default_factory=list)
 
 
 @dataclass
@@ -122,6 +134,7 @@ class _Keyframe:
 
 
 NAN3 = np.full(3, np.nan)
+_MAX_BACKFILL_FRAMES = 300         # initialization frames remembered for VOEstimate.backfill
 
 
 class MonocularVO:
@@ -153,11 +166,13 @@ class MonocularVO:
         self.frame_index = 0
         self._vel = ConstantVelocityFilter(self.cfg.velocity_process_accel, self.cfg.velocity_meas_sigma)
         self._kfdb = KeyframeDatabase(self.cfg.reloc_keyframes, self.cfg.reloc_orb_features)
+        self._rot_pred = RotationPredictor()
         self._att = AttitudePrior(self.cfg.attitude_window_frames, self.cfg.attitude_sigma_deg,
                                   self.cfg.attitude_exact_below_deg)
         self._prev_R_att = None
         self._body_rate = None
         self._first_attitude_s = None
+        self._backfill = []
         self._start_new_map()
 
     # ------------------------------------------------------------------ state
@@ -255,13 +270,16 @@ class MonocularVO:
         self._prev_pyr = pyr
         self._prev_R_att = R_att
         self.frame_index += 1
-        return self._estimate(t_s, events, rms)
+        est = self._estimate(t_s, events, rms)
+        if self._backfill:
+            est.backfill, self._backfill = self._backfill, []
+        return est
 
     # ------------------------------------------------------------------ initialization
     def _set_reference(self, gray, pyr, t_s, R_att):
         c = self.cfg
         px = detect_corners(gray, c.max_features, c.corner_quality, c.min_corner_distance_px)
-        self._ref = dict(t_s=t_s, R_att=R_att, max_flow=0.0)
+        self._ref = dict(t_s=t_s, R_att=R_att, max_flow=0.0, uid=np.arange(len(px)), hist=[])
         self._pyr = {0: pyr}
         self._trk_px = px.copy()
         self._trk_anchor = px.copy()
@@ -277,6 +295,9 @@ class MonocularVO:
         if R_att is not None and self._prev_R_att is not None:
             guess = self._rotate_px(self._relative_rotation(self._prev_R_att, R_att), self._trk_px, gray.shape)
         ok = self._klt_step(pyr, gray.shape, guess=guess)
+        self._ref["uid"] = self._ref["uid"][ok]
+        if len(self._ref["hist"]) < _MAX_BACKFILL_FRAMES:
+            self._ref["hist"].append((t_s, self._ref["uid"].copy(), self._trk_px.copy()))
         if guess is not None and ok.sum() >= 10:
             self._att.observe_derotated_flow(np.median(self._trk_px - guess[ok], axis=0), self.K[0, 0])
         elif R_att is not None:
@@ -323,6 +344,7 @@ class MonocularVO:
         self.map_X = X
         keep = res.inlier_index
         n = len(keep)
+        uid_of_pid = self._ref["uid"][keep]
         pid = np.arange(n)
         self._trk_px = self._trk_px[keep]
         self._trk_anchor = self._trk_anchor[keep]
@@ -348,6 +370,35 @@ class MonocularVO:
                  res.model, res.score_ratio, n, res.median_parallax_deg)
         if c.ba_window_keyframes >= 2:
             self._run_ba()
+        self._backfill = self._localize_init_frames(uid_of_pid, t_s)
+
+    def _localize_init_frames(self, uid_of_pid, t_init_s):
+        """Poses of the frames the initialization waited through (the reference frame, keyframe 0,
+        and those between it and the initialization frame), in the new map: each is PnP of its KLT
+        positions of the initial map points, seeded by the pose interpolated in time between the
+        two initialization keyframes. They are reported once, on the initialization frame
+        (``VOEstimate.backfill``), because they exist only once the map does; the causal outputs of
+        those frames stay "not tracking". Returns [(t_s, position, R_out_cam)]."""
+        c = self.cfg
+        kf0, kf1 = self.kfs[0], self.kfs[1]
+        out = [(kf0.t_s, self._R_out_c0 @ kf0.center, self._R_out_c0 @ kf0.R_cw.T)]
+        pid_of_uid = dict(zip(uid_of_pid.tolist(), range(len(uid_of_pid))))
+        r1 = rotvec(kf1.R_cw @ kf0.R_cw.T)
+        for t_s, uid, px in self._ref["hist"]:
+            if t_s >= t_init_s:
+                continue
+            sel = np.array([j for j, u in enumerate(uid.tolist()) if u in pid_of_uid], int)
+            if len(sel) < c.min_tracked_points:
+                continue
+            pid = np.array([pid_of_uid[u] for u in uid[sel].tolist()], int)
+            a = (t_s - kf0.t_s) / max(kf1.t_s - kf0.t_s, 1e-9)
+            R0 = rodrigues(a * r1) @ kf0.R_cw
+            C0 = (1 - a) * kf0.center + a * kf1.center
+            R, t, inl = solve_pnp(self.K, self.map_X[pid], px[sel], R0, -R0 @ C0, c.pnp_reproj_px,
+                                  c.min_tracked_points)
+            if inl.sum() >= max(c.min_tracked_points, 0.5 * len(sel)):
+                out.append((t_s, self._R_out_c0 @ (-R.T @ t), self._R_out_c0 @ R.T))
+        return out
 
     # ------------------------------------------------------------------ tracking
     def _predict_pose(self):
@@ -429,8 +480,14 @@ class MonocularVO:
             # increment) applied to the previous pose, the constant-velocity model only moves the
             # camera centre. Increments, not the absolute attitude: the map's frame drifts slowly
             # against the world, and an absolute rotation would put the prediction off by that drift.
+            # Blended with the constant-velocity rotation by their recent accuracy (vo.prediction):
+            # a noisy attitude's increments are worse than constant velocity on smooth motion.
             R_inc = self._relative_rotation(self._prev_R_att, R_att)
-            R_pred, t_pred = R_inc @ self._pose[0], -R_inc @ self._pose[0] @ (-R_pred.T @ t_pred)
+            R_cv, R_att_pred, C_pred = R_pred, R_inc @ self._pose[0], -R_pred.T @ t_pred
+            R_pred = self._rot_pred.predict(R_cv, R_att_pred)
+            t_pred = -R_pred @ C_pred
+        else:
+            R_cv = R_att_pred = None
         guess = self._predict_guess(R_pred, t_pred, gray.shape)
         saved = (self._trk_px, self._trk_pid, self._trk_kf, self._trk_anchor)
         self._klt_step(pyr, gray.shape, guess)
@@ -442,12 +499,18 @@ class MonocularVO:
             is_map = self._trk_pid >= 0
             log.debug("frame %d: KLT retried with %d extra levels: %d -> %d map points", self.frame_index,
                       c.klt_rescue_levels, n_first, is_map.sum())
+        if is_map.sum() < 2 * c.min_tracked_points and c.reacquire_keyframes > 0:
+            n_re = self._add_reacquired(gray, R_pred, t_pred, gate_px=None)
+            is_map = self._trk_pid >= 0
+            log.debug("frame %d: %d map points re-acquired at the predicted pose", self.frame_index, n_re)
         if is_map.sum() < c.min_tracked_points:
             return self._lose(gray, pyr, t_s, events, "too few tracked map points (%d)" % is_map.sum())
         X, px = self._rolling_shutter(self.map_X[self._trk_pid[is_map]], self._trk_px[is_map])
         R, t, inl = solve_pnp(self.K, X, px, R_pred, t_pred, c.pnp_reproj_px, c.min_tracked_points)
         if inl.sum() < c.min_tracked_points:
             return self._lose(gray, pyr, t_s, events, "too few PnP inliers (%d)" % inl.sum())
+        if R_att_pred is not None:
+            self._rot_pred.score(R, R_cv, R_att_pred)
         if R_a is not None:
             R, t, inl = fuse_attitude(self.K, X, px, R, t, inl, R_a, self._att, c.pnp_reproj_px)
         err = self._reproj_err(R, t, X[inl], px[inl])
@@ -513,12 +576,16 @@ class MonocularVO:
         self._trk_pid = res.point_ids.astype(int).copy()
         self._trk_kf = np.full(n, kf_id)
         self._pose, self._pose_prev, self._n_inliers = (R, t), None, n
+        self._pyr = {kf_id: pyr}
+        if c.reacquire_keyframes > 0:
+            # more than the relocalization's own inliers, or the next frame is lost again at once
+            n += self._add_reacquired(gray, R, t, gate_px=c.reloc_reproj_px)
+            px, self._n_inliers = self._trk_px.copy(), n
         rms = float(np.sqrt(np.mean(self._reproj_err(R, t, self.map_X[self._trk_pid], px) ** 2)))
         depths = (self.map_X[self._trk_pid] @ R.T + t)[:, 2]
         self._median_depth = float(np.median(depths))
         kf = _Keyframe(kf_id, t_s, R.copy(), t.copy(), self._trk_pid.copy(), px.copy(), n)
         self.kfs.append(kf)
-        self._pyr = {kf_id: pyr}
         self._add_candidates(gray, kf_id)
         self._kf_live_tracks = len(self._trk_px)
         self._kfdb.add(kf, gray)
@@ -612,6 +679,30 @@ class MonocularVO:
         depths = (self.map_X[self._trk_pid[self._trk_pid >= 0]] @ self._pose[0].T + self._pose[1])[:, 2]
         if len(depths):
             self._median_depth = float(np.median(depths))
+
+    def _add_reacquired(self, gray, R, t, gate_px=None) -> int:
+        """Append map points of the recent keyframes that are not tracked now, found in ``gray`` by KLT
+        from their keyframe near their projection by ``(R, t)`` (:mod:`vo.reacquire`); with
+        ``gate_px``, only those within that reprojection error. Returns the count added."""
+        c = self.cfg
+        entries = self._kfdb.recent(c.reacquire_keyframes)
+        if not entries:
+            return 0
+        pid, px, kf_id, anchor = reacquire(entries, self.map_X, self._trk_pid[self._trk_pid >= 0], R, t, self.K, gray,
+                                           klt_window_px=c.klt_window_px, klt_levels=c.klt_levels)
+        if gate_px is not None and len(pid):
+            good = self._reproj_err(R, t, self.map_X[pid], px) < gate_px
+            pid, px, kf_id, anchor = pid[good], px[good], kf_id[good], anchor[good]
+        if not len(pid):
+            return 0
+        images = {int(e.kf.kf_id): e.gray for e in entries}
+        for k in np.unique(kf_id):
+            self._pyr.setdefault(int(k), images[int(k)])
+        self._trk_px = np.vstack([self._trk_px, px])
+        self._trk_anchor = np.vstack([self._trk_anchor, anchor])
+        self._trk_pid = np.concatenate([self._trk_pid, pid])
+        self._trk_kf = np.concatenate([self._trk_kf, kf_id])
+        return int(len(pid))
 
     def _add_candidates(self, gray, kf_id):
         c = self.cfg
