@@ -47,39 +47,51 @@ ATT_IGNORE_RATES = 0b00000111           # SET_ATTITUDE_TARGET: ignore body roll/
 VEL_Z_ACC_XY_MASK = 1 | 2 | 4 | 8 | 16 | 256 | 1024 | 2048   # use vz, afx, afy (3359)
 VELOCITY_ONLY_MASK = 3527
 
-PX4_MAIN = {"MANUAL": 1, "ALTCTL": 2, "POSCTL": 3, "AUTO": 4, "OFFBOARD": 6}
-PX4_AUTO_LAND = 6
-APM_MODES = {"STABILIZE": 0, "ALT_HOLD": 2, "GUIDED": 4, "LAND": 9, "GUIDED_NOGPS": 20}
+# flight-loop mode -> the firmware's mode name; the numbers come from pymavlink's tables
+# (mavutil.px4_map: name -> (base_mode, main_mode, sub_mode); mavutil.mode_mapping_acm: ArduCopter number -> name)
+FIRMWARE_MODES = {"px4": {"offboard": "OFFBOARD", "land": "LAND", "pilot": "ALTCTL"},
+                  "ardupilot": {"offboard": "GUIDED_NOGPS", "land": "LAND", "pilot": "ALT_HOLD"}}
+ACM_NUMBER = {name: num for num, name in mavutil.mode_mapping_acm.items()}
+AUTOPILOT_IDS = {"px4": M.MAV_AUTOPILOT_PX4, "ardupilot": M.MAV_AUTOPILOT_ARDUPILOTMEGA}
 
 
 def px4_custom_mode(main: int, sub: int = 0) -> int:
+    """PX4's HEARTBEAT.custom_mode: main mode in bits 16-23, sub mode in bits 24-31 (px4_custom_mode.h)."""
     return (main << 16) | (sub << 24)
+
+
+def firmware_mode_name(autopilot: str, custom_mode: int) -> str:
+    """The firmware's name of a heartbeat's custom mode (pymavlink's decoding)."""
+    if autopilot == "px4":
+        return mavutil.interpret_px4_mode(0, custom_mode)
+    return mavutil.mode_mapping_acm.get(int(custom_mode), f"MODE_{int(custom_mode)}")
 
 
 def decode_mode(autopilot: str, custom_mode: int) -> str:
     """Flight-loop mode name (pilot/offboard/land) from a heartbeat's custom mode."""
+    name = firmware_mode_name(autopilot, custom_mode)
+    modes = FIRMWARE_MODES[autopilot]
+    return "offboard" if name == modes["offboard"] else "land" if name == modes["land"] else "pilot"
+
+
+def custom_mode_of(autopilot: str, mode: str) -> int:
+    """HEARTBEAT.custom_mode of flight-loop mode ``offboard``/``land``/``pilot``."""
+    name = FIRMWARE_MODES[autopilot][mode]
     if autopilot == "px4":
-        main, sub = (custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF
-        if main == PX4_MAIN["OFFBOARD"]:
-            return "offboard"
-        if main == PX4_MAIN["AUTO"] and sub == PX4_AUTO_LAND:
-            return "land"
-        return "pilot"
-    if custom_mode == APM_MODES["GUIDED_NOGPS"]:
-        return "offboard"
-    if custom_mode == APM_MODES["LAND"]:
-        return "land"
-    return "pilot"
+        _, main, sub = mavutil.px4_map[name]
+        return px4_custom_mode(main, sub)
+    return ACM_NUMBER[name]
 
 
 def mode_command(autopilot: str, mode: str) -> tuple:
-    """(param1, param2, param3) of ``MAV_CMD_DO_SET_MODE`` for flight-loop mode ``offboard``/``land``/``pilot``."""
+    """(param1, param2, param3) of ``MAV_CMD_DO_SET_MODE`` for flight-loop mode ``offboard``/``land``/``pilot``:
+    base mode with the custom-mode flag, then PX4 main + sub mode, or the ArduCopter mode number."""
     base = M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+    name = FIRMWARE_MODES[autopilot][mode]
     if autopilot == "px4":
-        main, sub = {"offboard": (PX4_MAIN["OFFBOARD"], 0), "land": (PX4_MAIN["AUTO"], PX4_AUTO_LAND),
-                     "pilot": (PX4_MAIN["ALTCTL"], 0)}[mode]
+        _, main, sub = mavutil.px4_map[name]
         return base, main, sub
-    return base, {"offboard": APM_MODES["GUIDED_NOGPS"], "land": APM_MODES["LAND"], "pilot": APM_MODES["ALT_HOLD"]}[mode], 0
+    return base, ACM_NUMBER[name], 0
 
 
 class MavlinkVehicle(Vehicle):

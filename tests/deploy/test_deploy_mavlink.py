@@ -43,7 +43,7 @@ def test_setpoint_round_trip_through_loopback(control, tmp_path):
     msg = _sent_message(veh)
     assert msg.get_type() == ("SET_ATTITUDE_TARGET" if control == "thrust" else "SET_POSITION_TARGET_LOCAL_NED")
     assert ap.handle(msg)
-    u_back, a_back = ap.setpoint
+    _, u_back, a_back = ap.setpoint
     assert u_back == pytest.approx(u_z, abs=2e-5)          # float32 on the wire
     np.testing.assert_allclose(a_back, a_xy, atol=2e-5)
     if control == "thrust":
