@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from deploy.artifact import Artifact, ArtifactError, check_matches
+from deploy.autopilot_preflight import check_autopilot, stream_problems
 from deploy.frame_feed import FrameFeed
 from deploy.log import FlightLog
 from deploy.runtime import PHASE_NAMES, Estimator
@@ -30,6 +31,8 @@ from deploy.safety import LAND, LEVEL_HOLD, NOMINAL, SafetyEvent, SafetyMonitor,
 
 log = logging.getLogger(__name__)
 G = 9.81
+LAW_MODES = ("adapt", "rtf", "waypoint", "level_hold")
+VISION_REL_SIGMA = 0.10      # the λ̂ error the acceptance allows: the scaled position's 1-σ, per metre from the VO origin
 
 
 class PreflightError(RuntimeError):
@@ -76,6 +79,8 @@ class FlightConfig:
     sway_period_s: float = 3.0
     land_timeout_s: float = 20.0
     send_vision: bool = False
+    set_params: bool = False           # preflight sets the autopilot parameters it needs (fly.py --set-params)
+    pilot_timeout_s: float = 300.0     # after a pilot take-over: log until the pilot has landed, at most this long
     frame_timeout_s: float = 0.25      # no new camera frame this long (or 2.5 frame periods): the sample is invalid
 
 
@@ -131,6 +136,8 @@ class Flight:
         self.max_tilt = float(art.limits["max_tilt_rad"])
         self._wall0 = time.monotonic()
         self._rtf_hover_end: float | None = None
+        self.pilot_control = False      # the pilot (or the autopilot itself) took over: never command the vehicle again
+        self.autopilot: dict | None = None
 
     # ------------------------------------------------------------------ context manager
     def __enter__(self):
@@ -208,13 +215,24 @@ class Flight:
             raise PreflightError(f"no autopilot heartbeat (last {self.st.heartbeat_age_s:.2f} s ago)")
         if self.st.R_wb is None:
             raise PreflightError("no attitude from the autopilot (ATTITUDE_QUATERNION not received)")
+        if hasattr(v, "read_params"):       # a MAVLink autopilot: its identity, parameters and streams
+            self.autopilot, problems = check_autopilot(
+                v, control=v.control, send_vision=self.cfg.send_vision,
+                hover_thrust_norm=float(self.art.vehicle["hover_thrust_norm"]),
+                link_lost_s=float(self.art.limits["link_lost_s"]), camera_latency_s=cam.get("latency_s"),
+                dt_s=self.art.dt_s, set_params=self.cfg.set_params,
+                need_rate_hz=None if getattr(v, "lockstep", False) else self.art.rate_hz)
+            for name, ch in self.autopilot["params_set"].items():
+                self._event("param_set", f"{name}: {ch['from']:g} -> {ch['to']}")
+            if problems:
+                raise PreflightError("autopilot: " + "; ".join(problems))
 
     # ------------------------------------------------------------------ main loop
     def run(self) -> None:
         """Fly the plan until landed (or an exception, which ``__exit__`` turns into a landing)."""
         c = self.cfg
         t0 = self.st.t_s
-        while self.mode not in ("land", "landed"):
+        while self.mode not in ("land", "landed", "pilot"):
             self._tick()
             t = self.st.t_s
             if self.mode == "takeoff" and t - t0 >= c.takeoff_s:
@@ -223,7 +241,7 @@ class Flight:
                 self._t_init0 = t
             elif self.mode == "vo_init":
                 self._check_vo_init(t)
-            elif self.mode in ("adapt", "rtf", "waypoint", "level_hold"):
+            elif self.mode in LAW_MODES:
                 if self.t_offboard is not None and t - self.t_offboard > c.duration_s:
                     self._event("duration", f"{c.duration_s} s after take-over -> land", failsafe=True)
                     self._begin_land("duration")
@@ -249,6 +267,11 @@ class Flight:
             need = int(self.art.limits["min_vo_points"])
             if s.n_map_points < need:
                 raise PreflightError(f"VO map has {s.n_map_points} points (need {need})")
+            if hasattr(self.vehicle, "stream_rates_autopilot_clock"):     # on the autopilot's clock, over the last second
+                slow = stream_problems(self.vehicle.stream_rates_autopilot_clock(),
+                                       {"ATTITUDE_QUATERNION": self.art.rate_hz}, tolerance=0.95)
+                if slow:
+                    raise PreflightError("take-over refused: " + "; ".join(slow))
             self.vehicle.set_offboard()
             self.est.reset(s.pos)
             self.t_offboard = t
@@ -261,8 +284,20 @@ class Flight:
         elif sway_done and self.t_vo_init is None and (t - self._t_init0) % self.cfg.sway_period_s < self.art.dt_s:
             self.vehicle.pilot_sway(self.cfg.sway_amplitude_m, self.cfg.sway_period_s)
 
+    def _check_takeover(self, st) -> None:
+        """The autopilot left OFFBOARD / GUIDED_NOGPS (the pilot's mode switch or stick override, or its own
+        failsafe): stop the law on this tick and never command the vehicle again (no mode change, no LAND)."""
+        if self.mode not in LAW_MODES or self.t_offboard is None or st.mode == "offboard":
+            return
+        self.pilot_control = True
+        self.ended_by = "pilot_takeover" if st.mode != "land" else "autopilot_land"
+        self._event(self.ended_by, f"the autopilot is in {st.ap_mode or st.mode} (not the companion's mode): the "
+                                   "law stops, the vehicle is the pilot's", failsafe=True)
+        self._set_mode("pilot" if st.mode != "land" else "land")
+
     def _tick(self) -> None:
         st = self.st
+        self._check_takeover(st)
         vo_active = self.mode in ("vo_init", "adapt", "rtf", "waypoint", "level_hold")
         s = None
         self.feed.record_attitude(st)
@@ -272,7 +307,7 @@ class Flight:
             self.feed.new = False
         vo_ok = self.feed.ok(st.t_s)
         u_law, a_law, cmd, new_events = 0.0, np.zeros(2), None, []
-        if self.mode in ("adapt", "rtf", "waypoint", "level_hold"):
+        if self.mode in LAW_MODES:
             if self.safety.action == NOMINAL:
                 cmd = self.est.step(s.pos, s.vel, vo_ok)
                 u_law, a_law = cmd.u_z, cmd.a_xy
@@ -296,8 +331,13 @@ class Flight:
             if self._rtf_hover_end is not None and self.mode in ("rtf", "waypoint"):
                 self._update_waypoint(st.t_s)
             if self.cfg.send_vision and self.est.in_rtf and vo_ok and self.feed.new:     # once per frame, at capture
-                self.vehicle.send_vision(s.t_s, self.est.scale * s.pos, self.est.scale * s.vel)
-        elif self.st.heartbeat_age_s > self.art.limits["link_lost_s"] and self.mode not in ("land", "landed"):
+                hold = self.est.rtf_hold_vo()
+                sigma = 0.02 + VISION_REL_SIGMA * self.est.scale * float(np.linalg.norm(s.pos - hold))
+                self.vehicle.send_vision(s.t_s, self.est.scale * s.pos, self.est.scale * s.vel, self.feed.att.at(s.t_s),
+                                         pos_sigma_m=sigma, vel_sigma_mps=0.05 + VISION_REL_SIGMA *
+                                         self.est.scale * float(np.linalg.norm(s.vel)), reset_counter=s.map_id)
+        elif (self.st.heartbeat_age_s > self.art.limits["link_lost_s"] and self.mode not in ("land", "landed")
+              and not self.pilot_control):
             self.safety.action = LAND
             ev = self.safety.event(st.t_s, "link_lost", f"no heartbeat for {st.heartbeat_age_s:.2f} s")
             self.log.event(ev.t_s, ev.name, ev.detail)
@@ -334,6 +374,8 @@ class Flight:
         if self.mode in ("land", "landed"):
             return
         self.ended_by = self.ended_by or why
+        if self.pilot_control:      # the pilot flies: never command a mode (that would fight the pilot)
+            return
         try:
             self.vehicle.land()
         except Exception as e:      # the autopilot lands on setpoint loss anyway; keep trying below
@@ -350,11 +392,14 @@ class Flight:
         self._begin_land(self.ended_by or "end")
         t0 = self.st.t_s
         w0 = time.monotonic()
+        timeout = self.cfg.pilot_timeout_s if self.pilot_control else self.cfg.land_timeout_s
         while not self.st.landed:
-            if self.st.t_s - t0 > self.cfg.land_timeout_s or time.monotonic() - w0 > self.cfg.land_timeout_s + 5:
-                self._event("land_timeout", f"not landed {self.cfg.land_timeout_s} s after LAND", failsafe=True)
+            if self.st.t_s - t0 > timeout or time.monotonic() - w0 > timeout + 5:
+                self._event("land_timeout", f"not landed {timeout} s after "
+                            f"{'the take-over' if self.pilot_control else 'LAND'}", failsafe=True)
                 break
-            if self.st.heartbeat_age_s > self.art.limits["link_lost_s"] and self.ended_by == "link_lost":
+            if self.st.heartbeat_age_s > self.art.limits["link_lost_s"] and (self.ended_by == "link_lost"
+                                                                             or self.pilot_control):
                 # the companion cannot see the vehicle any more; the autopilot lands on its own
                 if time.monotonic() - w0 > 1.0:
                     break
@@ -384,7 +429,8 @@ class Flight:
         tp = st.true_pos_m
         e = self.est.state if self.est.state is not None else None
         self.log.row(
-            t_s=st.t_s, wall_s=time.monotonic() - self._wall0, flight_mode=self.mode,
+            t_s=st.t_s, wall_s=time.monotonic() - self._wall0, utc_s=time.time(), ap_time_boot_ms=st.ap_time_boot_ms,
+            ap_mode=st.ap_mode or st.mode, flight_mode=self.mode,
             phase=int(e.phase) if e is not None else None, vo_state=s.state if s else "",
             vo_ok=s.ok if s else None, vo_map_id=s.map_id if s else None, vo_n_tracked=s.n_tracked if s else None,
             frame_t_s=s.t_s if s else None, frame_new=self.feed.new if s else None,
@@ -430,6 +476,7 @@ class Flight:
                  landed=bool(self.st.landed) if self.st is not None else False,
                  wall_time_s=time.monotonic() - self._wall0,
                  sim_time_s=(self.st.t_s if self.st is not None else 0.0), t_takeover_s=self.t_offboard,
+                 autopilot=self.autopilot, pilot_control=self.pilot_control,
                  peak_oscillation_m=self.safety.peak_amp_m)
         if est.state is not None:
             s.update(phase=PHASE_NAMES[est.phase], estimated=est.estimated,

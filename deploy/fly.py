@@ -106,7 +106,8 @@ def mavlink_vehicle(args, art, control: str):
     return MavlinkVehicle(args.connect, control=control, rate_hz=args.rate_hz, autopilot=args.autopilot,
                           mass_kg=args.vehicle_mass_kg or art.vehicle["mass_kg"],
                           hover_thrust_norm=art.vehicle["hover_thrust_norm"], lockstep=args.lockstep,
-                          max_tilt_rad=art.limits["max_tilt_rad"])
+                          max_tilt_rad=art.limits["max_tilt_rad"],
+                          vision_message=getattr(args, "vision_message", "odometry"))
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -140,7 +141,14 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--waypoints", type=_waypoints, default=(), help="RTF waypoints 'x,y,z;x,y,z' metres from hold")
     ap.add_argument("--waypoint-hold-s", type=cli.number(0, 3600, lo_open=True), default=4.0,
                     help="hold at each RTF waypoint, s")
-    ap.add_argument("--send-vision", action="store_true", help="after the estimate, send scaled VISION_POSITION_ESTIMATE")
+    ap.add_argument("--send-vision", action="store_true",
+                    help="after the estimate, send the λ̂-scaled VO to the autopilot's EKF (--vision-message)")
+    ap.add_argument("--vision-message", choices=("odometry", "vision_position_estimate"), default="odometry",
+                    help="mavlink: ODOMETRY (pose, body velocity, covariances, frame ids) or the VISION_POSITION_ESTIMATE "
+                         "fallback")
+    ap.add_argument("--set-params", action="store_true",
+                    help="mavlink: preflight sets the autopilot parameters the flight needs (deploy/README.md, "
+                         "'Autopilot parameters') instead of refusing; the hover thrust is never set for you")
     ap.add_argument("--sim-scale", type=cli.number(0, 1e3, lo_open=True), default=1.0,
                     help="SITL: true world/VO scale λ, m per VO unit")
     ap.add_argument("--sim-scene-distance-m", type=cli.number(0.2, 100), default=4.0,
@@ -310,7 +318,8 @@ def _fly(args, argv, flog, meta, realism, calib, closers) -> int:
                 closers.append(frames.close)
     vo = VOAdapter(cam_model, sim_scale=sim_scale, truth_center=truth) if cam_model is not None else None
     cfg = FlightConfig(duration_s=args.duration_s, rtf_hover_s=args.rtf_hover_s, waypoints=args.waypoints,
-                       waypoint_hold_s=args.waypoint_hold_s, send_vision=args.send_vision)
+                       waypoint_hold_s=args.waypoint_hold_s, send_vision=args.send_vision,
+                       set_params=args.set_params)
     flight = Flight(art, veh, vo, frames, flog, cfg, meta=meta, calib_present=calib_present, camera=camera,
                     truth_at=truth)
     try:

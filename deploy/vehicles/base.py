@@ -22,6 +22,8 @@ class VehicleState:
         R_wb: attitude, body(FLU)-to-world(ENU-like, z up) rotation, or None when not available.
         armed, landed: autopilot flags; mode: "pilot", "offboard", "land" (the autopilot's mode).
         true_pos_m, true_vel_mps, true_R_wb: simulator ground truth (SITL only; never used for control).
+        ap_time_boot_ms: the autopilot's clock of this state (``time_boot_ms`` of its attitude), ms.
+        ap_mode: the autopilot's own name of its mode (``OFFBOARD``, ``GUIDED_NOGPS``, ``ALTCTL``, ...), or None.
     """
     t_s: float
     heartbeat_age_s: float
@@ -32,6 +34,8 @@ class VehicleState:
     true_pos_m: np.ndarray | None = None
     true_vel_mps: np.ndarray | None = None
     true_R_wb: np.ndarray | None = None
+    ap_time_boot_ms: int | None = None
+    ap_mode: str | None = None
 
 
 class Vehicle:
@@ -67,7 +71,7 @@ class Vehicle:
         """Send this tick's command (used in offboard mode), advance one tick, return the new state."""
         raise NotImplementedError
 
-    def send_vision(self, t_s: float, pos_m, vel_mps) -> None:
+    def send_vision(self, t_s: float, pos_m, vel_mps, R_wb=None, **sigmas) -> None:
         """Optionally forward scaled VO to the autopilot's EKF (after the estimate)."""
 
     def close(self) -> None:

@@ -37,8 +37,10 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil  # noqa: E402
 
 from deploy.vehicles.base import Vehicle, VehicleState  # noqa: E402
-from deploy.vehicles.frames import (R_flu_enu_to_frd_ned, R_frd_ned_to_flu_enu, R_to_quat, attitude_setpoint,  # noqa: E402
-                                    enu_to_ned, euler_zyx_to_R, ned_to_enu, quat_to_R, thrust_norm_from_uz)
+from deploy.vehicles.mavlink_services import AUTOPILOT_NAMES, AutopilotServices  # noqa: E402
+from deploy.vehicles.frames import (R_flu_enu_to_frd_ned, R_frd_ned_to_flu_enu, R_to_euler_zyx, R_to_quat,  # noqa: E402
+                                    attitude_setpoint, enu_to_ned, euler_zyx_to_R, ned_to_enu, quat_to_R,
+                                    thrust_norm_from_uz)
 
 log = logging.getLogger(__name__)
 M = mavutil.mavlink
@@ -94,15 +96,27 @@ def mode_command(autopilot: str, mode: str) -> tuple:
     return base, ACM_NUMBER[name], 0
 
 
-class MavlinkVehicle(Vehicle):
-    """MAVLink vehicle. ``url``: pymavlink connection string (``udpout:127.0.0.1:14560``, ``/dev/ttyAMA0,921600``)."""
+class MavlinkVehicle(AutopilotServices, Vehicle):
+    """MAVLink vehicle. ``url``: pymavlink connection string (``udpout:127.0.0.1:14560``, ``/dev/ttyAMA0,921600``).
+
+    ``stream_hz``: the telemetry rates requested with SET_MESSAGE_INTERVAL (default: attitude and position
+    at the control rate, EXTENDED_SYS_STATE at 10 Hz); ``vision_message``: ``odometry`` (default) or
+    ``vision_position_estimate`` (the fallback for firmware without ODOMETRY support)."""
     kind = "mavlink"
+    STREAMS = ("ATTITUDE_QUATERNION", "LOCAL_POSITION_NED", "EXTENDED_SYS_STATE")
 
     def __init__(self, url: str, *, control: str = "thrust", rate_hz: float = 100.0, autopilot: str = "px4",
                  mass_kg: float, hover_thrust_norm: float, lockstep: bool = False, max_tilt_rad: float = 0.35,
-                 reply_timeout_s: float = 0.25):
+                 reply_timeout_s: float = 0.25, stream_hz: dict | None = None, vision_message: str = "odometry"):
         if autopilot not in ("px4", "ardupilot"):
             raise ValueError(f"autopilot = {autopilot!r}: expected 'px4' or 'ardupilot'")
+        if vision_message not in ("odometry", "vision_position_estimate"):
+            raise ValueError(f"vision_message = {vision_message!r}: expected odometry or vision_position_estimate")
+        self.vision_message = vision_message
+        self.stream_hz = {"ATTITUDE_QUATERNION": float(rate_hz), "LOCAL_POSITION_NED": float(rate_hz),
+                          "EXTENDED_SYS_STATE": 10.0}
+        self.stream_hz.update(stream_hz or {})
+        self._init_services()
         if not 0.05 <= hover_thrust_norm <= 0.95:
             raise ValueError(f"hover_thrust_norm = {hover_thrust_norm!r}: expected 0.05..0.95")
         self.url, self.control, self.rate_hz, self.autopilot = url, control, float(rate_hz), autopilot
@@ -123,6 +137,9 @@ class MavlinkVehicle(Vehicle):
         self._armed = False
         self._landed_state = M.MAV_LANDED_STATE_UNDEFINED
         self._mode = "pilot"
+        self.firmware_mode = None
+        self.streams_accepted: dict = {}
+        self.stream_rates_hz: dict = {}
         self._sim_t = 0.0
         self._next_tick = None
         self.n_sent = 0
@@ -133,14 +150,31 @@ class MavlinkVehicle(Vehicle):
         self.conn = mavutil.mavlink_connection(self.url, source_system=1, source_component=M.MAV_COMP_ID_ONBOARD_COMPUTER,
                                                autoreconnect=True)
         w0 = time.monotonic()
+        while self.target is None and time.monotonic() - w0 < timeout_s:
+            self._heartbeat()
+            self._drain(0.2)
+        if self.target is None:
+            raise ConnectionError(f"--connect {self.url}: no vehicle heartbeat within {timeout_s} s "
+                                  f"({self.foreign_heartbeats} heartbeats of other components ignored)")
+        want = AUTOPILOT_IDS[self.autopilot]
+        if self.heartbeat_autopilot != want:
+            seen = AUTOPILOT_NAMES.get(self.heartbeat_autopilot, f"MAV_AUTOPILOT {self.heartbeat_autopilot}")
+            raise ConnectionError(f"--autopilot {self.autopilot}: the vehicle's heartbeat (system {self.target[0]}) "
+                                  f"says {seen}; fly it with --autopilot {seen}")
+        self.conn.mav.srcSystem = self.target[0]          # a companion shares its autopilot's system id
+        self.streams_accepted = self.request_streams()
+        self.request_version()
+        self.timesync()
         while time.monotonic() - w0 < timeout_s:
             self._heartbeat()
             self._drain(0.2)
             if self._att_t_ms >= 0 and math.isfinite(self._last_rx):
-                log.info("MAVLink: %s autopilot on %s, mode %s, armed %s", self.autopilot, self.url, self._mode,
-                         self._armed)
+                log.info("MAVLink: %s %s (system %d component %d) on %s, mode %s, armed %s", self.autopilot,
+                         self.firmware_version, *self.target, self.url, self._mode, self._armed)
+                self.stream_rates_hz = self.measure_stream_rates()
                 return
-        raise ConnectionError(f"--connect {self.url}: no heartbeat/attitude from the autopilot within {timeout_s} s")
+        raise ConnectionError(f"--connect {self.url}: no attitude (ATTITUDE_QUATERNION) from the autopilot within "
+                              f"{timeout_s} s")
 
     def _heartbeat(self) -> None:
         self.conn.mav.heartbeat_send(M.MAV_TYPE_ONBOARD_CONTROLLER, M.MAV_AUTOPILOT_INVALID, 0, 0, M.MAV_STATE_ACTIVE)
@@ -164,13 +198,23 @@ class MavlinkVehicle(Vehicle):
 
     def _handle(self, msg) -> None:
         t = msg.get_type()
-        if t == "BAD_DATA" or msg.get_srcSystem() == 1 and msg.get_srcComponent() == M.MAV_COMP_ID_ONBOARD_COMPUTER:
+        if t == "BAD_DATA":
+            return
+        if self.target is None:
+            self._pick_target(msg)
+        if not self._is_target(msg):      # a camera, gimbal, GCS, another vehicle, our own echo: changes nothing
+            if t == "HEARTBEAT":
+                self.foreign_heartbeats += 1
             return
         self._last_rx = time.monotonic()
-        if t == "HEARTBEAT" and msg.type != M.MAV_TYPE_GCS and msg.type != M.MAV_TYPE_ONBOARD_CONTROLLER:
+        if t == "HEARTBEAT":
             self._armed = bool(msg.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED)
             self._mode = decode_mode(self.autopilot, msg.custom_mode)
+            self.firmware_mode = firmware_mode_name(self.autopilot, msg.custom_mode)
+        elif self._service_message(msg, t):
+            pass
         elif t == "ATTITUDE_QUATERNION":
+            self._note_arrival(t, msg.time_boot_ms)
             self._R_wb = R_frd_ned_to_flu_enu(quat_to_R([msg.q1, msg.q2, msg.q3, msg.q4]))
             self._att_t_ms = msg.time_boot_ms
             self._sim_t = msg.time_boot_ms / 1000.0
@@ -178,10 +222,12 @@ class MavlinkVehicle(Vehicle):
             R = euler_zyx_to_R(msg.roll, msg.pitch, msg.yaw)
             self._R_wb = R_frd_ned_to_flu_enu(R)
         elif t == "LOCAL_POSITION_NED":
+            self._note_arrival(t, msg.time_boot_ms)
             self._pos_t_ms = msg.time_boot_ms
             self._true_pos = ned_to_enu([msg.x, msg.y, msg.z])
             self._true_vel = ned_to_enu([msg.vx, msg.vy, msg.vz])
         elif t == "EXTENDED_SYS_STATE":
+            self._note_arrival(t, None)
             self._landed_state = msg.landed_state
         elif t == "COMMAND_ACK":
             self.acks.append((msg.command, msg.result))
@@ -196,13 +242,15 @@ class MavlinkVehicle(Vehicle):
         landed = self._landed_state == M.MAV_LANDED_STATE_ON_GROUND and not self._armed
         return VehicleState(t_s=t, heartbeat_age_s=now - self._last_rx, R_wb=self._R_wb, armed=self._armed,
                             landed=landed, mode=self._mode, true_pos_m=self._true_pos, true_vel_mps=self._true_vel,
-                            true_R_wb=self._R_wb if self._true_pos is not None else None)
+                            true_R_wb=self._R_wb if self._true_pos is not None else None,
+                            ap_time_boot_ms=self._att_t_ms if self._att_t_ms >= 0 else None,
+                            ap_mode=self.firmware_mode)
 
     # ------------------------------------------------------------------ commands
     def _command(self, cmd: int, *params, wait_ack_s: float = 1.0) -> bool:
         p = list(params) + [0.0] * (7 - len(params))
         self.acks = []
-        self.conn.mav.command_long_send(1, 1, cmd, 0, *p)
+        self.conn.mav.command_long_send(*self.target, cmd, 0, *p)
         w0 = time.monotonic()
         while time.monotonic() - w0 < wait_ack_s:
             self._drain(0.05)
@@ -230,12 +278,12 @@ class MavlinkVehicle(Vehicle):
         p1, p2, p3 = mode_command(self.autopilot, "offboard")
         if not self._command(M.MAV_CMD_DO_SET_MODE, p1, p2, p3):
             raise ConnectionError(f"the autopilot refused {'OFFBOARD' if self.autopilot == 'px4' else 'GUIDED_NOGPS'}")
-        self._mode = "offboard"
+        self._mode, self.firmware_mode = "offboard", FIRMWARE_MODES[self.autopilot]["offboard"]     # acknowledged
 
     def land(self) -> None:
         p1, p2, p3 = mode_command(self.autopilot, "land")
         self._command(M.MAV_CMD_DO_SET_MODE, p1, p2, p3, wait_ack_s=0.3)
-        self._mode = "land"
+        self._mode, self.firmware_mode = "land", FIRMWARE_MODES[self.autopilot]["land"]
 
     # ------------------------------------------------------------------ streaming
     def send_setpoint(self, u_z: float, a_xy) -> None:
@@ -245,11 +293,11 @@ class MavlinkVehicle(Vehicle):
             roll, pitch, yaw = attitude_setpoint(a_xy, R, self.max_tilt)
             q = R_to_quat(R_flu_enu_to_frd_ned(euler_zyx_to_R(roll, pitch, yaw)))
             thrust = thrust_norm_from_uz(u_z, R, mass_kg=self.mass_kg, hover_thrust_norm=self.hover)
-            self.conn.mav.set_attitude_target_send(t_ms, 1, 1, ATT_IGNORE_RATES, [float(x) for x in q], 0.0, 0.0, 0.0,
+            self.conn.mav.set_attitude_target_send(t_ms, *self.target, ATT_IGNORE_RATES, [float(x) for x in q], 0.0, 0.0, 0.0,
                                                    thrust)
         else:
             a_ned = enu_to_ned([a_xy[0], a_xy[1], 0.0])
-            self.conn.mav.set_position_target_local_ned_send(t_ms, 1, 1, M.MAV_FRAME_LOCAL_NED, VEL_Z_ACC_XY_MASK,
+            self.conn.mav.set_position_target_local_ned_send(t_ms, *self.target, M.MAV_FRAME_LOCAL_NED, VEL_Z_ACC_XY_MASK,
                                                              0, 0, 0, 0, 0, -float(u_z), float(a_ned[0]),
                                                              float(a_ned[1]), 0, 0, 0)
         self.n_sent += 1
@@ -271,10 +319,38 @@ class MavlinkVehicle(Vehicle):
             self._drain(max(0.0, self._next_tick - now))
         return self.state(poll=False)
 
-    def send_vision(self, t_s: float, pos_m, vel_mps) -> None:
-        p = enu_to_ned(pos_m)
-        self.conn.mav.vision_position_estimate_send(int(t_s * 1e6), float(p[0]), float(p[1]), float(p[2]),
-                                                    0.0, 0.0, 0.0)
+    def autopilot_time_s(self, t_s: float) -> float:
+        """A flight-clock time on the autopilot's clock (for vision time stamps): lockstep flights run on
+        ``time_boot_ms`` already; otherwise the TIMESYNC offset (monotonic -> autopilot), if measured."""
+        if self.lockstep or self.timesync_offset_s is None:
+            return t_s
+        return t_s + self._t0 + self.timesync_offset_s
+
+    def send_vision(self, t_s: float, pos_m, vel_mps, R_wb=None, *, pos_sigma_m: float = 0.05,
+                    vel_sigma_mps: float = 0.05, reset_counter: int = 0) -> None:
+        """Scaled VO to the EKF: ODOMETRY (frame_id MAV_FRAME_LOCAL_NED, child_frame_id MAV_FRAME_BODY_FRD,
+        velocity in the body frame, covariances, estimator type VIO) or the VISION_POSITION_ESTIMATE fallback,
+        stamped ``t_s`` (the frame's capture time) on the autopilot's clock."""
+        R = R_wb if R_wb is not None else (self._R_wb if self._R_wb is not None else np.eye(3))
+        R_ned = R_flu_enu_to_frd_ned(R)                  # body FRD -> NED
+        p, v_ned = enu_to_ned(pos_m), enu_to_ned(vel_mps)
+        v_body = R_ned.T @ v_ned
+        roll, pitch, yaw = R_to_euler_zyx(R_ned)
+        pv, vv, av = float(pos_sigma_m) ** 2, float(vel_sigma_mps) ** 2, 0.05 ** 2
+        # 6x6 upper triangle, row-major: the diagonal is at 0, 6, 11, 15, 18, 20 (x y z roll pitch yaw)
+        pose_cov = [0.0] * 21
+        vel_cov = [0.0] * 21
+        for i, (a, b) in zip((0, 6, 11, 15, 18, 20), ((pv, vv), (pv, vv), (pv, vv), (av, av), (av, av), (av, av))):
+            pose_cov[i], vel_cov[i] = a, b
+        usec = int(round(self.autopilot_time_s(t_s) * 1e6))
+        if self.vision_message == "odometry" and hasattr(self.conn.mav, "odometry_send"):     # MAVLink 2 only
+            self.conn.mav.odometry_send(usec, M.MAV_FRAME_LOCAL_NED, M.MAV_FRAME_BODY_FRD, *[float(x) for x in p],
+                                        [float(x) for x in R_to_quat(R_ned)], *[float(x) for x in v_body],
+                                        float("nan"), float("nan"), float("nan"), pose_cov, vel_cov,
+                                        int(reset_counter) & 0xFF, M.MAV_ESTIMATOR_TYPE_VIO, 100)
+        else:
+            self.conn.mav.vision_position_estimate_send(usec, *[float(x) for x in p], float(roll), float(pitch),
+                                                        float(yaw), pose_cov, int(reset_counter) & 0xFF)
 
     def close(self) -> None:
         if self.conn is not None:

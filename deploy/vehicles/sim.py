@@ -66,7 +66,8 @@ class SimVehicle(Vehicle):
         # the same flight through the loopback autopilot then crosses every time threshold on the same tick
         t = round(q.t_s * 1000) / 1000.0
         return VehicleState(t_s=t, heartbeat_age_s=age, R_wb=R if self._link_up() else None, armed=q.armed,
-                            landed=q.landed, mode=self.mode, true_pos_m=q.pos, true_vel_mps=q.vel, true_R_wb=R)
+                            landed=q.landed, mode=self.mode, true_pos_m=q.pos, true_vel_mps=q.vel, true_R_wb=R,
+                            ap_time_boot_ms=int(round(q.t_s * 1000)))
 
     # ------------------------------------------------------------------ commands
     def arm(self) -> None:

@@ -14,6 +14,9 @@ from pathlib import Path
 
 import pytest
 
+# MAVLink 2 (ODOMETRY, TIMESYNC's extensions) before any test module imports pymavlink, as deploy/vehicles/mavlink.py does
+os.environ.setdefault("MAVLINK20", "1")
+
 ROOT = Path(__file__).resolve().parents[2]
 FLY = ROOT / "deploy" / "fly.py"
 SITL_ARTIFACT = ROOT / "deploy" / "estimator_sitl_handset.json"       # the hand-set law, for the plumbing flights

@@ -28,6 +28,7 @@ def _companion(control):
     class _Conn:
         mav = mavutil.mavlink.MAVLink(_Buf(), srcSystem=1, srcComponent=191)
     v.conn = _Conn()
+    v.target = (1, 1)          # what connect() takes from the vehicle's heartbeat
     v._R_wb = F.euler_zyx_to_R(0.05, -0.03, 0.2)
     return v
 
