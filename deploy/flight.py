@@ -273,6 +273,7 @@ class Flight:
                 if slow:
                     raise PreflightError("take-over refused: " + "; ".join(slow))
             self.vehicle.set_offboard()
+            self.st = self.vehicle.state()       # the acknowledged mode (the take-over check reads it next tick)
             self.est.reset(s.pos)
             self.t_offboard = t
             log.info("take-over at t = %.2f s flight time (every t = below is flight time; the law's t_est_s "

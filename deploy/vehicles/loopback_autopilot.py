@@ -195,6 +195,7 @@ class LoopbackAutopilot:
         if mode != self.mode:
             log.info("loopback t = %.2f s: mode %s -> %s%s", self.quad.t_s, self.mode, mode,
                      f" ({reason})" if reason else "")
+            self.last_hb_sim = -math.inf        # announce the new mode with the next telemetry
         if mode == "land" and self.mode != "land":
             self.land_reason = reason or "commanded"
         if mode != "offboard":

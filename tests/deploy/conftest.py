@@ -38,6 +38,8 @@ def free_udp_port() -> int:
         return s.getsockname()[1]
 
 
+# the loopback PX4's offboard-loss timeout of the flights (COM_OF_LOSS_T; PX4's default is 1 s)
+PX4_LOSS = ["--param", "COM_OF_LOSS_T=0.5"]
 # name -> (fly.py arguments, loopback autopilot arguments or None). The estimate flights use seeds,
 # scales and walls that are NOT in the α calibration set (deploy/calibration/sitl_alpha_calibration.json:
 # λ 0.7/1.4/3.0, walls 2/4/6 m, seeds 101/102); they were picked before they were first flown.
@@ -46,7 +48,7 @@ FLIGHTS = {
     "sitl_lam1.1_d4.5": (["--vehicle", "sim", "--sim-scale", "1.1", "--sim-scene-distance-m", "4.5", "--seed", "23"], None),
     "sitl_lam2_d5.5": (["--vehicle", "sim", "--sim-scale", "2", "--sim-scene-distance-m", "5.5", "--seed", "22"], None),
     "mav_lam2_d5.5": (["--vehicle", "mavlink", "--lockstep", "--camera", "sim", "--sim-scale", "2",
-                       "--sim-scene-distance-m", "5.5", "--seed", "22", "--send-vision"], []),
+                       "--sim-scene-distance-m", "5.5", "--seed", "22", "--send-vision", "--set-params"], PX4_LOSS),
     # the pipeline artifact on the default SITL (30 fps, 50 ms, realism on); seeds, scales and walls not used by
     # the identification (λ 1 at 2/4/6 m) nor the evaluation table (README); picked before they were first flown
     "pipe_lam0.9_d3": (["--vehicle", "sim", "--sim-scale", "0.9", "--sim-scene-distance-m", "3.0", "--seed", "31",
@@ -58,8 +60,21 @@ FLIGHTS = {
     "vo_lost": (["--vehicle", "sim", "--sim-scale", "1", "--sim-scene-distance-m", "4", "--seed", "13",
                  "--sim-vo-blackout", "14,100"], None),
     "link_lost": (["--vehicle", "mavlink", "--lockstep", "--camera", "sim", "--sim-scale", "1",
-                   "--sim-scene-distance-m", "4", "--seed", "14"], ["--drop-link-after-s", "14"]),
+                   "--sim-scene-distance-m", "4", "--seed", "14", "--set-params"], PX4_LOSS + ["--drop-link-after-s", "14"]),
+    # issue 15: the ArduPilot personality (parameters set by --set-params), a camera component's heartbeat all
+    # flight long, and the pilot switching to ALT_HOLD mid-adaptation (the law starts at ~8 s, estimates after ~20 s)
+    "pilot_takeover": (["--vehicle", "mavlink", "--lockstep", "--camera", "sim", "--sim-scale", "1",
+                        "--sim-scene-distance-m", "4", "--seed", "14", "--autopilot", "ardupilot", "--set-params"],
+                       ["--personality", "ardupilot", "--param", "MOT_THST_HOVER=0.5", "--foreign-heartbeat",
+                        "--pilot-takeover-at-s", "13"]),
+    # refused at preflight: ArduPilot without GUID_OPTIONS bit 3 (and no --set-params)
+    "ardupilot_no_thrust_option": (["--vehicle", "mavlink", "--lockstep", "--camera", "sim", "--seed", "15",
+                                    "--autopilot", "ardupilot"],
+                                   ["--personality", "ardupilot", "--param", "MOT_THST_HOVER=0.5",
+                                    "--param", "GUID_TIMEOUT=0.5"]),
 }
+# only these flights (comma-separated names; default all): a targeted test run need not fly the rest
+SELECTED = [n for n in os.environ.get("DEPLOY_TEST_FLIGHTS", "").split(",") if n] or list(FLIGHTS)
 
 
 class FlightRunner:
@@ -68,7 +83,7 @@ class FlightRunner:
         self.done: dict[str, threading.Event] = {k: threading.Event() for k in FLIGHTS}
         self.results: dict[str, dict] = {}
         self.sem = threading.Semaphore(MAX_PARALLEL)
-        self.threads = [threading.Thread(target=self._run, args=(k,), daemon=True) for k in FLIGHTS]
+        self.threads = [threading.Thread(target=self._run, args=(k,), daemon=True) for k in SELECTED]
         for t in self.threads:
             t.start()
 
@@ -114,6 +129,8 @@ class FlightRunner:
                 self.done[name].set()
 
     def get(self, name: str) -> dict:
+        if name not in SELECTED:
+            pytest.skip(f"flight {name} not in DEPLOY_TEST_FLIGHTS")
         self.done[name].wait(timeout=900)
         res = self.results[name]
         if "error" in res:

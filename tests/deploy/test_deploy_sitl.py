@@ -42,6 +42,12 @@ def test_same_flight_through_mavlink_loopback(flights):
     ap = res["autopilot"]
     assert ap["landed"] and ap["flown"] and ap["land_reason"] == "commanded" and ap["offboard_losses"] == 0
     assert ap["setpoints"] > 2000 and ap["vision"] > 100          # attitude/thrust stream + scaled VO after RTF
+    # issue 15: ODOMETRY in the frames PX4 takes, stamped on the autopilot's clock (never in its future), and its
+    # displacements those of the vehicle (the λ̂ scaling); the parameters the flight needs were set (--set-params)
+    assert ap["vision_kinds"] == ["ODOMETRY"] and ap["vision_rejected"] == 0 and ap["vision_future_stamp_s"] == 0
+    assert ap["vision_rms_m"] < 0.01
+    assert ap["params"]["COM_OBL_RC_ACT"] == 4 and int(ap["params"]["EKF2_EV_CTRL"]) & 5 == 5
+    assert s["autopilot"]["firmware_version"] == "1.14.3" and s["autopilot"]["target"] == [1, 1]
 
 
 def test_mavlink_lockstep_flight_matches_in_process_flight(flights):
