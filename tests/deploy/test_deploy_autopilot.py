@@ -78,10 +78,11 @@ def test_heartbeat_of_another_autopilot_refused():
             v.connect(timeout_s=3.0)
 
 
-def test_foreign_camera_heartbeat_changes_nothing():
+@pytest.mark.parametrize("pers,offboard,pilot", [("px4", "OFFBOARD", "ALTCTL"), ("ardupilot", "GUIDED_NOGPS", "ALT_HOLD")])
+def test_foreign_camera_heartbeat_changes_nothing_a_mode_switch_does(pers, offboard, pilot):
     """A camera component of the same system says "disarmed, mode 0" twice a second; the companion's view
-    of the autopilot (armed, OFFBOARD, link health) must not move."""
-    with loopback("px4", foreign_heartbeat=True, params={"COM_OBL_RC_ACT": 4}) as (ap, v):
+    of the autopilot (armed, OFFBOARD / GUIDED_NOGPS) must not move. The pilot's mode switch must."""
+    with loopback(pers, foreign_heartbeat=True) as (ap, v):
         assert v.target == (1, 1)
         v.arm()
         v.takeoff()
@@ -94,5 +95,12 @@ def test_foreign_camera_heartbeat_changes_nothing():
             st = v.tick(0.0, (0.0, 0.0))
             seen.append((st.armed, st.mode, st.ap_mode))
         assert v.foreign_heartbeats - n0 >= 2                  # the camera did talk meanwhile
-        assert set(seen) == {(True, "offboard", "OFFBOARD")}
+        assert set(seen) == {(True, "offboard", offboard)}
         assert ap.mode == "offboard" and ap.quad.armed
+        ap.pilot_takeover_at_s = ap.quad.t_s + 0.2             # the pilot flips the mode switch
+        for _ in range(100):
+            st = v.tick(0.0, (0.0, 0.0))
+            if st.mode != "offboard":
+                break
+        assert (st.mode, st.ap_mode, st.armed) == ("pilot", pilot, True)
+        assert st.ap_time_boot_ms / 1000 - ap.takeover_t == pytest.approx(0.0, abs=0.1)
