@@ -59,6 +59,7 @@ from deploy.vehicles.frames import (R_flu_enu_to_frd_ned, R_frd_ned_to_flu_enu, 
 from deploy.vehicles.loopback_services import Services  # noqa: E402
 from deploy.vehicles.mavlink import custom_mode_of, decode_mode, px4_custom_mode  # noqa: E402
 from deploy.vehicles.personality import parse_param_flags, personality  # noqa: E402
+from deploy.vehicles.sim_autopilot import SimAutopilot  # noqa: E402
 from deploy.vehicles.simquad import SimQuad  # noqa: E402
 
 log = logging.getLogger(__name__)
@@ -82,6 +83,7 @@ class LoopbackAutopilot:
             self.pers.set("COM_OF_LOSS_T" if self.pers.name == "px4" else "GUID_TIMEOUT", offboard_loss_s)
         self.conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=self.sysid, source_component=1)
         self.quad = SimQuad(vehicle, control=control, rate_hz=rate_hz, seed=seed)
+        self.sim = SimAutopilot(self.quad)          # the pilot/land modes (shared with the in-process SITL)
         # lockstep: a companion that stalls (a busy CPU, a bundle adjustment) for less than this long
         # neither advances the physics in real time nor counts as setpoint loss, so a lockstep flight
         # is the same flight whatever the machine's load; a dropped link still fails over at once
@@ -100,14 +102,12 @@ class LoopbackAutopilot:
         self.last_hb_sim = -math.inf
         self.last_hb_wall = -math.inf
         self.last_tx_wall = -math.inf
-        self.sway = None
         self.land_reason = None
         self.flown = False
         self.loss_hold = False
         self.pilot_takeover_at_s = pilot_takeover_at_s
         self.pilot_land_after_s = float(pilot_land_after_s)
         self.takeover_t = None
-        self.pilot_hold = None
         self.camera = M.MAVLink(self.conn, srcSystem=self.sysid, srcComponent=M.MAV_COMP_ID_CAMERA) \
             if foreign_heartbeat else None
         self.services = Services(self)
@@ -250,7 +250,7 @@ class LoopbackAutopilot:
                 self._set_mode("land")
                 self._ack(c, True)
             elif c == M.MAV_CMD_USER_1:
-                self.sway = (q.t_s, float(msg.param1), float(msg.param2))
+                self.sim.start_sway(msg.param1, msg.param2)
                 self._ack(c, True)
             else:
                 self._ack(c, False)
@@ -294,19 +294,6 @@ class LoopbackAutopilot:
             return q.cfg.mass_kg * float(np.clip(4.0 * (value - q.vel[2]), -3.0, 3.0)), a
         return value, a
 
-    def _pilot_target(self):
-        if self.pilot_hold is not None:     # the pilot took over: hold where the vehicle was
-            return self.pilot_hold
-        tgt = self.quad.home.copy()
-        if self.sway is not None:
-            t0, a, T = self.sway
-            s = (self.quad.t_s - t0) / T
-            if 0 <= s < 1:
-                tgt[1] += a * 0.5 * (1 - math.cos(2 * math.pi * s))
-            else:
-                self.sway = None
-        return tgt
-
     def _pilot(self) -> None:
         """The injected pilot: takes over at ``pilot_takeover_at_s`` (mode switch), lands a while later."""
         q = self.quad
@@ -314,7 +301,7 @@ class LoopbackAutopilot:
             return
         if self.takeover_t is None and q.t_s >= self.pilot_takeover_at_s and self.mode == "offboard":
             self.takeover_t = q.t_s
-            self.pilot_hold = q.pos.copy()
+            self.sim.hold_here()
             self._set_mode("pilot", reason="pilot_takeover")
         elif self.takeover_t is not None and self.mode == "pilot" and q.t_s - self.takeover_t >= self.pilot_land_after_s:
             self._set_mode("land", reason="pilot")
@@ -323,12 +310,7 @@ class LoopbackAutopilot:
         q = self.quad
         was_ground = q.on_ground
         self._pilot()
-        if self.mode == "offboard":
-            q.step(*self._offboard_command(), mode="offboard")
-        elif self.mode == "land":
-            q.step(0.0, (0.0, 0.0), mode="land")
-        else:
-            q.step(0.0, (0.0, 0.0), mode="pilot", pilot_target=self._pilot_target())
+        self.sim.step(self.mode, *(self._offboard_command() if self.mode == "offboard" else (0.0, (0.0, 0.0))))
         if q.on_ground != was_ground or (self.mode == "land" and q.landed):
             self.write_state()
 
@@ -341,7 +323,7 @@ class LoopbackAutopilot:
         if action == "land":
             self._set_mode("land", reason="offboard_loss")
         elif action == "pilot":
-            self.pilot_hold = self.quad.pos.copy()
+            self.sim.hold_here()
             self._set_mode("pilot", reason="offboard_loss")
         else:
             self.loss_hold = True

@@ -15,12 +15,12 @@ twin) configures the effects the study does not model.
 from __future__ import annotations
 
 import logging
-import math
 
 import numpy as np
 
 from deploy.vehicles.base import Vehicle, VehicleState
 from deploy.vehicles.realism import RealismConfig
+from deploy.vehicles.sim_autopilot import SimAutopilot
 from deploy.vehicles.sim_camera import Frame, SimCamera
 from deploy.vehicles.simquad import SimQuad
 
@@ -49,7 +49,7 @@ class SimVehicle(Vehicle):
         self.mode = "pilot"
         self.link_loss_at_s = link_loss_at_s
         self.offboard_loss_s = float(offboard_loss_s)
-        self._sway = None
+        self.autopilot = SimAutopilot(self.quad)         # the pilot/land modes (shared with the loopback autopilot)
         self._last_cmd = (0.0, np.zeros(2))
         self._last_cmd_t = 0.0
         self._takeoff = False
@@ -81,7 +81,7 @@ class SimVehicle(Vehicle):
 
     def pilot_sway(self, amplitude_m: float, period_s: float) -> None:
         if self._link_up():
-            self._sway = (self.quad.t_s, float(amplitude_m), float(period_s))
+            self.autopilot.start_sway(amplitude_m, period_s)
 
     def set_offboard(self) -> None:
         if self._link_up():
@@ -92,17 +92,6 @@ class SimVehicle(Vehicle):
         if self._link_up():
             self.mode = "land"
 
-    def _pilot_target(self) -> np.ndarray:
-        tgt = self.quad.home.copy()
-        if self._sway is not None:
-            t0, a, T = self._sway
-            s = (self.quad.t_s - t0) / T
-            if s < 1.0:
-                tgt[1] += a * 0.5 * (1.0 - math.cos(2.0 * math.pi * s))
-            else:
-                self._sway = None
-        return tgt
-
     def tick(self, u_z: float = 0.0, a_xy=(0.0, 0.0)) -> VehicleState:
         q = self.quad
         if self._link_up():
@@ -111,12 +100,7 @@ class SimVehicle(Vehicle):
         elif self.mode == "offboard" and q.t_s - self._last_cmd_t > self.offboard_loss_s:
             log.warning("autopilot: offboard setpoints lost for %.2f s -> LAND", q.t_s - self._last_cmd_t)
             self.mode = "land"
-        if self.mode == "offboard":
-            q.step(*self._last_cmd, mode="offboard")
-        elif self.mode == "land":
-            q.step(0.0, (0.0, 0.0), mode="land")
-        else:
-            q.step(0.0, (0.0, 0.0), mode="pilot", pilot_target=self._pilot_target())
+        self.autopilot.step(self.mode, *self._last_cmd)
         return self.state()
 
     def frame(self, st: VehicleState) -> Frame | None:
