@@ -47,6 +47,7 @@ class SimVehicle(Vehicle):
         self.mass_kg = float(self.quad.cfg.mass_kg)
         self.name = self.quad.cfg.name
         self.mode = "pilot"
+        self._seen_mode = "pilot"
         self.link_loss_at_s = link_loss_at_s
         self.offboard_loss_s = float(offboard_loss_s)
         self.autopilot = SimAutopilot(self.quad)         # the pilot/land modes (shared with the loopback autopilot)
@@ -65,8 +66,10 @@ class SimVehicle(Vehicle):
         # the clock in whole milliseconds, as MAVLink's time_boot_ms carries it to a lockstep companion:
         # the same flight through the loopback autopilot then crosses every time threshold on the same tick
         t = round(q.t_s * 1000) / 1000.0
+        if self._link_up():          # a dead link carries no heartbeat: the companion keeps the last mode it saw
+            self._seen_mode = self.mode
         return VehicleState(t_s=t, heartbeat_age_s=age, R_wb=R if self._link_up() else None, armed=q.armed,
-                            landed=q.landed, mode=self.mode, true_pos_m=q.pos, true_vel_mps=q.vel, true_R_wb=R,
+                            landed=q.landed, mode=self._seen_mode, true_pos_m=q.pos, true_vel_mps=q.vel, true_R_wb=R,
                             ap_time_boot_ms=int(round(q.t_s * 1000)))
 
     # ------------------------------------------------------------------ commands

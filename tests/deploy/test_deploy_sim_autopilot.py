@@ -43,3 +43,17 @@ def test_pilot_holds_where_it_took_over():
     for _ in range(200):
         ap.step()
     np.testing.assert_allclose(ap.quad.pos[:2], here[:2], atol=0.03)      # not back home, not swaying on
+
+
+def test_sitl_link_loss_keeps_the_last_mode_seen():
+    """With the link dead the companion hears no heartbeat: the in-process SITL must not report the landing
+    its autopilot does on setpoint loss (a pilot take-over would be read into it)."""
+    sim = SimVehicle(seed=5, link_loss_at_s=3.0)
+    sim.arm()
+    sim.takeoff()
+    for _ in range(250):
+        sim.tick()
+    sim.set_offboard()
+    for _ in range(200):
+        st = sim.tick()
+    assert sim.mode == "land" and st.mode == "offboard" and st.heartbeat_age_s > 0.5
