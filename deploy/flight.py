@@ -18,7 +18,7 @@ import math
 import signal
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -26,6 +26,7 @@ from deploy.artifact import Artifact, ArtifactError, check_matches
 from deploy.autopilot_preflight import check_autopilot, stream_problems
 from deploy.frame_feed import FrameFeed
 from deploy.log import FlightLog
+from deploy.recorder import Recorder, TickRecord
 from deploy.runtime import PHASE_NAMES, Estimator
 from deploy.safety import LAND, LEVEL_HOLD, NOMINAL, SafetyEvent, SafetyMonitor, clamp_command
 
@@ -84,17 +85,6 @@ class FlightConfig:
     frame_timeout_s: float = 0.25      # no new camera frame this long (or 2.5 frame periods): the sample is invalid
 
 
-@dataclass
-class _Trace:
-    t: list = field(default_factory=list)
-    mode: list = field(default_factory=list)
-    vo_ok: list = field(default_factory=list)
-    map_id: list = field(default_factory=list)
-    vo_pos: list = field(default_factory=list)
-    true_pos: list = field(default_factory=list)
-    hold_vo: list = field(default_factory=list)
-
-
 class Flight:
     """One flight. Args: the artifact, a vehicle (``deploy.vehicles``), a VO adapter, a frame source
     (``callable(VehicleState) -> None | (image, capture_t_s, R_wb or None)``, see ``deploy.frame_feed``),
@@ -123,7 +113,7 @@ class Flight:
         self.est = Estimator(art) if controller is None else controller
         self.safety = SafetyMonitor(art.limits, art.dt_s)
         self.mode = "preflight"
-        self.trace = _Trace()
+        self.recorder = Recorder(flog)
         self.events: list = []
         self.st = None
         self.sample = None
@@ -427,34 +417,17 @@ class Flight:
         self.log.event(t, name, detail)
 
     def _record(self, st, s, cmd, u, a, events, clamped) -> None:
+        """This tick as one :class:`~deploy.recorder.TickRecord` (the CSV row, the MCAP message, the metrics)."""
+        e = self.est.state
         tp = st.true_pos_m
-        e = self.est.state if self.est.state is not None else None
-        self.log.row(
-            t_s=st.t_s, wall_s=time.monotonic() - self._wall0, utc_s=time.time(), ap_time_boot_ms=st.ap_time_boot_ms,
-            ap_mode=st.ap_mode or st.mode, flight_mode=self.mode,
-            phase=int(e.phase) if e is not None else None, vo_state=s.state if s else "",
-            vo_ok=s.ok if s else None, vo_map_id=s.map_id if s else None, vo_n_tracked=s.n_tracked if s else None,
-            frame_t_s=s.t_s if s else None, frame_new=self.feed.new if s else None,
-            vo_x=s.pos[0] if s else None, vo_y=s.pos[1] if s else None, vo_z=s.pos[2] if s else None,
-            vo_vx=s.vel[0] if s else None, vo_vy=s.vel[1] if s else None, vo_vz=s.vel[2] if s else None,
-            d=cmd.d if cmd else None, k=cmd.k if cmd else None, scale=cmd.scale if cmd else None,
-            law_u_z=cmd.u_z if cmd else None, law_a_x=cmd.a_xy[0] if cmd else None,
-            law_a_y=cmd.a_xy[1] if cmd else None, cmd_u_z=u, cmd_a_x=a[0], cmd_a_y=a[1], safety=self.safety.action,
-            events="|".join([ev.name for ev in events] + [f"clamp:{c}" for c in clamped + (cmd.clamped if cmd else ())]),
-            true_x_m=tp[0] if tp is not None else None, true_y_m=tp[1] if tp is not None else None,
-            true_z_m=tp[2] if tp is not None else None,
-            true_vz_mps=st.true_vel_mps[2] if st.true_vel_mps is not None else None)
-        tr = self.trace
-        tr.t.append(st.t_s)
-        tr.mode.append(self.mode)
-        tr.vo_ok.append(bool(s.ok) if s else False)
-        tr.map_id.append(s.map_id if s else -1)
-        tr.vo_pos.append(s.pos.copy() if s else np.full(3, np.nan))
         if s is not None and self.truth_at is not None and tp is not None:     # truth when the frame was taken
             tp = self.truth_at(s.t_s)
-        tr.true_pos.append(tp.copy() if tp is not None else np.full(3, np.nan))
-        tr.hold_vo.append(self.est.rtf_hold_vo() if (self.est.state is not None and self.est.in_rtf)
-                          else np.full(3, np.nan))
+        self.recorder.record(TickRecord(
+            st=st, flight_mode=self.mode, safety=self.safety.action, sample=s, cmd=cmd,
+            phase=int(e.phase) if e is not None else None, frame_new=self.feed.new, u_z=u, a_xy=(a[0], a[1]),
+            events=tuple(events), clamped=tuple(clamped), true_at_capture=tp,
+            hold_vo=self.est.rtf_hold_vo() if (e is not None and self.est.in_rtf) else None,
+            wall_s=time.monotonic() - self._wall0))
 
     def _finish(self) -> None:
         summary = self.summary()
@@ -487,7 +460,7 @@ class Flight:
                      k_cr=est.k_cr if est.estimated else None, n_adapt=int(est.state.n_adapt))
         else:
             s.update(phase=None, estimated=False, scale_est=None, t_est_s=None)
-        s.update(flight_metrics(self.trace, art=self.art, scale_est=s.get("scale_est"),
+        s.update(flight_metrics(self.recorder.trace, art=self.art, scale_est=s.get("scale_est"),
                                 t_rtf=self.t_rtf, rtf_hover_end=self._rtf_hover_end))
         if s["wall_time_s"] > 0:
             s["realtime_factor"] = s["sim_time_s"] / s["wall_time_s"]
