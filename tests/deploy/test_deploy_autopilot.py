@@ -3,7 +3,6 @@ heartbeat, the parameter protocol with each firmware's encoding, AUTOPILOT_VERSI
 their measured rate, TIMESYNC, the per-autopilot parameter refusals and --set-params, a foreign heartbeat."""
 import time
 
-import numpy as np
 import pytest
 
 from deploy.autopilot_preflight import check_autopilot
@@ -72,7 +71,6 @@ def test_ardupilot_without_thrust_option_refused_naming_guid_options():
 
 
 def test_heartbeat_of_another_autopilot_refused():
-    from tests.deploy.conftest import free_udp_port  # noqa: F401  (the loopback helper picks the port)
     with loopback("ardupilot", connect=False, vehicle_kw=dict(autopilot="px4")) as (ap, v):
         with pytest.raises(ConnectionError, match="--autopilot px4: the vehicle's heartbeat .* says ardupilot"):
             v.connect(timeout_s=3.0)
