@@ -5,8 +5,10 @@
 — also on any exception and on Ctrl-C (``KeyboardInterrupt`` is swallowed after landing, other
 exceptions propagate after landing) — and writes ``summary.json``.
 
-One control tick (:meth:`Flight._tick`): vehicle state → camera frame (if a new one arrived) → VO →
-estimator (numpy law) → safety monitor → clamps → vehicle command → log row. The loop runs at the
+One control tick (:meth:`Flight._tick`): pilot take-over check → vehicle state → camera frame (if a new
+one arrived) → VO → estimator (numpy law) → safety monitor → clamps → vehicle command → one
+:class:`~deploy.recorder.TickRecord` (CSV row, MCAP message, metrics trace); then the plan's pure mode
+sequence (:func:`deploy.mode_machine.plan_step`) says what to do next (sway, take over, land). The loop runs at the
 artifact's ``rate_hz``; the VO runs at the camera's rate on frames stamped with their capture time,
 and between frames the estimator runs on the held last sample (``deploy.frame_feed``).
 """
@@ -26,13 +28,13 @@ from deploy.artifact import Artifact, ArtifactError, check_matches
 from deploy.autopilot_preflight import check_autopilot, stream_problems
 from deploy.frame_feed import FrameFeed
 from deploy.log import FlightLog
+from deploy.mode_machine import LAW_MODES, Inputs, Plan, PlanState, plan_step
 from deploy.recorder import Recorder, TickRecord
 from deploy.runtime import PHASE_NAMES, Estimator
 from deploy.safety import LAND, LEVEL_HOLD, NOMINAL, SafetyEvent, SafetyMonitor, clamp_command
 
 log = logging.getLogger(__name__)
 G = 9.81
-LAW_MODES = ("adapt", "rtf", "waypoint", "level_hold")
 VISION_REL_SIGMA = 0.10      # the λ̂ error the acceptance allows: the scaled position's 1-σ, per metre from the VO origin
 
 
@@ -221,59 +223,57 @@ class Flight:
     def run(self) -> None:
         """Fly the plan until landed (or an exception, which ``__exit__`` turns into a landing)."""
         c = self.cfg
-        t0 = self.st.t_s
+        plan = Plan(takeoff_s=c.takeoff_s, sway_period_s=c.sway_period_s, vo_stable_s=c.vo_stable_s,
+                    vo_init_timeout_s=c.vo_init_timeout_s, duration_s=c.duration_s, n_waypoints=len(c.waypoints),
+                    waypoint_hold_s=c.waypoint_hold_s, dt_s=self.art.dt_s)
+        self.plan_state = PlanState(t_start_s=self.st.t_s)
         while self.mode not in ("land", "landed", "pilot"):
             self._tick()
-            t = self.st.t_s
-            if self.mode == "takeoff" and t - t0 >= c.takeoff_s:
-                self._set_mode("vo_init")
-                self.vehicle.pilot_sway(c.sway_amplitude_m, c.sway_period_s)
-                self._t_init0 = t
-            elif self.mode == "vo_init":
-                self._check_vo_init(t)
-            elif self.mode in LAW_MODES:
-                if self.t_offboard is not None and t - self.t_offboard > c.duration_s:
-                    self._event("duration", f"{c.duration_s} s after take-over -> land", failsafe=True)
-                    self._begin_land("duration")
-                elif self._rtf_hover_end is not None and t >= self._plan_end():
-                    self._begin_land("plan_complete")
-                elif getattr(self.est, "finished", False):
-                    self._event("manoeuvre_complete", "the controller's manoeuvre is over -> land")
-                    self._begin_land("plan_complete")
+            s = self.sample if self.mode == "vo_init" else None
+            self.plan_state, actions = plan_step(plan, self.plan_state, Inputs(
+                t_s=self.st.t_s, mode=self.mode, vo_ok=None if s is None else bool(s.ok),
+                rtf_hover_end_s=self._rtf_hover_end, finished=bool(getattr(self.est, "finished", False))))
+            for act in actions:
+                self._act(act)
+            self.t_vo_init = self.plan_state.t_vo_init_s
         self._land_and_wait()
 
-    def _plan_end(self) -> float:
-        return self._rtf_hover_end + len(self.cfg.waypoints) * self.cfg.waypoint_hold_s
-
-    def _check_vo_init(self, t: float) -> None:
-        s = self.sample
-        if s is not None and s.ok and self.t_vo_init is None:
-            self.t_vo_init = t
+    def _act(self, act: tuple) -> None:
+        """Carry out one action of :func:`deploy.mode_machine.plan_step`."""
+        c, kind, s, t = self.cfg, act[0], self.sample, self.st.t_s
+        if kind == "mode":
+            self._set_mode(act[1])
+        elif kind == "sway":
+            self.vehicle.pilot_sway(c.sway_amplitude_m, c.sway_period_s)
+        elif kind == "vo_initialized":
             self._event("vo_initialized", f"map {s.map_id}, {s.n_map_points} points")
-        if s is not None and not s.ok:
-            self.t_vo_init = None
-        sway_done = t - self._t_init0 >= self.cfg.sway_period_s
-        if self.t_vo_init is not None and sway_done and t - self.t_vo_init >= self.cfg.vo_stable_s:
-            need = int(self.art.limits["min_vo_points"])
-            if s.n_map_points < need:
-                raise PreflightError(f"VO map has {s.n_map_points} points (need {need})")
-            if hasattr(self.vehicle, "stream_rates_autopilot_clock"):     # on the autopilot's clock, over the last second
-                slow = stream_problems(self.vehicle.stream_rates_autopilot_clock(),
-                                       {"ATTITUDE_QUATERNION": self.art.rate_hz}, tolerance=0.95)
-                if slow:
-                    raise PreflightError("take-over refused: " + "; ".join(slow))
-            self.vehicle.set_offboard()
-            self.st = self.vehicle.state()       # the acknowledged mode (the take-over check reads it next tick)
-            self.est.reset(s.pos)
-            self.t_offboard = t
-            log.info("take-over at t = %.2f s flight time (every t = below is flight time; the law's t_est_s "
-                     "counts from here)", t)
-            self._set_mode("adapt")
-        elif t - self._t_init0 > self.cfg.vo_init_timeout_s:
-            raise PreflightError(f"VO not initialized {self.cfg.vo_init_timeout_s} s after the sway began "
-                                 f"(state {s.state if s else None})")
-        elif sway_done and self.t_vo_init is None and (t - self._t_init0) % self.cfg.sway_period_s < self.art.dt_s:
-            self.vehicle.pilot_sway(self.cfg.sway_amplitude_m, self.cfg.sway_period_s)
+        elif kind == "take_over":
+            self._take_over(s, t)
+        elif kind == "refuse":
+            raise PreflightError(f"{act[1]} (state {s.state if s else None})")
+        elif kind == "land":
+            _, ended_by, name, detail, failsafe = act
+            if name is not None:
+                self._event(name, detail, failsafe=failsafe)
+            self._begin_land(ended_by)
+
+    def _take_over(self, s, t: float) -> None:
+        """The VO is ready: check the map and the streams, switch to OFFBOARD / GUIDED_NOGPS, start the law."""
+        need = int(self.art.limits["min_vo_points"])
+        if s.n_map_points < need:
+            raise PreflightError(f"VO map has {s.n_map_points} points (need {need})")
+        if hasattr(self.vehicle, "stream_rates_autopilot_clock"):     # on the autopilot's clock, over the last second
+            slow = stream_problems(self.vehicle.stream_rates_autopilot_clock(),
+                                   {"ATTITUDE_QUATERNION": self.art.rate_hz}, tolerance=0.95)
+            if slow:
+                raise PreflightError("take-over refused: " + "; ".join(slow))
+        self.vehicle.set_offboard()
+        self.st = self.vehicle.state()       # the acknowledged mode (the take-over check reads it next tick)
+        self.est.reset(s.pos)
+        self.t_offboard = t
+        log.info("take-over at t = %.2f s flight time (every t = below is flight time; the law's t_est_s "
+                 "counts from here)", t)
+        self._set_mode("adapt")
 
     def _check_takeover(self, st) -> None:
         """The autopilot left OFFBOARD / GUIDED_NOGPS (the pilot's mode switch or stick override, or its own
