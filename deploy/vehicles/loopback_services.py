@@ -121,7 +121,8 @@ class Services:
         if t not in v["kinds"]:
             v["kinds"].append(t)
         now = ap.clock_s()
-        v["max_stamp_err_s"] = max(v["max_stamp_err_s"], max(0.0, stamp_s - now))     # stamped in the future
+        # stamped in the future of the autopilot's clock (in whole microseconds, the stamp's resolution)
+        v["max_stamp_err_s"] = max(v["max_stamp_err_s"], max(0, round(stamp_s * 1e6) - round(now * 1e6)) / 1e6)
         _, true_p = ap.quad.history.at(min(stamp_s, now))
         p = ned_to_enu(p_ned)
         if v["first"] is None:

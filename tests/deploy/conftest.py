@@ -48,7 +48,10 @@ FLIGHTS = {
     "sitl_lam1.1_d4.5": (["--vehicle", "sim", "--sim-scale", "1.1", "--sim-scene-distance-m", "4.5", "--seed", "23"], None),
     "sitl_lam2_d5.5": (["--vehicle", "sim", "--sim-scale", "2", "--sim-scene-distance-m", "5.5", "--seed", "22"], None),
     "mav_lam2_d5.5": (["--vehicle", "mavlink", "--lockstep", "--camera", "sim", "--sim-scale", "2",
-                       "--sim-scene-distance-m", "5.5", "--seed", "22", "--send-vision", "--set-params"], PX4_LOSS),
+                       "--sim-scene-distance-m", "5.5", "--seed", "22", "--send-vision", "--set-params",
+                       # after the RTF hover, two waypoints move the vehicle, so the autopilot's check of the
+                       # ODOMETRY displacements against its own truth measures the λ̂ scaling
+                       "--waypoints", "0.5,0,0;0.5,0,0.3"], PX4_LOSS),
     # the pipeline artifact on the default SITL (30 fps, 50 ms, realism on); seeds, scales and walls not used by
     # the identification (λ 1 at 2/4/6 m) nor the evaluation table (README); picked before they were first flown
     "pipe_lam0.9_d3": (["--vehicle", "sim", "--sim-scale", "0.9", "--sim-scene-distance-m", "3.0", "--seed", "31",
