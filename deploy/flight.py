@@ -5,8 +5,10 @@
 — also on any exception and on Ctrl-C (``KeyboardInterrupt`` is swallowed after landing, other
 exceptions propagate after landing) — and writes ``summary.json``.
 
-One control tick (:meth:`Flight._tick`): vehicle state → camera frame (if a new one arrived) → VO →
-estimator (numpy law) → safety monitor → clamps → vehicle command → log row. The loop runs at the
+One control tick (:meth:`Flight._tick`): pilot take-over check → vehicle state → camera frame (if a new
+one arrived) → VO → estimator (numpy law) → safety monitor → clamps → vehicle command → one
+:class:`~deploy.recorder.TickRecord` (CSV row, MCAP message, metrics trace); then the plan's pure mode
+sequence (:func:`deploy.mode_machine.plan_step`) says what to do next (sway, take over, land). The loop runs at the
 artifact's ``rate_hz``; the VO runs at the camera's rate on frames stamped with their capture time,
 and between frames the estimator runs on the held last sample (``deploy.frame_feed``).
 """
@@ -18,18 +20,22 @@ import math
 import signal
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
 from deploy.artifact import Artifact, ArtifactError, check_matches
+from deploy.autopilot_preflight import check_autopilot, stream_problems
 from deploy.frame_feed import FrameFeed
 from deploy.log import FlightLog
+from deploy.mode_machine import LAW_MODES, Inputs, Plan, PlanState, plan_step
+from deploy.recorder import Recorder, TickRecord
 from deploy.runtime import PHASE_NAMES, Estimator
 from deploy.safety import LAND, LEVEL_HOLD, NOMINAL, SafetyEvent, SafetyMonitor, clamp_command
 
 log = logging.getLogger(__name__)
 G = 9.81
+VISION_REL_SIGMA = 0.10      # the λ̂ error the acceptance allows: the scaled position's 1-σ, per metre from the VO origin
 
 
 class PreflightError(RuntimeError):
@@ -76,18 +82,9 @@ class FlightConfig:
     sway_period_s: float = 3.0
     land_timeout_s: float = 20.0
     send_vision: bool = False
+    set_params: bool = False           # preflight sets the autopilot parameters it needs (fly.py --set-params)
+    pilot_timeout_s: float = 300.0     # after a pilot take-over: log until the pilot has landed, at most this long
     frame_timeout_s: float = 0.25      # no new camera frame this long (or 2.5 frame periods): the sample is invalid
-
-
-@dataclass
-class _Trace:
-    t: list = field(default_factory=list)
-    mode: list = field(default_factory=list)
-    vo_ok: list = field(default_factory=list)
-    map_id: list = field(default_factory=list)
-    vo_pos: list = field(default_factory=list)
-    true_pos: list = field(default_factory=list)
-    hold_vo: list = field(default_factory=list)
 
 
 class Flight:
@@ -118,7 +115,7 @@ class Flight:
         self.est = Estimator(art) if controller is None else controller
         self.safety = SafetyMonitor(art.limits, art.dt_s)
         self.mode = "preflight"
-        self.trace = _Trace()
+        self.recorder = Recorder(flog)
         self.events: list = []
         self.st = None
         self.sample = None
@@ -131,6 +128,8 @@ class Flight:
         self.max_tilt = float(art.limits["max_tilt_rad"])
         self._wall0 = time.monotonic()
         self._rtf_hover_end: float | None = None
+        self.pilot_control = False      # the pilot (or the autopilot itself) took over: never command the vehicle again
+        self.autopilot: dict | None = None
 
     # ------------------------------------------------------------------ context manager
     def __enter__(self):
@@ -208,61 +207,88 @@ class Flight:
             raise PreflightError(f"no autopilot heartbeat (last {self.st.heartbeat_age_s:.2f} s ago)")
         if self.st.R_wb is None:
             raise PreflightError("no attitude from the autopilot (ATTITUDE_QUATERNION not received)")
+        if hasattr(v, "read_params"):       # a MAVLink autopilot: its identity, parameters and streams
+            self.autopilot, problems = check_autopilot(
+                v, control=v.control, send_vision=self.cfg.send_vision,
+                hover_thrust_norm=float(self.art.vehicle["hover_thrust_norm"]),
+                link_lost_s=float(self.art.limits["link_lost_s"]), camera_latency_s=cam.get("latency_s"),
+                dt_s=self.art.dt_s, set_params=self.cfg.set_params,
+                need_rate_hz=None if getattr(v, "lockstep", False) else self.art.rate_hz)
+            for name, ch in self.autopilot["params_set"].items():
+                self._event("param_set", f"{name}: {ch['from']:g} -> {ch['to']}")
+            if problems:
+                raise PreflightError("autopilot: " + "; ".join(problems))
 
     # ------------------------------------------------------------------ main loop
     def run(self) -> None:
         """Fly the plan until landed (or an exception, which ``__exit__`` turns into a landing)."""
         c = self.cfg
-        t0 = self.st.t_s
-        while self.mode not in ("land", "landed"):
+        plan = Plan(takeoff_s=c.takeoff_s, sway_period_s=c.sway_period_s, vo_stable_s=c.vo_stable_s,
+                    vo_init_timeout_s=c.vo_init_timeout_s, duration_s=c.duration_s, n_waypoints=len(c.waypoints),
+                    waypoint_hold_s=c.waypoint_hold_s, dt_s=self.art.dt_s)
+        self.plan_state = PlanState(t_start_s=self.st.t_s)
+        while self.mode not in ("land", "landed", "pilot"):
             self._tick()
-            t = self.st.t_s
-            if self.mode == "takeoff" and t - t0 >= c.takeoff_s:
-                self._set_mode("vo_init")
-                self.vehicle.pilot_sway(c.sway_amplitude_m, c.sway_period_s)
-                self._t_init0 = t
-            elif self.mode == "vo_init":
-                self._check_vo_init(t)
-            elif self.mode in ("adapt", "rtf", "waypoint", "level_hold"):
-                if self.t_offboard is not None and t - self.t_offboard > c.duration_s:
-                    self._event("duration", f"{c.duration_s} s after take-over -> land", failsafe=True)
-                    self._begin_land("duration")
-                elif self._rtf_hover_end is not None and t >= self._plan_end():
-                    self._begin_land("plan_complete")
-                elif getattr(self.est, "finished", False):
-                    self._event("manoeuvre_complete", "the controller's manoeuvre is over -> land")
-                    self._begin_land("plan_complete")
+            s = self.sample if self.mode == "vo_init" else None
+            self.plan_state, actions = plan_step(plan, self.plan_state, Inputs(
+                t_s=self.st.t_s, mode=self.mode, vo_ok=None if s is None else bool(s.ok),
+                rtf_hover_end_s=self._rtf_hover_end, finished=bool(getattr(self.est, "finished", False))))
+            for act in actions:
+                self._act(act)
+            self.t_vo_init = self.plan_state.t_vo_init_s
         self._land_and_wait()
 
-    def _plan_end(self) -> float:
-        return self._rtf_hover_end + len(self.cfg.waypoints) * self.cfg.waypoint_hold_s
-
-    def _check_vo_init(self, t: float) -> None:
-        s = self.sample
-        if s is not None and s.ok and self.t_vo_init is None:
-            self.t_vo_init = t
+    def _act(self, act: tuple) -> None:
+        """Carry out one action of :func:`deploy.mode_machine.plan_step`."""
+        c, kind, s, t = self.cfg, act[0], self.sample, self.st.t_s
+        if kind == "mode":
+            self._set_mode(act[1])
+        elif kind == "sway":
+            self.vehicle.pilot_sway(c.sway_amplitude_m, c.sway_period_s)
+        elif kind == "vo_initialized":
             self._event("vo_initialized", f"map {s.map_id}, {s.n_map_points} points")
-        if s is not None and not s.ok:
-            self.t_vo_init = None
-        sway_done = t - self._t_init0 >= self.cfg.sway_period_s
-        if self.t_vo_init is not None and sway_done and t - self.t_vo_init >= self.cfg.vo_stable_s:
-            need = int(self.art.limits["min_vo_points"])
-            if s.n_map_points < need:
-                raise PreflightError(f"VO map has {s.n_map_points} points (need {need})")
-            self.vehicle.set_offboard()
-            self.est.reset(s.pos)
-            self.t_offboard = t
-            log.info("take-over at t = %.2f s flight time (every t = below is flight time; the law's t_est_s "
-                     "counts from here)", t)
-            self._set_mode("adapt")
-        elif t - self._t_init0 > self.cfg.vo_init_timeout_s:
-            raise PreflightError(f"VO not initialized {self.cfg.vo_init_timeout_s} s after the sway began "
-                                 f"(state {s.state if s else None})")
-        elif sway_done and self.t_vo_init is None and (t - self._t_init0) % self.cfg.sway_period_s < self.art.dt_s:
-            self.vehicle.pilot_sway(self.cfg.sway_amplitude_m, self.cfg.sway_period_s)
+        elif kind == "take_over":
+            self._take_over(s, t)
+        elif kind == "refuse":
+            raise PreflightError(f"{act[1]} (state {s.state if s else None})")
+        elif kind == "land":
+            _, ended_by, name, detail, failsafe = act
+            if name is not None:
+                self._event(name, detail, failsafe=failsafe)
+            self._begin_land(ended_by)
+
+    def _take_over(self, s, t: float) -> None:
+        """The VO is ready: check the map and the streams, switch to OFFBOARD / GUIDED_NOGPS, start the law."""
+        need = int(self.art.limits["min_vo_points"])
+        if s.n_map_points < need:
+            raise PreflightError(f"VO map has {s.n_map_points} points (need {need})")
+        if hasattr(self.vehicle, "stream_rates_autopilot_clock"):     # on the autopilot's clock, over the last second
+            slow = stream_problems(self.vehicle.stream_rates_autopilot_clock(),
+                                   {"ATTITUDE_QUATERNION": self.art.rate_hz}, tolerance=0.95)
+            if slow:
+                raise PreflightError("take-over refused: " + "; ".join(slow))
+        self.vehicle.set_offboard()
+        self.st = self.vehicle.state()       # the acknowledged mode (the take-over check reads it next tick)
+        self.est.reset(s.pos)
+        self.t_offboard = t
+        log.info("take-over at t = %.2f s flight time (every t = below is flight time; the law's t_est_s "
+                 "counts from here)", t)
+        self._set_mode("adapt")
+
+    def _check_takeover(self, st) -> None:
+        """The autopilot left OFFBOARD / GUIDED_NOGPS (the pilot's mode switch or stick override, or its own
+        failsafe): stop the law on this tick and never command the vehicle again (no mode change, no LAND)."""
+        if self.mode not in LAW_MODES or self.t_offboard is None or st.mode == "offboard":
+            return
+        self.pilot_control = True
+        self.ended_by = "pilot_takeover" if st.mode != "land" else "autopilot_land"
+        self._event(self.ended_by, f"the autopilot is in {st.ap_mode or st.mode} (not the companion's mode): the "
+                                   "law stops, the vehicle is the pilot's", failsafe=True)
+        self._set_mode("pilot" if st.mode != "land" else "land")
 
     def _tick(self) -> None:
         st = self.st
+        self._check_takeover(st)
         vo_active = self.mode in ("vo_init", "adapt", "rtf", "waypoint", "level_hold")
         s = None
         self.feed.record_attitude(st)
@@ -272,7 +298,7 @@ class Flight:
             self.feed.new = False
         vo_ok = self.feed.ok(st.t_s)
         u_law, a_law, cmd, new_events = 0.0, np.zeros(2), None, []
-        if self.mode in ("adapt", "rtf", "waypoint", "level_hold"):
+        if self.mode in LAW_MODES:
             if self.safety.action == NOMINAL:
                 cmd = self.est.step(s.pos, s.vel, vo_ok)
                 u_law, a_law = cmd.u_z, cmd.a_xy
@@ -296,8 +322,13 @@ class Flight:
             if self._rtf_hover_end is not None and self.mode in ("rtf", "waypoint"):
                 self._update_waypoint(st.t_s)
             if self.cfg.send_vision and self.est.in_rtf and vo_ok and self.feed.new:     # once per frame, at capture
-                self.vehicle.send_vision(s.t_s, self.est.scale * s.pos, self.est.scale * s.vel)
-        elif self.st.heartbeat_age_s > self.art.limits["link_lost_s"] and self.mode not in ("land", "landed"):
+                hold = self.est.rtf_hold_vo()
+                sigma = 0.02 + VISION_REL_SIGMA * self.est.scale * float(np.linalg.norm(s.pos - hold))
+                self.vehicle.send_vision(s.t_s, self.est.scale * s.pos, self.est.scale * s.vel, self.feed.att.at(s.t_s),
+                                         pos_sigma_m=sigma, vel_sigma_mps=0.05 + VISION_REL_SIGMA *
+                                         self.est.scale * float(np.linalg.norm(s.vel)), reset_counter=s.map_id)
+        elif (self.st.heartbeat_age_s > self.art.limits["link_lost_s"] and self.mode not in ("land", "landed")
+              and not self.pilot_control):
             self.safety.action = LAND
             ev = self.safety.event(st.t_s, "link_lost", f"no heartbeat for {st.heartbeat_age_s:.2f} s")
             self.log.event(ev.t_s, ev.name, ev.detail)
@@ -334,6 +365,8 @@ class Flight:
         if self.mode in ("land", "landed"):
             return
         self.ended_by = self.ended_by or why
+        if self.pilot_control:      # the pilot flies: never command a mode (that would fight the pilot)
+            return
         try:
             self.vehicle.land()
         except Exception as e:      # the autopilot lands on setpoint loss anyway; keep trying below
@@ -350,11 +383,14 @@ class Flight:
         self._begin_land(self.ended_by or "end")
         t0 = self.st.t_s
         w0 = time.monotonic()
+        timeout = self.cfg.pilot_timeout_s if self.pilot_control else self.cfg.land_timeout_s
         while not self.st.landed:
-            if self.st.t_s - t0 > self.cfg.land_timeout_s or time.monotonic() - w0 > self.cfg.land_timeout_s + 5:
-                self._event("land_timeout", f"not landed {self.cfg.land_timeout_s} s after LAND", failsafe=True)
+            if self.st.t_s - t0 > timeout or time.monotonic() - w0 > timeout + 5:
+                self._event("land_timeout", f"not landed {timeout} s after "
+                            f"{'the take-over' if self.pilot_control else 'LAND'}", failsafe=True)
                 break
-            if self.st.heartbeat_age_s > self.art.limits["link_lost_s"] and self.ended_by == "link_lost":
+            if self.st.heartbeat_age_s > self.art.limits["link_lost_s"] and (self.ended_by == "link_lost"
+                                                                             or self.pilot_control):
                 # the companion cannot see the vehicle any more; the autopilot lands on its own
                 if time.monotonic() - w0 > 1.0:
                     break
@@ -381,33 +417,17 @@ class Flight:
         self.log.event(t, name, detail)
 
     def _record(self, st, s, cmd, u, a, events, clamped) -> None:
+        """This tick as one :class:`~deploy.recorder.TickRecord` (the CSV row, the MCAP message, the metrics)."""
+        e = self.est.state
         tp = st.true_pos_m
-        e = self.est.state if self.est.state is not None else None
-        self.log.row(
-            t_s=st.t_s, wall_s=time.monotonic() - self._wall0, flight_mode=self.mode,
-            phase=int(e.phase) if e is not None else None, vo_state=s.state if s else "",
-            vo_ok=s.ok if s else None, vo_map_id=s.map_id if s else None, vo_n_tracked=s.n_tracked if s else None,
-            frame_t_s=s.t_s if s else None, frame_new=self.feed.new if s else None,
-            vo_x=s.pos[0] if s else None, vo_y=s.pos[1] if s else None, vo_z=s.pos[2] if s else None,
-            vo_vx=s.vel[0] if s else None, vo_vy=s.vel[1] if s else None, vo_vz=s.vel[2] if s else None,
-            d=cmd.d if cmd else None, k=cmd.k if cmd else None, scale=cmd.scale if cmd else None,
-            law_u_z=cmd.u_z if cmd else None, law_a_x=cmd.a_xy[0] if cmd else None,
-            law_a_y=cmd.a_xy[1] if cmd else None, cmd_u_z=u, cmd_a_x=a[0], cmd_a_y=a[1], safety=self.safety.action,
-            events="|".join([ev.name for ev in events] + [f"clamp:{c}" for c in clamped + (cmd.clamped if cmd else ())]),
-            true_x_m=tp[0] if tp is not None else None, true_y_m=tp[1] if tp is not None else None,
-            true_z_m=tp[2] if tp is not None else None,
-            true_vz_mps=st.true_vel_mps[2] if st.true_vel_mps is not None else None)
-        tr = self.trace
-        tr.t.append(st.t_s)
-        tr.mode.append(self.mode)
-        tr.vo_ok.append(bool(s.ok) if s else False)
-        tr.map_id.append(s.map_id if s else -1)
-        tr.vo_pos.append(s.pos.copy() if s else np.full(3, np.nan))
         if s is not None and self.truth_at is not None and tp is not None:     # truth when the frame was taken
             tp = self.truth_at(s.t_s)
-        tr.true_pos.append(tp.copy() if tp is not None else np.full(3, np.nan))
-        tr.hold_vo.append(self.est.rtf_hold_vo() if (self.est.state is not None and self.est.in_rtf)
-                          else np.full(3, np.nan))
+        self.recorder.record(TickRecord(
+            st=st, flight_mode=self.mode, safety=self.safety.action, sample=s, cmd=cmd,
+            phase=int(e.phase) if e is not None else None, frame_new=self.feed.new, u_z=u, a_xy=(a[0], a[1]),
+            events=tuple(events), clamped=tuple(clamped), true_at_capture=tp,
+            hold_vo=self.est.rtf_hold_vo() if (e is not None and self.est.in_rtf) else None,
+            wall_s=time.monotonic() - self._wall0))
 
     def _finish(self) -> None:
         summary = self.summary()
@@ -430,6 +450,7 @@ class Flight:
                  landed=bool(self.st.landed) if self.st is not None else False,
                  wall_time_s=time.monotonic() - self._wall0,
                  sim_time_s=(self.st.t_s if self.st is not None else 0.0), t_takeover_s=self.t_offboard,
+                 autopilot=self.autopilot, pilot_control=self.pilot_control,
                  peak_oscillation_m=self.safety.peak_amp_m)
         if est.state is not None:
             s.update(phase=PHASE_NAMES[est.phase], estimated=est.estimated,
@@ -439,7 +460,7 @@ class Flight:
                      k_cr=est.k_cr if est.estimated else None, n_adapt=int(est.state.n_adapt))
         else:
             s.update(phase=None, estimated=False, scale_est=None, t_est_s=None)
-        s.update(flight_metrics(self.trace, art=self.art, scale_est=s.get("scale_est"),
+        s.update(flight_metrics(self.recorder.trace, art=self.art, scale_est=s.get("scale_est"),
                                 t_rtf=self.t_rtf, rtf_hover_end=self._rtf_hover_end))
         if s["wall_time_s"] > 0:
             s["realtime_factor"] = s["sim_time_s"] / s["wall_time_s"]

@@ -28,6 +28,7 @@ def _companion(control):
     class _Conn:
         mav = mavutil.mavlink.MAVLink(_Buf(), srcSystem=1, srcComponent=191)
     v.conn = _Conn()
+    v.target = (1, 1)          # what connect() takes from the vehicle's heartbeat
     v._R_wb = F.euler_zyx_to_R(0.05, -0.03, 0.2)
     return v
 
@@ -43,7 +44,7 @@ def test_setpoint_round_trip_through_loopback(control, tmp_path):
     msg = _sent_message(veh)
     assert msg.get_type() == ("SET_ATTITUDE_TARGET" if control == "thrust" else "SET_POSITION_TARGET_LOCAL_NED")
     assert ap.handle(msg)
-    u_back, a_back = ap.setpoint
+    _, u_back, a_back = ap.setpoint
     assert u_back == pytest.approx(u_z, abs=2e-5)          # float32 on the wire
     np.testing.assert_allclose(a_back, a_xy, atol=2e-5)
     if control == "thrust":
