@@ -232,3 +232,29 @@ def test_shipped_method_is_the_best_validated_one():
     assert select_method({"gradient": {"val": 0.02}, "cma": {"val": float("nan")}})[0] == "gradient"
     with pytest.raises(ValueError, match="ship"):
         TuneConfig(ship="test")
+
+
+def test_delay_calibration_recovers_alpha_per_delay_and_the_noise_slope():
+    """Synthetic estimates K_cr = α(N) λ exp(−β ρ) · noise, with 5 % outliers: the fit returns α(N) within 1 %
+    and β within 0.03 of the truth; a delay without enough episodes follows the base table's shape from its
+    nearest calibrated neighbour; no estimate at all leaves the base table and β = 0."""
+    rng = np.random.default_rng(5)
+    n = 2000
+    alpha = np.array([40.0, 30.0, 20.0, 15.0, 12.0, 10.0, 9.0, 8.0])
+    base = 1.1 * alpha * np.linspace(1.0, 1.2, alpha.size)       # another shape: the calibration must fix it
+    d = rng.integers(2, 7, n)                                    # delays 2..6 only
+    lam = np.exp(rng.uniform(np.log(0.2), np.log(8.0), n))
+    rho = rng.uniform(0.0, 1.5, n)
+    beta = 0.4
+    k = alpha[d] * lam * np.exp(-beta * rho) * np.exp(0.03 * rng.standard_normal(n))
+    k[:100] *= 3.0                                               # outliers (a missed detection)
+    ok = np.ones(n, bool)
+    ok[100:130] = False                                          # failures are left out
+    tab, b = tune.fit_delay_calibration(k, lam, d, rho, ok, base)
+    np.testing.assert_allclose(tab[2:7], alpha[2:7], rtol=0.01)
+    assert abs(b - beta) < 0.03
+    assert tab[7] == pytest.approx(base[7] * tab[6] / base[6])   # no episodes at delay 7
+    assert tab[0] == pytest.approx(base[0] * tab[2] / base[2])
+    tab0, b0 = tune.fit_delay_calibration(k, lam, d, rho, np.zeros(n, bool), base)
+    np.testing.assert_array_equal(tab0, base)
+    assert b0 == 0.0
