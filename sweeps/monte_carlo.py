@@ -4,11 +4,15 @@
     python sweeps/monte_carlo.py [--params FILE.json|paper] [--scenarios FILE.toml]
                                  [--episodes N] [--seed S] [--out DIR] [--chunk-size C]
                                  [--overwrite] [--allow-code-change] [-v|-vv] [--no-progress]
+                                 [--coordinator HOST:PORT --num-processes N --process-id I]
 
 Writes DIR/episodes.csv, summary.json, fig*.png, report.html, config.json, provenance.json.
 Interrupted runs resume from DIR/chunks/ when started again with the same arguments and the same code.
 DIR belongs to one run (diffscale.outputs): a second writer, a folder of other arguments, or chunks of
 other code are refused before anything is computed or written (exit 2, one "error:" line).
+Several processes (hosts) run one job with the same arguments and their own --process-id
+(diffscale.distributed): the episodes are sharded over every process's devices, the results are those of
+one process with the same seed, and process 0 alone writes DIR and shows progress.
 """
 import logging
 import sys
@@ -37,12 +41,24 @@ def main(argv=None) -> int:
     ap.add_argument("-v", "--verbose", action="count", default=0,
                     help="more log output (-v: this job's details, -vv: every library's, JAX/MJX included)")
     ap.add_argument("--no-progress", action="store_true", help="no progress bars")
+    from diffscale import distributed
+    distributed.add_arguments(ap)
     args = ap.parse_args(argv)
+    from diffscale.config import ConfigError
+    try:
+        cluster = distributed.resolve(args)
+    except ConfigError as e:
+        return cli.fail(str(e))
+    try:                                 # before any JAX computation
+        distributed.initialize(cluster)
+    except Exception as e:  # noqa: BLE001 - JAX's errors (coordinator unreachable, timeout) as one line
+        return cli.fail(f"--coordinator = {cluster.coordinator}: jax.distributed.initialize failed: {e}")
+    writer = distributed.is_writer()
     argv_full = sys.argv if argv is None else ["sweeps/monte_carlo.py", *argv]
     # quiet by default: this job's messages at INFO, libraries (JAX, MJX: "Using JAX default device" ...) at WARNING
     logging.basicConfig(level=logging.DEBUG if args.verbose >= 2 else logging.WARNING, format="%(message)s")
-    for name in ("diffscale", "__main__"):
-        logging.getLogger(name).setLevel(logging.DEBUG if args.verbose else logging.INFO)
+    for name in ("diffscale", "__main__"):     # the other processes of a job: warnings only (process 0 reports)
+        logging.getLogger(name).setLevel(logging.DEBUG if args.verbose else logging.INFO if writer else logging.WARNING)
     log = logging.getLogger("__main__")
     if not args.verbose:                 # MJX prints (not logs) "Failed to import warp" when the optional backend is absent
         import contextlib
@@ -53,9 +69,10 @@ def main(argv=None) -> int:
             except ImportError:
                 pass
     from diffscale import montecarlo, outputs
-    from diffscale.config import ConfigError, load_scenarios, to_dict
+    from diffscale.config import load_scenarios, to_dict
     try:
-        outputs.check_writable(args.out)
+        if cluster is None:              # several processes: process 0's claim checks it, for every process
+            outputs.check_writable(args.out)
         scenario = load_scenarios(args.scenarios)
         resolved = None
         if args.params not in (None, "paper"):   # read + validate before anything is computed or written
@@ -63,7 +80,7 @@ def main(argv=None) -> int:
         # the run's inputs (the paper law is derived from them): claim --out before the α calibration
         law_in = ({"law": to_dict(resolved[0]), **{k: v for k, v in resolved[1].items() if k != "params_file"}}
                   if resolved else {"paper": True, "calibration_episodes": args.calibration_episodes})
-        run = outputs.claim(args.out, "monte_carlo", {"scenarios": scenario.to_dict(), "params": law_in,
+        run = distributed.claim(args.out, "monte_carlo", {"scenarios": scenario.to_dict(), "params": law_in,
                                                       "episodes": args.episodes, "seed": args.seed,
                                                       "chunk_size": args.chunk_size},
                             overwrite=args.overwrite, allow_code_change=args.allow_code_change, argv=argv_full)
@@ -72,7 +89,7 @@ def main(argv=None) -> int:
     if run.moved_aside:
         log.info("moved the previous contents of %s aside to %s", args.out, run.moved_aside)
     from tqdm import tqdm
-    bar = (lambda n, desc: tqdm(total=n, unit="ep", desc=desc, disable=args.no_progress))
+    bar = (lambda n, desc: tqdm(total=n, unit="ep", desc=desc, disable=args.no_progress or not writer))
     t0 = time.time()
     with run:
         if resolved is None:

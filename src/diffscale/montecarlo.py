@@ -74,7 +74,6 @@ def paper_law(scenario: ScenarioConfig, seed: int, *, calibration_episodes: int 
     from :mod:`diffscale.outputs`, i.e. the code), so a resumed run reuses them.
     """
     import time
-    from io import BytesIO
     from pathlib import Path
     from . import io as dio
     from .config import to_dict
@@ -88,19 +87,12 @@ def paper_law(scenario: ScenarioConfig, seed: int, *, calibration_episodes: int 
                                "seed": cal_seed, "what": "paper alpha calibration",
                                **({"run_key": run_key} if run_key is not None else {})})
         f = Path(cache_dir) / f"calibration_{key}.npz"
-    if f is not None and f.exists():
-        with np.load(f) as z:
-            cal = {k: z[k] for k in z.files}
-        if progress is not None:
-            progress(calibration_episodes)
-        wall = 0.0
-    else:
-        cal = evaluate(scenario, law, calibration_episodes, cal_seed, chunk_size=chunk_size, progress=progress)
-        wall = time.time() - t0
-        if f is not None:
-            buf = BytesIO()
-            np.savez(buf, **cal)
-            dio.write_bytes_atomic(f, buf.getvalue())
+    from .distributed import cached
+    cal, reused = cached(f, _load_npz, lambda: evaluate(scenario, law, calibration_episodes, cal_seed,
+                                                       chunk_size=chunk_size, progress=progress), _save_npz)
+    wall = 0.0 if reused else time.time() - t0
+    if reused and progress is not None:
+        progress(calibration_episodes)
     ok = cal["estimated"].astype(bool)
     alpha, r2 = fit_alpha(cal["k_cr_est"][ok], cal["scale"][ok])
     if not np.isfinite(alpha) or alpha <= 0:
@@ -109,6 +101,19 @@ def paper_law(scenario: ScenarioConfig, seed: int, *, calibration_episodes: int 
     return dataclasses.replace(law, alpha=alpha), {"calibration_alpha_fit": alpha, "calibration_r2_zero_intercept": r2,
                                                    "calibration_episodes": calibration_episodes,
                                                    "calibration_seed": cal_seed, "calibration_wall_s": wall}
+
+
+def _load_npz(f) -> dict[str, np.ndarray]:
+    with np.load(f) as z:
+        return {k: z[k] for k in z.files}
+
+
+def _save_npz(f, arrays: dict) -> None:
+    from io import BytesIO
+    from . import io as dio
+    buf = BytesIO()
+    np.savez(buf, **arrays)
+    dio.write_bytes_atomic(f, buf.getvalue())
 
 
 def valid_estimates(ep: dict[str, np.ndarray]) -> np.ndarray:
@@ -229,29 +234,27 @@ def _run_to_dir(rf, config: dict, scenario: ScenarioConfig, law: LawConfig, *, e
                 n_traces: int) -> dict:
     import logging
     import time
-    from io import BytesIO
     from . import io as dio
+    from .distributed import cached, is_writer, share
     log = logging.getLogger(__name__)
+    # several processes (diffscale.distributed): all compute every chunk together and hold the same results;
+    # process 0 alone reads and writes the folder (rf is its claim; the others' names the same run_key)
+    writer = is_writer()
     out = rf.path
     t0 = time.time()
     key = dio.config_hash({"config": config, "run_key": rf.run_key})
     chunk_dir = out / "chunks"
-    chunk_dir.mkdir(parents=True, exist_ok=True)
+    if writer:
+        chunk_dir.mkdir(parents=True, exist_ok=True)
     parts, done_new = [], 0
     bar = progress_factory(episodes) if progress_factory else None
     for lo in range(0, episodes, chunk_size):
         n = min(chunk_size, episodes - lo)
         f = chunk_dir / f"{key}_{lo:08d}_{n}.npz"
-        if f.exists():
-            with np.load(f) as z:
-                parts.append({k: z[k] for k in z.files})
-        else:
-            res = evaluate(scenario, law, n, seed, start=lo, alpha_by_delay=(law_info or {}).get("alpha_by_delay"))
-            buf = BytesIO()
-            np.savez(buf, **res)
-            dio.write_bytes_atomic(f, buf.getvalue())
-            parts.append(res)
-            done_new += n
+        res, reused = cached(f, _load_npz, lambda: evaluate(scenario, law, n, seed, start=lo, alpha_by_delay=(
+            law_info or {}).get("alpha_by_delay")), _save_npz)
+        parts.append(res)
+        done_new += 0 if reused else n
         if bar is not None:
             bar.update(n)
     if bar is not None:
@@ -259,16 +262,14 @@ def _run_to_dir(rf, config: dict, scenario: ScenarioConfig, law: LawConfig, *, e
     elapsed = time.time() - t0
     ep = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
     summary = summarize(ep)
+    from .distributed import default_devices, process_count
     summary.update({"episodes_per_s": done_new / elapsed if done_new else None, "episodes_wall_s": elapsed,
+                    "processes": process_count(), "devices": len(default_devices()),
                     "alpha_used": law.alpha, "alpha_model": "delay" if (law_info or {}).get("alpha_by_delay") else "constant",
                     **{k: v for k, v in (law_info or {}).items() if k not in ("params_file", "alpha_by_delay")}})
     # the first n_traces episodes of the stream, tick by tick: Fig. 6 (episode 0) and Fig. 9 (VO error by distance)
     t1 = time.time()
-    f = chunk_dir / f"{key}_traces_{n_traces}.npz"
-    if f.exists():
-        with np.load(f) as z:
-            traces = {k: z[k] for k in z.files}
-    else:
+    def record():
         log.info("recording %d episodes tick by tick for Fig. 6 and Fig. 9 ...", n_traces)
         from . import rollout, scenarios as scn
         env = rollout.make_env(scenario, law)
@@ -277,12 +278,13 @@ def _run_to_dir(rf, config: dict, scenario: ScenarioConfig, law: LawConfig, *, e
         traces = {k: np.asarray(v) for k, v in tr.items()}
         traces.update(delay_steps=np.asarray(tr_ep.delay_steps), scene_distance_m=np.asarray(tr_ep.scene_distance_m),
                       scale=np.asarray(tr_ep.scale))
-        buf = BytesIO()
-        np.savez(buf, **traces)
-        dio.write_bytes_atomic(f, buf.getvalue())
+        return traces
+    traces, _ = cached(chunk_dir / f"{key}_traces_{n_traces}.npz", _load_npz, record, _save_npz)
     trace = {k: np.asarray(v)[0] for k, v in traces.items()}
     summary["traces_wall_s"] = time.time() - t1
     log.info("  traces: %.1f s", summary["traces_wall_s"])
+    if not writer:           # process 0's summary (its wall times), as every process returns
+        return share(None)
     dio.write_csv_atomic(out / "episodes.csv", ep)
     prov = dio.write_resolved_config(out, config, argv, run=rf)
     summary["wall_s"] = time.time() - started_at
@@ -291,4 +293,4 @@ def _run_to_dir(rf, config: dict, scenario: ScenarioConfig, law: LawConfig, *, e
                                                                           "config_hash": prov["config_hash"]},
                             law_info=law_info, traces=traces)
     dio.write_json_atomic(out / "summary.json", summary)
-    return summary
+    return share(summary)

@@ -98,7 +98,8 @@ class Env:
     @functools.cached_property
     def mx(self):
         from mujoco import mjx
-        return mjx.put_model(self.mj)
+        return mjx.put_model(self.mj, device=jax.local_devices()[0])   # MJX's default, devices()[0], may be
+                                                                       # another process's
 
     @functools.cached_property
     def physics_step(self):
@@ -110,7 +111,7 @@ class Env:
     @functools.cached_property
     def template(self):
         from mujoco import mjx
-        return mjx.make_data(self.mx)
+        return mjx.make_data(self.mx, device=jax.local_devices()[0])
 
     @property
     def max_delay(self) -> int:
@@ -257,8 +258,14 @@ def _batched_fn(env: Env, law_axes: tuple, record: bool, devices: tuple = ()):
     P = jax.sharding.PartitionSpec
     mesh = jax.sharding.Mesh(np.array(devices), ("batch",))
     lp_spec = L.LawParams(*[P("batch") if a == 0 else P() for a in law_axes])
-    return jax.jit(jax.shard_map(batched, mesh=mesh, in_specs=(P("batch"), lp_spec), out_specs=P("batch"),
-                                 check_vma=False))
+    sm = jax.shard_map(batched, mesh=mesh, in_specs=(P("batch"), lp_spec), out_specs=P("batch"), check_vma=False)
+    if _spans_processes(devices):   # every process gets the whole result (all-gather over the collectives)
+        return jax.jit(sm, out_shardings=jax.sharding.NamedSharding(mesh, P()))
+    return jax.jit(sm)
+
+
+def _spans_processes(devices) -> bool:
+    return len({d.process_index for d in devices}) > 1
 
 
 def law_params(cfg: LawConfig | L.LawParams) -> L.LawParams:
@@ -271,7 +278,8 @@ def run_batch(env: Env, ep: EpisodeParams, lp, *, record: bool = False, devices=
     """Roll out every episode of ``ep`` (leading axis) and return numpy metrics.
 
     ``lp`` leaves may be scalars (shared) or arrays with the episode axis. The batch is sharded over
-    ``devices`` (default: all local devices) along the episode axis, padded to a multiple of the
+    ``devices`` (default: all local devices; with several processes, every process's: the global mesh of
+    :mod:`diffscale.distributed`, where every process must make the same call) along the episode axis, padded to a multiple of the
     device count times ``LANE``, and processed in chunks of ``chunk_size`` episodes (default: all at once) so a
     sweep larger than device memory streams through. ``progress`` is called with the number of
     episodes finished after each chunk. Results do not depend on device count or chunking beyond
@@ -280,7 +288,10 @@ def run_batch(env: Env, ep: EpisodeParams, lp, *, record: bool = False, devices=
     lp = law_params(lp)
     axes = tuple(_law_axes(lp))
     n = int(ep.scale.shape[0])
-    devices = list(devices) if devices is not None else jax.local_devices()
+    if devices is None:
+        from .distributed import default_devices
+        devices = default_devices()
+    devices = list(devices)
     nd = len(devices)
     fn = _batched_fn(env, axes, record, tuple(devices))
     # every device gets a whole number of LANE episodes (padding episodes are copies, dropped after):
@@ -308,10 +319,17 @@ def place_chunk(ep: EpisodeParams, lp: L.LawParams, axes: tuple, devices: list, 
     ep_c = jax.tree.map(take, ep)
     lp_c = L.LawParams(*[take(v) if a == 0 else v for v, a in zip(lp, axes)])
     if len(devices) > 1:
-        shard = jax.sharding.NamedSharding(jax.sharding.Mesh(np.array(devices), ("batch",)),
-                                           jax.sharding.PartitionSpec("batch"))
-        ep_c = jax.device_put(ep_c, shard)
-        lp_c = L.LawParams(*[jax.device_put(v, shard) if a == 0 else v for v, a in zip(lp_c, axes)])
+        mesh = jax.sharding.Mesh(np.array(devices), ("batch",))
+        shard = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("batch"))
+        if _spans_processes(devices):
+            # every process holds the whole chunk (sampled from the seed) and hands each of its own devices
+            # its slice; shared leaves become host values, the same on every process
+            put = lambda x: jax.make_array_from_callback(np.shape(x), shard, lambda i, x=np.asarray(x): x[i])
+            ep_c = jax.tree.map(put, ep_c)
+            lp_c = L.LawParams(*[put(v) if a == 0 else np.asarray(v) for v, a in zip(lp_c, axes)])
+        else:
+            ep_c = jax.device_put(ep_c, shard)
+            lp_c = L.LawParams(*[jax.device_put(v, shard) if a == 0 else v for v, a in zip(lp_c, axes)])
     return ep_c, lp_c
 
 
