@@ -3,6 +3,7 @@
     python sweeps/tune_thresholds.py [--scenarios FILE.toml] [--episodes N] [--iterations K] [--seed S]
                                      [--out DIR] [--resume] [--overwrite] [--allow-code-change]
                                      [--preset cpu|gpu] [--alpha-model constant|delay]
+                                     [--coordinator HOST:PORT --num-processes N --process-id I]
 
 Compares against the paper's defaults, random search and CMA-ES at the same rollout budget and evaluates
 every method with the hard law on the same held-out episodes. Writes ``DIR/tuned_params.json`` (the
@@ -13,7 +14,9 @@ with the delay model, the tuned multiplier is ``alpha_factor`` and α(N) = alpha
 checkpoints that ``--resume`` continues from. ``DIR`` belongs to one run (``diffscale.outputs``): a second
 writer, a folder of another run, or ``--resume`` after a code change is refused before anything is written
 (exit 2, one ``error:`` line); ``--overwrite`` moves the old run aside. The embedded default (``--preset cpu``) finishes in about
-15 minutes on a 2-core CPU; ``--preset gpu`` runs thousands of episodes on one GPU.
+15 minutes on a 2-core CPU; ``--preset gpu`` runs thousands of episodes on one GPU. Several processes
+(hosts) run one job with the same arguments and their own ``--process-id`` (``diffscale.distributed``): the
+hard-law evaluations are sharded over every process's devices and process 0 alone writes ``DIR``.
 """
 from __future__ import annotations
 
@@ -56,6 +59,8 @@ def parse_args(argv):
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.add_argument("--jax-cache", default=os.environ.get("DIFFSCALE_JAX_CACHE", "~/.cache/diffscale/jax"),
                    help="persistent XLA compilation cache ('' disables)")
+    from diffscale import distributed
+    distributed.add_arguments(p)
     return p.parse_args(argv)
 
 
@@ -66,9 +71,22 @@ def main(argv=None) -> int:
         import jax
         jax.config.update("jax_compilation_cache_dir", str(Path(a.jax_cache).expanduser()))
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 2.0)
-    from diffscale import config, outputs, tune
+    from diffscale import config, distributed, outputs, tune
     try:
-        outputs.check_writable(a.out)
+        cluster = distributed.resolve(a)
+    except config.ConfigError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    try:                                   # before any JAX computation
+        distributed.initialize(cluster)
+    except Exception as e:  # noqa: BLE001 - JAX's errors (coordinator unreachable, timeout) as one line
+        print(f"error: --coordinator = {cluster.coordinator}: jax.distributed.initialize failed: "
+              f"{' '.join(str(e).split())}", file=sys.stderr)
+        return 2
+    writer = distributed.is_writer()       # process 0 reports; the others are silent
+    try:
+        if cluster is None:                # several processes: process 0's claim checks it, for every process
+            outputs.check_writable(a.out)
         scenario = config.load_scenarios(a.scenarios)
         # base law: --law, else the scenario file's [law] table (a vehicle profile's law structure), else defaults
         base = config.load_law(a.law) if a.law else (config.load_profile_law(a.scenarios) or config.LawConfig())
@@ -87,10 +105,13 @@ def main(argv=None) -> int:
     try:
         res = tune.run(scenario, tc, out, base=base, resume=a.resume, overwrite=a.overwrite,
                        allow_code_change=a.allow_code_change, argv=["sweeps/tune_thresholds.py", *argv],
-                       progress=not a.no_progress)
+                       progress=not a.no_progress and writer, **({} if writer else {"log": lambda s: None}))
     except outputs.OutputError as e:          # the folder is in use or holds another run: nothing was written
         print(f"error: {e}", file=sys.stderr)
         return 2
+    distributed.share(None)                   # the others wait for process 0's report, then all exit together
+    if not writer:
+        return 0
     from diffscale.tune_report import markdown_table
     print(markdown_table(res["summaries"]))
     # natural parameter names (diffscale.tune.Space.labels): the delay model's multiplier is alpha_factor

@@ -168,3 +168,70 @@ def test_cli_refuses_a_partial_cluster_before_any_work(tmp_path):
         "error: --num-processes = 2: several processes also need --coordinator (or $JAX_COORDINATOR_ADDRESS) and "
         "--process-id (or $JAX_PROCESS_ID)"]
     assert not (tmp_path / "o").exists()
+
+
+# the tuning job through its entry point, with a tiny preset put in its place (tests/test_tune.py's sizes)
+TUNE_DRIVER = """
+import sys
+from diffscale import tune
+tune.PRESETS["cpu"] = tune.TuneConfig(
+    episodes=4, iterations=2, train_duration_s=3.0, eval_duration_s=3.0, val_episodes=8, test_episodes=16,
+    calibration_episodes=16, eval_chunk=16, baseline_episodes=2, cma_popsize=4, val_every=2, checkpoint_every=1,
+    remat_ticks=100, baselines=("paper", "random", "cma"), compare_alpha_models=False, alpha_model="constant")
+sys.path.insert(0, sys.argv.pop(1))
+import tune_thresholds
+sys.exit(tune_thresholds.main(sys.argv[1:]))
+"""
+TUNE_LAW = "[law]\nwindow_samples = 10\nn_windows = 2\nn_windows_stable = 2\ntimeout_s = 3.0\nalpha = 10.0\n"
+
+
+def _tune_job(args, n: int, timeout: int = 900):
+    cmd = [sys.executable, "-c", TUNE_DRIVER, str(ROOT / "sweeps"), *args, "--no-progress", "--jax-cache", ""]
+    port = _free_port()
+    extra = (lambda i: []) if n == 1 else (lambda i: ["--coordinator", f"127.0.0.1:{port}", "--num-processes",
+                                                       str(n), "--process-id", str(i)])
+    procs = [subprocess.Popen(cmd + extra(i), env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+             for i in range(n)]
+    out = []
+    try:
+        for p in procs:
+            o, e = p.communicate(timeout=timeout)
+            out.append((p.returncode, o, e))
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+    return out
+
+
+def test_tuning_job_on_two_cpu_processes_matches_one_process(tmp_path):
+    (tmp_path / "law.toml").write_text(TUNE_LAW)
+    args = lambda out: ["--law", str(tmp_path / "law.toml"), "--seed", "2", "--out", str(tmp_path / out)]
+    (rc1, o1, e1), = _tune_job(args("one"), 1)
+    assert rc1 == 0, e1[-3000:]
+    (rc0, o0, e0), (rcw, ow, ew) = _tune_job(args("two"), 2)
+    assert rc0 == 0 and rcw == 0, (e0[-3000:], ew[-3000:])
+    one, two = (json.loads((tmp_path / f / "summary.json").read_text()) for f in ("one", "two"))
+    assert set(one["methods"]) == set(two["methods"]) == {"paper", "random", "cma", "gradient"}
+    for m in one["methods"]:
+        a, b = one["methods"][m], two["methods"][m]
+        for k in ("episodes", "valid_episodes", "failure_rate", "crash_rate"):
+            assert a[k] == b[k], (m, k)
+        for k in ("median_abs_scale_error", "mean_abs_scale_error", "alpha_fit", "objective"):
+            assert b[k] == pytest.approx(a[k], rel=RTOL, abs=ATOL, nan_ok=True), (m, k)
+        for k, v in a["params"].items():
+            assert b["params"][k] == pytest.approx(v, rel=RTOL), (m, k)
+    # the gradient runs on every process's own device: its history is the one process's bit for bit
+    # (only the validation column comes from the sharded hard-law evaluation)
+    h1, h2 = dio.read_csv(tmp_path / "one" / "history.csv"), dio.read_csv(tmp_path / "two" / "history.csv")
+    for k in h1:
+        if k in ("wall_s", "val_hard"):
+            continue
+        assert np.array_equal(h1[k], h2[k], equal_nan=True), k
+    assert np.allclose(h1["val_hard"], h2["val_hard"], rtol=RTOL, atol=ATOL, equal_nan=True)
+    t1, t2 = (json.loads((tmp_path / f / "tuned_params.json").read_text()) for f in ("one", "two"))
+    assert t2["method"] == t1["method"]
+    for k, v in t1["law"].items():
+        assert t2["law"][k] == pytest.approx(v, rel=RTOL), k
+    assert "tuned (" in o0 and "tuned (" not in ow           # process 0 reports, the other process is silent
+    assert sorted(p.name for p in (tmp_path / "two").iterdir()) == sorted(p.name for p in (tmp_path / "one").iterdir())

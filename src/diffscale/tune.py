@@ -713,13 +713,18 @@ def run(scenario: ScenarioConfig, tc: TuneConfig, out, *, base: LawConfig | None
     ``out`` is claimed first (:func:`diffscale.outputs.claim`): a folder another process writes, or one
     holding another run, is refused before anything is written; ``resume`` continues the run of the same
     configuration and code in it (``allow_code_change``: also after a code change); ``overwrite`` moves
-    what the folder holds aside."""
+    what the folder holds aside.
+
+    Several processes (:mod:`diffscale.distributed`): every process runs the whole job on the same inputs,
+    the hard-law batches sharded over all their devices (the gradient is computed on each process's own);
+    process 0 owns ``out``, the others work in a scratch copy of its ``state/`` and write no report."""
+    from . import distributed
     base = base or LawConfig()
     cfg = {"scenarios": scenario.to_dict(), "law_base": to_dict(base), "tune": tc.to_dict()}
-    with outputs.claim(out, "tune", cfg, resume=resume, overwrite=overwrite, allow_code_change=allow_code_change,
-                       argv=argv) as rf:
+    with distributed.claim(out, "tune", cfg, mirror="state", resume=resume, overwrite=overwrite,
+                           allow_code_change=allow_code_change, argv=argv) as rf:
         return _run(scenario, tc, rf, base, cfg, resume=resume, argv=argv, progress=progress,
-                    stop_after=stop_after, log=log, report=report)
+                    stop_after=stop_after, log=log, report=report and distributed.is_writer())
 
 
 def _run(scenario: ScenarioConfig, tc: TuneConfig, rf: "outputs.RunFolder", base: LawConfig, cfg: dict, *,
