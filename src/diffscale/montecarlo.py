@@ -212,10 +212,11 @@ def run_to_dir(out, scenario: ScenarioConfig, law: LawConfig, *, episodes: int, 
     before the α calibration); else it is claimed here on this config (``overwrite``, ``allow_code_change``:
     :func:`diffscale.outputs.claim`). ``started_at`` (``time.time()`` when the job began, e.g. before the α
     calibration) makes ``wall_s`` the whole invocation's; ``n_traces`` episodes are recorded tick by tick for
-    Fig. 6 and Fig. 9.
+    Fig. 6 and Fig. 9. Several processes (:mod:`diffscale.distributed`): every process calls this with the
+    same arguments; the episodes are sharded over all their devices and process 0 alone reads and writes ``out``.
     """
     import time
-    from . import outputs
+    from . import distributed
     started_at = time.time() if started_at is None else started_at
     config = {"scenarios": scenario.to_dict(), "law": to_dict(law), "episodes": episodes, "seed": seed,
               "chunk_size": chunk_size, "law_info": {k: v for k, v in (law_info or {}).items()
@@ -224,8 +225,8 @@ def run_to_dir(out, scenario: ScenarioConfig, law: LawConfig, *, episodes: int, 
               progress_factory=progress_factory, started_at=started_at, n_traces=n_traces)
     if run is not None:
         return _run_to_dir(run, config, scenario, law, **kw)
-    with outputs.claim(out, "monte_carlo", config, overwrite=overwrite, allow_code_change=allow_code_change,
-                       argv=argv) as rf:
+    with distributed.claim(out, "monte_carlo", config, overwrite=overwrite, allow_code_change=allow_code_change,
+                           argv=argv) as rf:
         return _run_to_dir(rf, config, scenario, law, **kw)
 
 
