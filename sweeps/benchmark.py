@@ -9,6 +9,9 @@ peak device memory, mujoco.rollout on all CPU cores, a pure-JAX linear model) wi
 mujoco.rollout, and writes DIR/benchmark.json with device name, versions and git revision.
 ``--devices 1,2,4`` adds a scaling table (forward at the largest batch per device count) and checks
 that per-episode results agree across device counts.
+``--distributed-batch B`` adds the forward row over the global mesh of every process's devices
+(``forward_global``); started as several processes (``--coordinator HOST:PORT --num-processes N
+--process-id I``, diffscale.distributed) the benchmark runs only that row and process 0 prints and writes.
 """
 import argparse
 import sys
@@ -34,7 +37,20 @@ def main(argv=None) -> int:
     ap.add_argument("--substeps", type=int, default=0, help="physics substeps per control tick (0 = vehicle default)")
     ap.add_argument("--out", default="runs/benchmark")
     ap.add_argument("--quick", action="store_true", help="tiny sizes (CPU smoke test)")
+    ap.add_argument("--distributed-batch", type=int, default=0,
+                    help="episodes of the forward row over every process's devices (0 skips; several processes: "
+                         "default 1024 per device)")
+    from diffscale import distributed
+    from diffscale.config import ConfigError
+    distributed.add_arguments(ap)
     args = ap.parse_args(argv)
+    try:
+        cluster = distributed.resolve(args)
+    except ConfigError as e:
+        ap.error(str(e))
+    distributed.initialize(cluster)           # before any JAX computation
+    if cluster is not None and cluster.num_processes > 1:
+        return _distributed_only(args)
     grad_modes = [m for m in args.grad_physics.split(",") if m]
     bad = [m for m in grad_modes if m not in ("analytic", "mjx")]
     if bad:      # before minutes of forward rows, not after
@@ -76,6 +92,8 @@ def main(argv=None) -> int:
         ref = r["env_steps_per_s"]
     if args.linear_batch:
         rows.append(bench.linear_jax(veh.mass_kg, veh.ctrl_dt_s, args.linear_batch, sc.n_steps))
+    if args.distributed_batch:
+        rows.append(_global_row(sc, law, veh, args.distributed_batch))
     print()
     print(bench.format_table(rows, ref))
     scaling = []
@@ -104,6 +122,38 @@ def main(argv=None) -> int:
                                                    "scaling": scaling, "args": vars(args),
                                                    "reference_env_steps_per_s": ref})
     print(f"\nwrote {out / 'benchmark.json'}")
+    return 0
+
+
+def _global_row(sc, law, veh, batch: int) -> dict:
+    """The forward pass over every device of every process (diffscale.distributed's global mesh)."""
+    import jax
+    from diffscale import bench
+    r = bench.mjx_forward(sc, law, batch, devices=jax.devices(), vehicle=veh)
+    r.pop("out")
+    r.update(row="forward_global", processes=jax.process_count())
+    return r
+
+
+def _distributed_only(args) -> int:
+    """Several processes: the global-mesh forward row alone, reported by process 0."""
+    import jax
+    from diffscale import bench, distributed, io as dio
+    from diffscale.config import LawConfig
+    sc = bench.scenario_for(args.duration_s)
+    veh = bench.vehicle_with_substeps(sc, args.substeps)
+    r = _global_row(sc, LawConfig(alpha=10.0), veh, args.distributed_batch or 1024 * jax.device_count())
+    if distributed.is_writer():
+        info = bench.device_info()
+        print(f"device: {info['device_kind']} x{info['device_count']} over {r['processes']} processes "
+              f"({info['platform']}), jax {info['jax']}, {info['cpu_count']} CPU cores on process 0")
+        print(bench.format_table([r], None))
+        out = Path(args.out)
+        dio.write_json_atomic(out / "benchmark.json", {"device": info, "git_rev": dio.git_rev(), "rows": [r],
+                                                       "scaling": [], "args": vars(args),
+                                                       "reference_env_steps_per_s": None})
+        print(f"\nwrote {out / 'benchmark.json'}")
+    distributed.share(None)
     return 0
 
 

@@ -185,8 +185,9 @@ sys.exit(tune_thresholds.main(sys.argv[1:]))
 TUNE_LAW = "[law]\nwindow_samples = 10\nn_windows = 2\nn_windows_stable = 2\ntimeout_s = 3.0\nalpha = 10.0\n"
 
 
-def _tune_job(args, n: int, timeout: int = 900):
-    cmd = [sys.executable, "-c", TUNE_DRIVER, str(ROOT / "sweeps"), *args, "--no-progress", "--jax-cache", ""]
+def _tune_job(args, n: int, cache: Path, timeout: int = 900):
+    # one compilation cache for both jobs: the gradient (each process's own device) is the same program in both
+    cmd = [sys.executable, "-c", TUNE_DRIVER, str(ROOT / "sweeps"), *args, "--no-progress", "--jax-cache", str(cache)]
     port = _free_port()
     extra = (lambda i: []) if n == 1 else (lambda i: ["--coordinator", f"127.0.0.1:{port}", "--num-processes",
                                                        str(n), "--process-id", str(i)])
@@ -207,9 +208,9 @@ def _tune_job(args, n: int, timeout: int = 900):
 def test_tuning_job_on_two_cpu_processes_matches_one_process(tmp_path):
     (tmp_path / "law.toml").write_text(TUNE_LAW)
     args = lambda out: ["--law", str(tmp_path / "law.toml"), "--seed", "2", "--out", str(tmp_path / out)]
-    (rc1, o1, e1), = _tune_job(args("one"), 1)
+    (rc1, o1, e1), = _tune_job(args("one"), 1, tmp_path / "jax_cache")
     assert rc1 == 0, e1[-3000:]
-    (rc0, o0, e0), (rcw, ow, ew) = _tune_job(args("two"), 2)
+    (rc0, o0, e0), (rcw, ow, ew) = _tune_job(args("two"), 2, tmp_path / "jax_cache")
     assert rc0 == 0 and rcw == 0, (e0[-3000:], ew[-3000:])
     one, two = (json.loads((tmp_path / f / "summary.json").read_text()) for f in ("one", "two"))
     assert set(one["methods"]) == set(two["methods"]) == {"paper", "random", "cma", "gradient"}
