@@ -50,14 +50,21 @@ def _mc(args, **kw):
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kw)
 
 
-def _job(args, n: int, timeout: int = 600):
-    """Run the CLI as ``n`` processes of one job (n = 1: a plain run); returns [(rc, stdout, stderr)]."""
+def _start(args, n: int, cmd=None) -> list:
+    """Start the CLI as ``n`` processes of one job (n = 1: a plain run)."""
+    cmd = cmd or [sys.executable, str(ROOT / "sweeps" / "monte_carlo.py")]
     if n == 1:
-        procs = [_mc(args)]
+        extra = [[]]
     else:
         port = _free_port()
-        procs = [_mc([*args, "--coordinator", f"127.0.0.1:{port}", "--num-processes", str(n), "--process-id", str(i)])
+        extra = [["--coordinator", f"127.0.0.1:{port}", "--num-processes", str(n), "--process-id", str(i)]
                  for i in range(n)]
+    return [subprocess.Popen([*cmd, *args, *x], env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                             text=True) for x in extra]
+
+
+def _finish(procs, timeout: int = 900) -> list:
+    """Wait for the processes; returns [(rc, stdout, stderr)] (all killed if one hangs)."""
     out = []
     try:
         for p in procs:
@@ -68,6 +75,10 @@ def _job(args, n: int, timeout: int = 600):
             if p.poll() is None:
                 p.kill()
     return out
+
+
+def _job(args, n: int, timeout: int = 600):
+    return _finish(_start(args, n), timeout)
 
 
 @pytest.fixture(scope="module")
@@ -85,9 +96,11 @@ def _args(d: Path, out: str):
 
 def test_two_cpu_processes_give_the_one_process_results_and_only_process_0_writes(inputs):
     d = inputs
-    (rc1, _, e1), = _job(_args(d, "one"), 1)
+    # the 1-process reference and the 2-process job side by side (the cores idle while one compiles)
+    ref, job = _start(_args(d, "one"), 1), _start(_args(d, "two"), 2)
+    (rc1, _, e1), = _finish(ref)
+    (rc0, _, e0), (rcw, ow, ew) = _finish(job)
     assert rc1 == 0, e1[-3000:]
-    (rc0, _, e0), (rcw, ow, ew) = _job(_args(d, "two"), 2)
     assert rc0 == 0 and rcw == 0, (e0[-3000:], ew[-3000:])
     one, two = dio.read_csv(d / "one" / "episodes.csv"), dio.read_csv(d / "two" / "episodes.csv")
     assert set(one) == set(two) and len(two["scale"]) == 16
@@ -132,6 +145,18 @@ def test_a_refusal_on_process_0_ends_every_process_with_one_line(inputs):
     for rc, o, e in res:
         lines = [ln for ln in e.splitlines() if ln.strip() and "Gloo" not in ln and "warp" not in ln]
         assert rc == 2 and lines[-1].startswith("error: --out = "), e[-2000:]
+
+
+def test_processes_with_other_arguments_are_refused_before_any_work(inputs):
+    """Process 1 has another --seed: it would compute shards of another job; every process exits 2, nothing written."""
+    d = inputs
+    port = _free_port()
+    cluster = ["--coordinator", f"127.0.0.1:{port}", "--num-processes", "2"]
+    procs = [_mc([*_args(d, "mixed")[:-4], "--seed", str(3 + i), "--out", str(d / "mixed"), *cluster, "--process-id",
+                  str(i)]) for i in range(2)]
+    for rc, _, e in _finish(procs, 300):
+        assert rc == 2 and "error: the run's inputs and code: process 1 differs from process 0" in e, e[-2000:]
+    assert not (d / "mixed").exists()
 
 
 @pytest.mark.parametrize("argv, environ, expect", [
@@ -185,32 +210,16 @@ sys.exit(tune_thresholds.main(sys.argv[1:]))
 TUNE_LAW = "[law]\nwindow_samples = 10\nn_windows = 2\nn_windows_stable = 2\ntimeout_s = 3.0\nalpha = 10.0\n"
 
 
-def _tune_job(args, n: int, cache: Path, timeout: int = 900):
-    # one compilation cache for both jobs: the gradient (each process's own device) is the same program in both
-    cmd = [sys.executable, "-c", TUNE_DRIVER, str(ROOT / "sweeps"), *args, "--no-progress", "--jax-cache", str(cache)]
-    port = _free_port()
-    extra = (lambda i: []) if n == 1 else (lambda i: ["--coordinator", f"127.0.0.1:{port}", "--num-processes",
-                                                       str(n), "--process-id", str(i)])
-    procs = [subprocess.Popen(cmd + extra(i), env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-             for i in range(n)]
-    out = []
-    try:
-        for p in procs:
-            o, e = p.communicate(timeout=timeout)
-            out.append((p.returncode, o, e))
-    finally:
-        for p in procs:
-            if p.poll() is None:
-                p.kill()
-    return out
+TUNE_CMD = [sys.executable, "-c", TUNE_DRIVER, str(ROOT / "sweeps"), "--no-progress", "--jax-cache", ""]
 
 
 def test_tuning_job_on_two_cpu_processes_matches_one_process(tmp_path):
     (tmp_path / "law.toml").write_text(TUNE_LAW)
     args = lambda out: ["--law", str(tmp_path / "law.toml"), "--seed", "2", "--out", str(tmp_path / out)]
-    (rc1, o1, e1), = _tune_job(args("one"), 1, tmp_path / "jax_cache")
+    ref, job = _start(args("one"), 1, TUNE_CMD), _start(args("two"), 2, TUNE_CMD)
+    (rc1, o1, e1), = _finish(ref)
+    (rc0, o0, e0), (rcw, ow, ew) = _finish(job)
     assert rc1 == 0, e1[-3000:]
-    (rc0, o0, e0), (rcw, ow, ew) = _tune_job(args("two"), 2, tmp_path / "jax_cache")
     assert rc0 == 0 and rcw == 0, (e0[-3000:], ew[-3000:])
     one, two = (json.loads((tmp_path / f / "summary.json").read_text()) for f in ("one", "two"))
     assert set(one["methods"]) == set(two["methods"]) == {"paper", "random", "cma", "gradient"}
