@@ -21,12 +21,26 @@ ROOT = Path(__file__).resolve().parents[1]
 SCENARIO = "[scenarios]\nduration_s = 6.0\nscale = [0.5, 3.0]\n"
 LAW = ("[law]\nwindow_samples = 10\nn_windows = 2\nn_windows_stable = 2\ntimeout_s = 5.5\nmax_step_ratio = 0.3\n"
        "alpha = 10.0\n")
-# per-episode outcomes that must be identical; the continuous metrics agree to float32 rounding: the 2-device
-# SPMD program is compiled differently from the 1-device one (the same last-bit differences appear with 2
-# devices in one process, tests/test_montecarlo.py; 2 processes running the 1-device program agree bit for bit)
+# per-episode outcomes that must be identical; the continuous metrics of valid estimates agree to float32
+# rounding: the 2-device SPMD program is compiled differently from the 1-device one (the same last-bit
+# differences appear with 2 devices in one process, tests/test_montecarlo.py; 2 processes running the 1-device
+# program agree bit for bit). In a failed episode (the loop oscillating until the timeout) the last bit can
+# grow: measured 3 % on one such episode's peak amplitude, so those are compared by their outcomes only.
 EXACT = ("scale", "delay_steps", "scene_distance_m", "vel_sigma_mps", "over_mean_mps", "drift_per_s", "estimated",
          "crashed", "nan", "n_adapt")
 RTOL, ATOL = 1e-5, 1e-6
+
+
+def assert_same_episodes(one: dict, two: dict) -> None:
+    """Per-episode results of 1 and 2 processes (module comment: what is exact, what to rounding)."""
+    assert set(one) == set(two)
+    valid = one["estimated"].astype(bool) & ~one["crashed"].astype(bool)
+    for k in one:
+        a, b = np.asarray(one[k], float), np.asarray(two[k], float)
+        if k in EXACT:
+            assert np.array_equal(a, b, equal_nan=True), k
+        else:
+            assert np.allclose(a[valid], b[valid], rtol=RTOL, atol=ATOL, equal_nan=True), (k, np.nanmax(np.abs(a - b)))
 # summary fields that are not results (times, the job's shape)
 NOT_RESULTS = ("episodes_per_s", "episodes_wall_s", "traces_wall_s", "wall_s", "processes", "devices")
 
@@ -103,13 +117,8 @@ def test_two_cpu_processes_give_the_one_process_results_and_only_process_0_write
     assert rc1 == 0, e1[-3000:]
     assert rc0 == 0 and rcw == 0, (e0[-3000:], ew[-3000:])
     one, two = dio.read_csv(d / "one" / "episodes.csv"), dio.read_csv(d / "two" / "episodes.csv")
-    assert set(one) == set(two) and len(two["scale"]) == 16
-    for k in one:
-        a, b = np.asarray(one[k], float), np.asarray(two[k], float)
-        if k in EXACT:
-            assert np.array_equal(a, b, equal_nan=True), k
-        else:
-            assert np.allclose(a, b, rtol=RTOL, atol=ATOL, equal_nan=True), (k, np.nanmax(np.abs(a - b)))
+    assert len(two["scale"]) == 16
+    assert_same_episodes(one, two)
     assert one["estimated"].astype(bool).sum() >= 8        # a comparison of real estimates, not of failures
     s1, s2 = (json.loads((d / f / "summary.json").read_text()) for f in ("one", "two"))
     assert (s1["processes"], s1["devices"], s2["processes"], s2["devices"]) == (1, 1, 2, 2)
@@ -227,8 +236,14 @@ def test_tuning_job_on_two_cpu_processes_matches_one_process(tmp_path):
         a, b = one["methods"][m], two["methods"][m]
         for k in ("episodes", "valid_episodes", "failure_rate", "crash_rate"):
             assert a[k] == b[k], (m, k)
-        for k in ("median_abs_scale_error", "mean_abs_scale_error", "alpha_fit", "objective"):
-            assert b[k] == pytest.approx(a[k], rel=RTOL, abs=ATOL, nan_ok=True), (m, k)
+        for k in ("median_abs_scale_error", "mean_abs_scale_error", "alpha_fit", "median_t_est_s"):   # valid estimates
+            if a[k] is None:                     # NaN (e.g. fewer than 2 valid estimates) is written as null
+                assert b[k] is None, (m, k)
+            else:
+                assert b[k] == pytest.approx(a[k], rel=RTOL, abs=ATOL), (m, k)
+        # the objective also averages the failed episodes' peak amplitude (see EXACT's comment)
+        assert b["objective"] == pytest.approx(a["objective"], rel=1e-3), m
+        assert_same_episodes(*(dio.read_csv(tmp_path / f / f"test_episodes_{m}.csv") for f in ("one", "two")))
         for k, v in a["params"].items():
             assert b["params"][k] == pytest.approx(v, rel=RTOL), (m, k)
     # the gradient runs on every process's own device: its history is the one process's bit for bit
@@ -238,7 +253,7 @@ def test_tuning_job_on_two_cpu_processes_matches_one_process(tmp_path):
         if k in ("wall_s", "val_hard"):
             continue
         assert np.array_equal(h1[k], h2[k], equal_nan=True), k
-    assert np.allclose(h1["val_hard"], h2["val_hard"], rtol=RTOL, atol=ATOL, equal_nan=True)
+    assert np.allclose(h1["val_hard"], h2["val_hard"], rtol=1e-3, equal_nan=True)   # an objective: see above
     t1, t2 = (json.loads((tmp_path / f / "tuned_params.json").read_text()) for f in ("one", "two"))
     assert t2["method"] == t1["method"]
     for k, v in t1["law"].items():
