@@ -160,3 +160,17 @@ def test_noise_floor_detector_ignores_noise_that_fires_the_paper_detector_and_st
         s, d = _fly_open_loop(p, st, v, 1)
         fell = s.phase != L.RISING or float(s.k_up) > 0
         assert fell == detects, f"kappa {kappa}, {'noise' if v is noise else 'growing'}: detected={fell}"
+
+
+def test_fall_boost_leaves_a_large_oscillation_faster_and_keeps_the_rate_near_the_threshold():
+    """Step 2 with a full sub-window at D = 3 D_thr: fall_boost 2 decreases K at 1 + 2 (3 − 1) = 5× the tuned
+    rate; at or below D_thr the rate is the tuned one, as in the paper's law (fall_boost 0)."""
+    for d_ratio, boost, speed in ((3.0, 2.0, 5.0), (3.0, 0.0, 1.0), (1.0, 2.0, 1.0), (0.5, 2.0, 1.0)):
+        p, st, s = make(fall_boost=boost)
+        u = d_ratio * p.d_thr * st.mass_kg               # |u| whose sub-window mean is D = d_ratio D_thr
+        W = st.window_samples
+        s = s._replace(phase=L.FALLING, k=np.float64(10.0), ring=np.full(W, u), count=W)
+        s = feed(p, st, s, [u])
+        assert float(s.k) == pytest.approx(10.0 * np.exp(-p.decrease_rate_per_s * speed * DT), rel=1e-12), \
+            (d_ratio, boost)
+        assert L.fall_speedup(st, d_ratio * p.d_thr, p.d_thr, np) == pytest.approx(speed)

@@ -432,6 +432,7 @@ class LawConfig:
     n_windows_stable: int = 2               # step 2: a window this many sub-windows long with D < D_thr ends it
     max_step_ratio: float = 1.0             # eq. 29 step limited to K <- K * (1 + max_step_ratio)
     k_up_weight: float = 0.5                # K_cr = w k_up + (1 - w) k_down (the paper's midpoint: 0.5)
+    fall_boost: float = 0.0                 # step 2 decreases (1 + b·max(D/D_thr − 1, 0))× faster (0 = the paper)
     noise_floor_gain: float = 0.0           # κ: D − κ K ν̂ / m against D_thr (ν̂ = VO noise floor at K0; 0 = paper)
     noise_bias_gain: float = 0.0            # β: λ̂ = K_cr / α · exp(β ρ), ρ = K_cr ν̂ / (m D_thr) (calibrated; 0 = paper)
     k_max: float = 1e4
@@ -450,7 +451,7 @@ class LawConfig:
         for k in ("d_thr", "p_gain", "alpha", "k0", "max_step_ratio", "k_max", "timeout_s", "xy_kp_per_s2",
                   "xy_kd_per_s", "rtf_z_kp_per_s2", "rtf_z_kd_per_s", "rtf_z_kp_vel_per_s"):
             _check_number(w, k, getattr(self, k), lo=0.0, lo_open=True)
-        for k in ("decrease_rate_per_s", "rtf_settle_s", "noise_floor_gain"):
+        for k in ("decrease_rate_per_s", "rtf_settle_s", "noise_floor_gain", "fall_boost"):
             _check_number(w, k, getattr(self, k), lo=0.0)
         _check_number(w, "k_up_weight", self.k_up_weight, lo=0.0, hi=1.0)
         _check_number(w, "noise_bias_gain", self.noise_bias_gain, lo=-10.0, hi=10.0)

@@ -57,6 +57,7 @@ class LawStatic(NamedTuple):
     n_windows_stable: int
     max_step_ratio: float
     k_up_weight: float            # K_cr = w k_up + (1 - w) k_down
+    fall_boost: float             # step 2 decreases faster while D > D_thr (fall_speedup); 0 = the paper
     k_max: float
     timeout_s: float
     u_max: float                  # clamp of the vertical command (N of thrust offset, or m/s)
@@ -120,7 +121,7 @@ def static_from_config(cfg: LawConfig, *, control: str, dt_s: float, mass_kg: fl
         control=THRUST if control == "thrust" else VELOCITY, dt_s=float(dt_s), mass_kg=float(mass_kg),
         window_samples=int(cfg.window_samples), n_windows=int(cfg.n_windows),
         n_windows_stable=int(cfg.n_windows_stable), max_step_ratio=float(cfg.max_step_ratio),
-        k_up_weight=float(cfg.k_up_weight),
+        k_up_weight=float(cfg.k_up_weight), fall_boost=float(cfg.fall_boost),
         k_max=float(cfg.k_max), timeout_s=float(cfg.timeout_s), u_max=float(u_max),
         a_xy_max=float(9.81 * np.tan(max_tilt_rad)), xy_kp=float(cfg.xy_kp_per_s2),
         xy_kd=float(cfg.xy_kd_per_s), rtf_z_kp=float(cfg.rtf_z_kp_per_s2), rtf_z_kd=float(cfg.rtf_z_kd_per_s),
@@ -149,6 +150,13 @@ def scale_estimate(params: LawParams, static: LawStatic, state, k_cr, xp=np):
     (noise seeds the near-critical response, so the detection comes at a lower K/K_cr the noisier the VO);
     ``β = noise_bias_gain`` is calibrated together with α (:func:`diffscale.tune.calibrate_stage`)."""
     return k_cr / params.alpha * xp.exp(params.noise_bias_gain * noise_ratio(params, static, state, k_cr, xp))
+
+
+def fall_speedup(static: LawStatic, d_now, d_thr, xp=np):
+    """Step 2's decrease runs ``1 + fall_boost · max(D_now/D_thr − 1, 0)`` times faster while the current
+    sub-window's ``D`` is above the threshold: a large oscillation (K far above K_cr) is left quickly, and the
+    last approach to stability, which sets ``k_down``, runs at the tuned rate. ``fall_boost`` = 0: the paper."""
+    return 1.0 + static.fall_boost * xp.maximum(d_now / d_thr - 1.0, 0.0)
 
 
 def init(params: LawParams, static: LawStatic, xp=np, *, pos0=None) -> LawState:
@@ -236,7 +244,7 @@ def detector_update(params: LawParams, static: LawStatic, state: LawState, u_abs
     # step 2: slow decrease; a stable window ends it
     end_fall = falling & (count >= static.n_windows_stable * W)
     stable = end_fall & (d < params.d_thr)
-    k_fall = state.k * xp.exp(-params.decrease_rate_per_s * dt)
+    k_fall = state.k * xp.exp(-params.decrease_rate_per_s * fall_speedup(static, d_now, params.d_thr, xp) * dt)
 
     k = xp.where(end_rise, k_adapted, state.k)
     k = xp.where(falling & ~stable, k_fall, k)

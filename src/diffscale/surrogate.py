@@ -199,7 +199,8 @@ class SurrogateLaw:
         k_step = xp.minimum(k_step, static.max_step_ratio * s.k)
         k_adapted = xp.clip(s.k + f_rise * k_step, 1e-6, static.k_max)
         k = xp.where(end_rise, k_adapted, s.k)
-        k = xp.where(active & ~stable_h, k * xp.exp(-f_fall * params.decrease_rate_per_s * dt), k)
+        speed = L.fall_speedup(static, d_now, thr, xp)
+        k = xp.where(active & ~stable_h, k * xp.exp(-f_fall * params.decrease_rate_per_s * speed * dt), k)
 
         phase = xp.where(detect_h, FALLING, s.phase)
         phase = xp.where(stable_h, DONE, phase)

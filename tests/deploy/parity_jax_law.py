@@ -19,7 +19,7 @@ def main(inp, out):
     d = np.load(inp, allow_pickle=False)
     static = L.LawStatic(*[t(v) for t, v in zip(
         (int, float, float, int, int, int, float, float, float, float, float, float, float, float, float, float,
-         float),
+         float, float),
         d["static"])])
 
     def one(pos, vel, valid, prm):
