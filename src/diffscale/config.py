@@ -376,10 +376,11 @@ def scenarios_from_dict(data: Mapping[str, Any]) -> ScenarioConfig:
     """Build a :class:`ScenarioConfig` from a parsed TOML document (``[scenarios]``, ``[vo_noise]``)."""
     if not isinstance(data, Mapping):
         raise ConfigError(f"scenario file: expected a table, got {data!r}")
-    unknown = sorted(set(data) - {"scenarios", "vo_noise", "vehicle", "law"})
+    # [imu] / [altimeter]: the sensor models' tables, read by diffscale.sensor_config (not part of this config)
+    unknown = sorted(set(data) - {"scenarios", "vo_noise", "vehicle", "law", "imu", "altimeter"})
     if unknown:
         raise ConfigError(f"{unknown[0]} = {data[unknown[0]]!r}: unknown table (expected [scenarios], [vo_noise], "
-                          "[vehicle], [law])")
+                          "[vehicle], [law], [imu], [altimeter])")
     sc = dict(data.get("scenarios", {}))
     if "vo_noise" in sc:
         raise ConfigError("scenarios.vo_noise: give the calibrated table as its own [vo_noise] section")
