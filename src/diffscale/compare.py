@@ -48,7 +48,7 @@ class EstimatorSettings:
     kf_scale0: float = 1.0              # KF prior λ (geometric middle of the default 0.3-5 range: ~1.2)
     kf_scale0_sigma: float = 10.0
     maneuver_accel_mps2: float = 1.0    # "maneuver" excitation: vertical acceleration amplitude
-    maneuver_freq_hz: float = 1.0
+    maneuver_freq_hz: float = 0.7        # not a multiple of 1 / (2 kf_half_window_s): no aliasing of the windows
 
     def __post_init__(self):
         for k in ("ml_interval_s", "kf_half_window_s", "tol", "kf_scale0", "kf_scale0_sigma", "maneuver_accel_mps2",

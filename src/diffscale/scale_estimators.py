@@ -31,13 +31,14 @@ window start, trapezoidal), the VO the same second difference ``x`` in VO units,
 (random walks ``q_scale_per_s``, ``q_bias``) with ``H = [x, T²]`` and
 ``R = N² · 2 T³/3 + 6 λ̂² σ_v²`` (white accelerometer noise of density ``N`` through the triangle kernel of
 the double integral; the VO's own height noise ``σ_v`` (VO units) through the second difference, made
-metric with the current ``λ̂``). ``x`` is itself noisy (errors in variables), which attenuates the
+metric with ``λ̂ + 2 sd``: conservative while uncertain). ``x`` is itself noisy (errors in variables), which attenuates the
 least-squares slope by ``Σx̄²/(Σx̄² + 6 n σ_v²)``; the reported estimate is corrected for it
 (:func:`kf_scale`, "corrected least squares"; the filter's own ``θ`` keeps the attenuation).
 **Excitation**: the scale is only observable through ``x``: the posterior ``var λ ≈ R / Σ x_i²``, so a
 relative standard deviation ``tol`` needs ``Σ x_i² ≥ R / (tol λ)²`` (VO units²): at pure hover ``x`` is
 noise, ``P_λλ`` stays near its prior and the filter reports "not converged" (``converged`` False).
-Windows containing an invalid VO or accelerometer sample are skipped.
+Windows containing an invalid VO or accelerometer sample are skipped; consecutive windows are
+``2M + 1`` ticks apart, so that no VO sample enters two of them (their noise is independent).
 """
 from __future__ import annotations
 
@@ -165,10 +166,9 @@ def kf_scale(st: KFStatic, s, xp=np):
 
 
 def kf_init(st: KFStatic, z_vo, xp=np) -> KFState:
-    f = lambda v: xp.asarray(v, dtype=xp.float32)
-    f0 = f(0.0)
-    return KFState(theta=xp.stack([f(st.scale0), f0]),
-                   P=xp.stack([f(st.scale0_sigma ** 2), f0, f(st.bias0_sigma ** 2)]),
+    f0 = 0.0 * xp.asarray(z_vo, dtype=xp.float32)        # the batch shape of z_vo (numpy: vectorized trials)
+    return KFState(theta=xp.stack([f0 + st.scale0, f0]),
+                   P=xp.stack([f0 + st.scale0_sigma ** 2, f0, f0 + st.bias0_sigma ** 2]),
                    z_start=z_vo + f0, z_mid=z_vo + f0, u=f0, w=f0, w_mid=f0, ok=xp.asarray(True),
                    age=xp.asarray(0), n=f0, sxx=f0, t_est_s=f0 + np.nan, est_at_t=f0 + np.nan)
 
@@ -196,7 +196,9 @@ def kf_update(st: KFStatic, s: KFState, z_vo, vo_valid, accel_z, accel_valid, t_
     pbb = s.P[2] + st.q_bias * 2 * T
     # update with H = [x, T²]
     h0, h1 = x, T * T
-    R = kf_meas_var(st, xp.clip(s.theta[0], 0.0, 1e3))
+    # R grows with λ (the VO noise is in VO units): taken at λ̂ + 2 sd, conservative while λ̂ is uncertain (an R
+    # too small early makes the filter overconfident for good), → λ̂ once converged
+    R = kf_meas_var(st, xp.clip(s.theta[0] + 2.0 * xp.sqrt(xp.maximum(ppp, 0.0)), 0.0, 1e3))
     ph0 = ppp * h0 + ppb * h1                      # (P Hᵀ)_λ
     ph1 = ppb * h0 + pbb * h1                      # (P Hᵀ)_b
     S = h0 * ph0 + h1 * ph1 + R
@@ -210,9 +212,11 @@ def kf_update(st: KFStatic, s: KFState, z_vo, vo_valid, accel_z, accel_valid, t_
     sxx = s.sxx + xp.where(use, x * x, 0.0)
     lam = theta[0]
     conv = use & (lam > 0) & (xp.sqrt(xp.maximum(P[0], 0.0)) < st.tol * lam) & xp.isnan(s.t_est_s)
-    new = KFState(theta=theta, P=P, z_start=xp.where(close, z_vo, s.z_start), z_mid=z_mid,
-                  u=xp.where(close, 0.0 * u1, u1), w=xp.where(close, 0.0 * w, w), w_mid=w_mid,
-                  ok=xp.where(close, vo_valid & accel_valid, ok), age=xp.where(close, 0, age), n=n, sxx=sxx,
+    # the next window starts at the next tick (consecutive windows share no VO sample: independent noise)
+    start = age == 0
+    new = KFState(theta=theta, P=P, z_start=xp.where(start, z_vo, s.z_start), z_mid=z_mid,
+                  u=xp.where(start, 0.0 * u1, u1), w=xp.where(start, 0.0 * w, w), w_mid=w_mid,
+                  ok=xp.where(start, vo_valid, ok), age=xp.where(close, -1, age), n=n, sxx=sxx,
                   t_est_s=xp.where(conv, t_s, s.t_est_s), est_at_t=s.est_at_t)
     return new._replace(est_at_t=xp.where(conv, kf_scale(st, new, xp), s.est_at_t))
 
