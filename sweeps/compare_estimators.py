@@ -5,10 +5,10 @@ and the inertial Kalman filter (issue 18).
     python sweeps/compare_estimators.py [--scenarios F.toml] [--episodes N] [--seed S] --out DIR
                                         [--params paper|FILE] [--excitations oscillation,hover,maneuver]
 
-The scenario file's ``[imu]`` / ``[altimeter]`` tables (diffscale.sensor_config) give the sensor grades; absent
+The scenario file's [imu] / [altimeter] tables (diffscale.sensor_config) give the sensor grades; absent
 tables mean the defaults (consumer-to-tactical accelerometer, sonar). Writes DIR/summary.json
-(``estimators: {name: {median_abs_scale_error, p90_abs_scale_error, failure_rate, median_t_est_s, ...,
-by_excitation}}``), episodes.csv, report.html with figures, config.json and provenance.json (git revision).
+(estimators: {name: {median_abs_scale_error, p90_abs_scale_error, failure_rate, median_t_est_s, ...,
+by_excitation}}), episodes.csv, report.html with figures, config.json and provenance.json (git revision).
 Same seed, same numbers.
 """
 import logging

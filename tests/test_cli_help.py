@@ -33,6 +33,7 @@ def _parser_of(main, monkeypatch):
 
 COMMANDS = {
     "sweeps/monte_carlo.py": lambda: _load(ROOT / "sweeps" / "monte_carlo.py").main([]),
+    "sweeps/compare_estimators.py": lambda: _load(ROOT / "sweeps" / "compare_estimators.py").main([]),
     "sweeps/tune_thresholds.py": lambda: _load(ROOT / "sweeps" / "tune_thresholds.py").parse_args([]),
     "deploy/fly.py": lambda: __import__("deploy.fly", fromlist=["x"]).build_parser().parse_args([]),
     "python -m deploy.freeze": lambda: __import__("deploy.freeze", fromlist=["x"]).main([]),

@@ -36,7 +36,8 @@ least-squares slope by ``Σx̄²/(Σx̄² + 6 n σ_v²)``; the reported estimate
 (:func:`kf_scale`, "corrected least squares"; the filter's own ``θ`` keeps the attenuation).
 **Excitation**: the scale is only observable through ``x``: the posterior ``var λ ≈ R / Σ x_i²``, so a
 relative standard deviation ``tol`` needs ``Σ x_i² ≥ R / (tol λ)²`` (VO units²): at pure hover ``x`` is
-noise, ``P_λλ`` stays near its prior and the filter reports "not converged" (``converged`` False).
+noise (the slope attenuates to ~0), and the filter reports "not converged": convergence needs both
+``sqrt(P_λλ) < tol λ̂`` and ``Σx² − 6 n σ_v² ≥ R / (tol λ̂)²`` (:func:`kf_converged`).
 Windows containing an invalid VO or accelerometer sample are skipped; consecutive windows are
 ``2M + 1`` ticks apart, so that no VO sample enters two of them (their noise is independent).
 """
@@ -61,6 +62,9 @@ class MLState(NamedTuple):
     scale: object        # current λ̂ (nan before any interval)
     t_est_s: object      # first time the relative CRB-style std fell below tol (nan before)
     est_at_t: object     # λ̂ at that time
+
+
+MIN_INTERVALS = 10        # the ML estimator claims nothing from fewer intervals (the bound is asymptotic)
 
 
 def ml_scale(sxx, syy, sxy, sigma_x, sigma_y, xp=np):
@@ -93,8 +97,9 @@ def ml_update(state: MLState, z_vo, vo_valid, z_alt, alt_valid, t_s, *, interval
     An interval closes every ``interval_ticks`` ticks; it enters the sums when both sensors were valid at
     both ends and throughout (dropouts void the interval). ``sigma_x`` is the VO height noise (VO units,
     per sample) and ``sigma_y`` the altimeter's (m, per sample); a displacement has √2 of each.
-    ``t_est_s`` is the first time the CRB-style relative standard deviation of λ̂ (the bound evaluated at
-    λ̂ with ``Σ μ² ≈ λ̂² Σ x²``) is below ``tol``."""
+    ``t_est_s`` is the first time (after ``MIN_INTERVALS`` intervals) the CRB-style relative standard deviation
+    of λ̂ (the bound at λ̂, with ``Σ μ²`` the smaller of ``λ̂² (Σx² − n σ_x²)`` and ``Σy² − n σ_y²``) is below
+    ``tol``."""
     age = state.age + 1
     ok = state.ok & vo_valid & alt_valid
     close = age >= interval_ticks
@@ -108,8 +113,11 @@ def ml_update(state: MLState, z_vo, vo_valid, z_alt, alt_valid, t_s, *, interval
     sx, sy = np.sqrt(2.0) * sigma_x, np.sqrt(2.0) * sigma_y
     lam = xp.where(n > 0, ml_scale(sxx, syy, sxy, sx, sy, xp), state.scale)
     lam_pos = xp.where(lam > 0, lam, 1.0)
-    rel_sd = xp.sqrt(ml_crb(lam_pos, lam_pos ** 2 * xp.maximum(sxx, 1e-30), sx, sy)) / lam_pos
-    conv = (n >= 3) & (lam > 0) & (rel_sd < tol) & xp.isnan(state.t_est_s)
+    # Σ μ² (the motion) from both sensors beyond their noise, the smaller: an altimeter that saw no motion (or
+    # a VO that saw none) never lets a wild λ̂ pass for a confident one
+    mu2 = xp.minimum(lam_pos ** 2 * (sxx - n * sx ** 2), syy - n * sy ** 2)
+    rel_sd = xp.sqrt(ml_crb(lam_pos, xp.maximum(mu2, 1e-30), sx, sy)) / lam_pos
+    conv = (n >= MIN_INTERVALS) & (lam > 0) & (mu2 > 0) & (rel_sd < tol) & xp.isnan(state.t_est_s)
     return MLState(sxx=sxx, syy=syy, sxy=sxy, n=n,
                    x0=xp.where(close, z_vo, state.x0), y0=xp.where(close, z_alt, state.y0),
                    ok=xp.where(close, vo_valid & alt_valid, ok), age=xp.where(close, 0, age), scale=lam,
@@ -211,7 +219,11 @@ def kf_update(st: KFStatic, s: KFState, z_vo, vo_valid, accel_z, accel_valid, t_
     n = s.n + xp.where(use, 1.0, 0.0)
     sxx = s.sxx + xp.where(use, x * x, 0.0)
     lam = theta[0]
-    conv = use & (lam > 0) & (xp.sqrt(xp.maximum(P[0], 0.0)) < st.tol * lam) & xp.isnan(s.t_est_s)
+    # the excitation requirement, explicit: Σx² beyond its own noise must reach R / (tol λ̂)² (with VO noise
+    # alone the slope is attenuated to ~0 and P alone can look confident about it)
+    signal = sxx - 6.0 * st.vo_sigma ** 2 * n
+    excited = signal >= kf_required_excitation(st, xp.maximum(lam, 1e-9))
+    conv = use & (lam > 0) & excited & (xp.sqrt(xp.maximum(P[0], 0.0)) < st.tol * lam) & xp.isnan(s.t_est_s)
     # the next window starts at the next tick (consecutive windows share no VO sample: independent noise)
     start = age == 0
     new = KFState(theta=theta, P=P, z_start=xp.where(start, z_vo, s.z_start), z_mid=z_mid,
@@ -227,6 +239,7 @@ def theta_sq(lam):
 
 
 def kf_converged(st: KFStatic, s: KFState, xp=np):
-    """True where the filter's relative scale std is below ``tol`` now."""
+    """True where the filter's relative scale std is below ``tol`` now and the excitation requirement is met."""
     lam = s.theta[0]
-    return (lam > 0) & (xp.sqrt(xp.maximum(s.P[0], 0.0)) < st.tol * lam)
+    excited = s.sxx - 6.0 * st.vo_sigma ** 2 * s.n >= kf_required_excitation(st, xp.maximum(lam, 1e-9))
+    return (lam > 0) & excited & (xp.sqrt(xp.maximum(s.P[0], 0.0)) < st.tol * lam)
