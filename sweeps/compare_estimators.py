@@ -28,6 +28,8 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=cli.seed, default=0, help="seed of the episode stream")
     ap.add_argument("--out", required=True, help="output folder")
     ap.add_argument("--excitations", default="oscillation,hover,maneuver", help="comma-separated excitations")
+    ap.add_argument("--maneuver-accel-mps2", type=cli.number(0.0, lo_open=True), default=1.0,
+                    help="amplitude of the 'maneuver' excitation's vertical acceleration")
     ap.add_argument("--chunk-size", type=cli.count(), default=128, help="episodes per compiled batch")
     ap.add_argument("--calibration-episodes", type=cli.count(2), default=128,
                     help="episodes for the paper's alpha regression (--params paper)")
@@ -63,7 +65,7 @@ def main(argv=None) -> int:
         for x in excitations:
             if x not in compare.EXCITATIONS:
                 raise ConfigError(f"--excitations: {x!r}: expected some of {list(compare.EXCITATIONS)}")
-        es = compare.EstimatorSettings()
+        es = compare.EstimatorSettings(maneuver_accel_mps2=args.maneuver_accel_mps2)
         config = {"scenarios": scenario.to_dict(), "sensors": sens.to_dict(), "estimators": to_dict(es),
                   "params": args.params, "episodes": args.episodes, "seed": args.seed, "excitations": excitations,
                   "calibration_episodes": args.calibration_episodes}

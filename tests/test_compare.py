@@ -74,3 +74,33 @@ def test_estimator_settings_and_rates_are_validated():
         compare.evaluate(SC, LAW, fast, ES, episodes=1, seed=0)
     with pytest.raises(ConfigError, match="excitation"):
         compare.evaluate(SC, LAW, SENS, ES, episodes=1, seed=0, excitation="shake")
+
+
+def test_cli_writes_summary_report_and_provenance(tmp_path):
+    import importlib.util
+    import json
+    from pathlib import Path
+    root = Path(__file__).resolve().parents[1]
+    spec = importlib.util.spec_from_file_location("_cmp_cli", root / "sweeps" / "compare_estimators.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    # the settings of the tests above: the compiled harness is reused
+    (tmp_path / "s.toml").write_text("[scenarios]\nduration_s = 20.0\nscale = [0.5, 3.0]\n[imu]\n[altimeter]\n")
+    (tmp_path / "law.toml").write_text("[law]\nalpha = 18.8\n")
+    out = tmp_path / "out"
+    argv = ["--scenarios", str(tmp_path / "s.toml"), "--params", str(tmp_path / "law.toml"), "--episodes", "4",
+            "--seed", "1", "--excitations", "maneuver", "--maneuver-accel-mps2", "2.0", "--out", str(out),
+            "--no-progress"]
+    assert mod.main(argv) == 0
+    s = json.loads((out / "summary.json").read_text())
+    kf = s["estimators"]["inertial_kf"]
+    for k in ("median_abs_scale_error", "p90_abs_scale_error", "failure_rate", "median_t_est_s",
+              "median_abs_scale_error_ci95", "by_excitation"):
+        assert k in kf
+    # no oscillation flown: the stability method has no view (it only estimates on its own oscillation)
+    assert kf["excitation"] == "maneuver" and set(s["estimators"]) == {"altimeter_ml", "inertial_kf"}
+    cfg = json.loads((out / "config.json").read_text())
+    assert cfg["sensors"]["altimeter"]["rate_hz"] == 25.0 and cfg["sensors"]["imu"]["gravity_mps2"] == 9.81
+    assert "git_rev" in json.loads((out / "provenance.json").read_text())
+    assert "<img" in (out / "report.html").read_text()
+    assert mod.main(argv[:-3] + ["--out", str(out), "--no-progress", "--excitations", "shake"]) == 2
