@@ -10,7 +10,8 @@ code is configured with) is removed by delaying the sensor samples the same numb
 The sensor-based estimators are passive: they ride on whatever flight the law flies. Two excitations:
 
 * ``"oscillation"``: the stability law as it flies (its self-induced oscillation excites the others too);
-* ``"hover"``: the same episodes with the law's gain frozen at ``k0`` (no rise: ``k_max = k0``, no timeout):
+* ``"hover"``: the same episodes with the law's gain frozen at ``k0`` (no rise: ``k_max = k0``; no detection,
+  no timeout, so it never switches to RTF):
   a pure hover with velocity damping only; the stability method gives no estimate there by construction.
 * ``"maneuver"``: that hover plus a deliberate vertical excitation (:class:`ExcitedLaw`, what a VIO
   initialisation asks the pilot for): an open-loop thrust sinusoid of ``maneuver_accel_mps2`` at
@@ -57,8 +58,8 @@ class EstimatorSettings:
 
 
 def hover_law(law: LawConfig) -> LawConfig:
-    """The law with its gain frozen at ``k0``: a pure hover (no self-induced oscillation, no timeout)."""
-    return dataclasses.replace(law, p_gain=1e-9, k_max=law.k0, timeout_s=1e6)
+    """The law with its gain frozen at ``k0``: a pure hover (no rise, no detection, no timeout, so no RTF switch)."""
+    return dataclasses.replace(law, p_gain=1e-9, k_max=law.k0, timeout_s=1e6, d_thr=1e6)
 
 
 @dataclass(frozen=True)
@@ -162,8 +163,10 @@ def evaluate(scenario: ScenarioConfig, law: LawConfig, sc: SensorConfig, es: Est
     outs = []
     for lo in range(start, start + episodes, chunk_size):
         n = min(chunk_size, start + episodes - lo)
-        ep = scenarios.sample(scenario, seed, n, start=lo)
-        outs.append(jax.tree.map(np.asarray, fn(ep, lp)))
+        # every chunk has the same shape (one compile): the last is filled with the stream's next episodes,
+        # dropped after (an episode's draws do not depend on the batch)
+        ep = scenarios.sample(scenario, seed, min(chunk_size, episodes), start=lo)
+        outs.append(jax.tree.map(lambda x: np.asarray(x)[:n], fn(ep, lp)))
         if progress is not None:
             progress(n)
     res = {k: np.concatenate([o[k] for o in outs]) for k in outs[0]}
