@@ -88,7 +88,7 @@ def test_cli_writes_summary_report_and_provenance(tmp_path):
     (tmp_path / "s.toml").write_text("[scenarios]\nduration_s = 20.0\nscale = [0.5, 3.0]\n[imu]\n[altimeter]\n")
     (tmp_path / "law.toml").write_text("[law]\nalpha = 18.8\n")
     out = tmp_path / "out"
-    argv = ["--scenarios", str(tmp_path / "s.toml"), "--params", str(tmp_path / "law.toml"), "--episodes", "4",
+    argv = ["--scenarios", str(tmp_path / "s.toml"), "--params", str(tmp_path / "law.toml"), "--episodes", "8", "--chunk-size", "8",
             "--seed", "1", "--excitations", "maneuver", "--maneuver-accel-mps2", "2.0", "--out", str(out),
             "--no-progress"]
     assert mod.main(argv) == 0
