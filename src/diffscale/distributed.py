@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import os
 import pickle
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
@@ -108,12 +109,18 @@ def initialize(cluster: Cluster | None, *, timeout_s: int = 120, heartbeat_s: in
 
 
 def process_count() -> int:
+    """Processes of the job (1 when JAX was never imported: nothing can have initialized a cluster, and the
+    refusals before any work must not need JAX, which a companion computer's install lacks)."""
+    if "jax" not in sys.modules:
+        return 1
     import jax
     return jax.process_count()
 
 
 def is_writer() -> bool:
     """True on the process that owns the run folder (process 0; the only process of a one-process job)."""
+    if "jax" not in sys.modules:
+        return True
     import jax
     return jax.process_index() == 0
 
