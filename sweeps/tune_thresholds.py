@@ -56,9 +56,10 @@ def parse_args(argv):
     p.add_argument("--ship", choices=("best_validation", "gradient"),
                    help="which tuned law tuned_params.json carries: the lowest validation objective among "
                         "gradient, random search and CMA-ES (default: best_validation), or always the gradient")
-    p.add_argument("--detector", choices=("floor", "paper"), default="floor",
-                   help="floor: the detector removes the VO noise floor measured at K0 (noise_floor_gain tuned); "
-                        "paper: the thesis' detector (noise_floor_gain 0)")
+    p.add_argument("--detector", choices=("paper", "floor"), default="paper",
+                   help="paper: the thesis' detector (noise_floor_gain 0; on the envelope it ties the floor detector "
+                        "once calibrated, docs/detector); floor: the detector also removes the VO noise floor "
+                        "measured at K0 (noise_floor_gain tuned)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.add_argument("--jax-cache", default=os.environ.get("DIFFSCALE_JAX_CACHE", "~/.cache/diffscale/jax"),
                    help="persistent XLA compilation cache ('' disables)")

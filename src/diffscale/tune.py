@@ -62,7 +62,7 @@ import numpy as np
 from . import io as dio
 from . import law as L
 from . import outputs
-from .config import TUNABLE, LawConfig, ScenarioConfig, to_dict
+from .config import PAPER_TUNABLE, TUNABLE, LawConfig, ScenarioConfig, to_dict
 from .montecarlo import (CALIBRATION_SEED_OFFSET, PAPER_D_THR, abs_errors_with_failures, bootstrap_median,
                          fit_alpha, valid_estimates)
 from .params import AlphaModel, TunedParams, write_tuned
@@ -101,7 +101,7 @@ class TuneConfig:
     test_episodes: int = 1024
     calibration_episodes: int = 256    # the paper's α regression batch
     eval_chunk: int = 128              # episodes per compiled hard-evaluation call
-    tuned: tuple = TUNABLE
+    tuned: tuple = PAPER_TUNABLE        # TUNABLE: also the noise floor's κ (sweeps/tune_thresholds.py --detector floor)
     alpha_model: str = "delay"         # α(N) = alpha_factor α_0(N) (alpha_table), or "constant" (the paper's)
     ship: str = "best_validation"      # which tuned law tuned_params.json carries (select_method)
     surrogate_mode: str = "soft"       # or "st"
