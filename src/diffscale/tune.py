@@ -317,7 +317,7 @@ def _soft_episode(env, ep, lp, temp, remat_ticks: int):
     ls = s.law
     finite = jnp.all(jnp.isfinite(s.qpos)) & jnp.isfinite(ls.k)
     k_cr = L.critical_gain(env.ls, ls.k_up, ls.k_down)
-    return dict(k_cr=k_cr, est_per_scale=L.scale_estimate(lp, env.ls, ls, k_cr, jnp) / ep.scale, t_est=ls.t_est_s, done=(ls.phase == L.DONE) & ~s.met.crashed & finite,
+    return dict(est_per_scale=L.scale_estimate(lp, env.ls, ls, k_cr, jnp) / ep.scale, t_est=ls.t_est_s, done=(ls.phase == L.DONE) & ~s.met.crashed & finite,
                 peak=s.met.peak_amp, w_done=ls.w_done)
 
 
@@ -464,19 +464,21 @@ def fit_delay_calibration(k_cr, scale, delay, rho, ok, base_table) -> tuple[np.n
     use = [d for d in range(len(base)) if np.sum(ok & (n == d)) >= CAL_MIN_EPISODES]
     if not use:
         return base.copy(), 0.0
-    sel = ok & np.isin(n, use)
-    for _ in range(2):
+    def fit(sel):
         X = np.column_stack([(n[sel] == d).astype(float) for d in use] + [-rho[sel]])
         coef, *_ = np.linalg.lstsq(X, y[sel], rcond=None)
-        r = y - (np.array([coef[use.index(d)] if d in use else 0.0 for d in n]) - coef[-1] * rho)
-        mad = np.median(np.abs(r[sel] - np.median(r[sel]))) + 1e-12
-        sel = sel & (np.abs(r) <= 4.0 * 1.4826 * mad)
-    a = {d: float(np.exp(coef[i])) for i, d in enumerate(use)}
-    tab = base.copy()
-    for d in range(len(base)):
-        near = min(use, key=lambda u: (abs(u - d), u))
-        tab[d] = a[d] if d in a else base[d] * a[near] / base[near]
-    return tab, float(coef[-1])
+        log_a = np.zeros(len(base))
+        log_a[use] = coef[:-1]
+        return log_a, float(coef[-1])
+
+    sel = ok & np.isin(n, use)
+    log_a, beta = fit(sel)
+    r = y - (log_a[n] - beta * rho)
+    mad = np.median(np.abs(r[sel] - np.median(r[sel]))) + 1e-12
+    log_a, beta = fit(sel & (np.abs(r) <= 4.0 * 1.4826 * mad))
+    near = np.array([min(use, key=lambda u: (abs(u - d), u)) for d in range(len(base))])   # per delay
+    tab = np.where(np.isin(np.arange(len(base)), use), np.exp(log_a), base * np.exp(log_a[near]) / base[near])
+    return tab, beta
 
 
 def calibrate_stage(r: Runner, stages: Stages, name: str, theta) -> dict:
