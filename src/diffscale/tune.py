@@ -48,6 +48,7 @@ last checkpoint (:func:`run`) with the same numbers.
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
 import math
@@ -800,6 +801,25 @@ def method_summary(r: Runner, m: dict) -> dict:
     return s
 
 
+class PhaseClock:
+    """Wall time and rollout episodes per phase of a tuning run (``timings.json``'s ``phases``): where a
+    user waits, and whether each phase keeps the device busy (episodes/s)."""
+
+    def __init__(self, runner: "Runner"):
+        self.runner, self.rows = runner, {}
+
+    @contextlib.contextmanager
+    def __call__(self, name: str):
+        t0, n0 = time.perf_counter(), sum(self.runner.rollout_episodes.values())
+        try:
+            yield
+        finally:
+            row = self.rows.setdefault(name, {"wall_s": 0.0, "episodes": 0})
+            row["wall_s"] += time.perf_counter() - t0
+            row["episodes"] += sum(self.runner.rollout_episodes.values()) - n0
+            row["episodes_per_s"] = row["episodes"] / row["wall_s"] if row["wall_s"] > 0 else float("nan")
+
+
 def run(scenario: ScenarioConfig, tc: TuneConfig, out, *, base: LawConfig | None = None, resume: bool = False,
         overwrite: bool = False, allow_code_change: bool = False, argv=None, progress: bool = True,
         stop_after: int | None = None, log: Callable[[str], None] = print, report: bool = True) -> dict:
@@ -831,45 +851,55 @@ def _run(scenario: ScenarioConfig, tc: TuneConfig, rf: "outputs.RunFolder", base
     stages = Stages(out, resume, rf.run_key)
     r = Runner(scenario, base, tc)
     stamps = {}
+    phase = PhaseClock(r)
 
     log("[1/6] paper defaults: alpha calibration (zero-intercept regression)")
-    paper = paper_stage(r, stages)
+    with phase("paper"):
+        paper = paper_stage(r, stages)
     log(f"      alpha_fit = {paper['alpha_fit']:.3f}, R^2 = {paper['r2_zero_intercept']:.3f}")
     theta0 = paper["theta"]
     log(f"[2/6] gradient descent ({tc.surrogate_mode}, alpha model {tc.alpha_model}): "
         f"{tc.iterations} x {tc.episodes} episodes of {tc.train_duration_s:g} s")
-    grad = gradient_stage(r, stages, theta0, progress=progress, stop_after=stop_after, log=log)
+    with phase("gradient"):
+        grad = gradient_stage(r, stages, theta0, progress=progress, stop_after=stop_after, log=log)
     stamps["tuned_params_s"] = time.perf_counter() - t_start
     budget = int(grad["budget_episodes"])
     res = {"paper": paper, "gradient": grad}
     if "random" in tc.baselines:
         log(f"[3/6] random search, {budget} episodes")
-        res["random"] = random_stage(r, stages, theta0, budget)
+        with phase("random"):
+            res["random"] = random_stage(r, stages, theta0, budget)
     if "cma" in tc.baselines:
         log(f"[4/6] CMA-ES, {budget} episodes")
-        res["cma"] = cma_stage(r, stages, theta0, budget)
+        with phase("cma"):
+            res["cma"] = cma_stage(r, stages, theta0, budget)
     spaces = {k: r.space for k in res}
     if tc.calibrate:
         log(f"      calibration of alpha(N) and noise_bias_gain on {tc.calibration_episodes} episodes per method")
         for name in ("gradient", "random", "cma"):
             if name in res:
-                cal = calibrate_stage(r, stages, name, res[name]["theta"])
+                with phase("calibration"):
+                    cal = calibrate_stage(r, stages, name, res[name]["theta"])
                 spaces[name], res[name]["theta"] = calibrated_space(r.space, res[name]["theta"], cal)
                 res[name]["val_uncalibrated"], res[name]["val"] = res[name]["val"], cal["val"]
                 res[name]["calibration"] = cal
     log(f"[5/6] hard-law test on {tc.test_episodes} held-out episodes")
     paper_space = Space(base=paper["law"], names=("d_thr",), alpha_model="constant", table=(),
                         n_nominal=r.space.n_nominal)
-    tests = {"paper": test_stage(r, stages, "paper", paper_space.theta0(paper["law"]), paper_space)}
+    with phase("test"):
+        tests = {"paper": test_stage(r, stages, "paper", paper_space.theta0(paper["law"]), paper_space)}
     spaces["paper"] = paper_space
     if r.space.alpha_model == "delay":   # separates the α model's share of the gain from the tuning's
         pd_space, pd_theta = r.space.without("noise_floor_gain", paper["theta"])   # the paper's detector: κ = 0
-        tests["paper_delay"] = test_stage(r, stages, "paper_delay", pd_theta, pd_space)
+        with phase("test"):
+            tests["paper_delay"] = test_stage(r, stages, "paper_delay", pd_theta, pd_space)
         res["paper_delay"] = {"theta": pd_theta, "val": float("nan"), "budget_episodes": tc.calibration_episodes}
         spaces["paper_delay"] = pd_space
     for name in ("random", "cma", "gradient"):
         if name in res:
-            tests[name] = test_stage(r, stages, name, res[name]["theta"], spaces[name])
+            with phase("test"):
+                tests[name] = test_stage(r, stages, name, res[name]["theta"], spaces[name])
+    t_sum = time.perf_counter()
     summaries = {k: method_summary(r, m) for k, m in tests.items()}
     errs = {k: abs_errors_with_failures(m) for k, m in tests.items()}
     for k, s in summaries.items():
@@ -884,16 +914,19 @@ def _run(scenario: ScenarioConfig, tc: TuneConfig, rf: "outputs.RunFolder", base
                        if k == "paper" else spaces[k].natural(res[k]["theta"]))
         if k not in ("paper", "paper_delay"):
             s["val_objective"] = res[k]["val"]
+    t_sum_wall = time.perf_counter() - t_sum      # summaries + bootstrap intervals (host work)
     alpha_cmp = None
     if tc.compare_alpha_models:
         log(f"[6/6] alpha model comparison on delay_steps = {list(tc.compare_delay_steps)}")
-        alpha_cmp = alpha_model_stage(r, stages, r.space.law_config(grad["theta"]))
+        with phase("alpha_models"):
+            alpha_cmp = alpha_model_stage(r, stages, r.space.law_config(grad["theta"]))
     wall = time.perf_counter() - t_start
     n_ep = r.rollout_episodes
     timings = {"wall_s": wall, "wall_to_tuned_params_s": stamps["tuned_params_s"],
                "gradient_wall_s": grad["wall_s"],
                "episodes_simulated_this_process": dict(n_ep),
                "episodes_per_s": (n_ep["train"] + n_ep["eval"]) / wall if wall > 0 else float("nan"),
+               "phases": phase.rows, "summaries_wall_s": t_sum_wall,
                "resumed": bool(resume), "devices": _devices(), "peak_device_bytes": _peak_bytes()}
     prev = stages.get("timings")
     if prev is not None:        # a resumed run that had already finished: keep the original timings
