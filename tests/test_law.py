@@ -101,6 +101,17 @@ def test_commands_adaptive_and_clamped():
     assert u == pytest.approx(2.0 * (0.0 - 0.05))                      # eq. 37
 
 
+def test_lost_vo_commands_hover_not_the_held_sample():
+    # a held sample during a tracking loss would hold one peak of the provoked oscillation (u_max for the whole
+    # loss: a fall); with the VO lost the command is hover thrust / zero velocity and a level attitude
+    for control in ("thrust", "velocity"):
+        p, st, s = make(control=control)
+        u, a = L.command(p, st, s, _meas(z=0.3, vz=1e3, xy=(0.5, -0.5)), np)
+        assert abs(u) > 0 and np.all(np.abs(a) > 0)
+        u, a = L.command(p, st, s, _meas(z=0.3, vz=1e3, xy=(0.5, -0.5), valid=False), np)
+        assert u == 0.0 and np.all(a == 0.0)
+
+
 def test_lost_vo_skips_the_detector_and_entering_rtf_holds_position():
     p, st, s = make(mass=1.0)
     s1, _ = L.estimator_step(p, st, s, _meas(vz=1.0, valid=False), np)

@@ -200,7 +200,7 @@ def noise_floor(params: LawParams, static: LawStatic, state, xp=np):
 def command(params: LawParams, static: LawStatic, state: LawState, meas: Measurement, xp=np) -> tuple:
     """Vertical and horizontal commands for this tick from the state (no state change).
 
-    Returns ``(u_z, a_xy)``, both clamped.
+    Returns ``(u_z, a_xy)``, both clamped; both 0 while the VO is not tracking (``meas.valid`` False).
     """
     rtf = state.phase >= DONE
     lam = state.scale_est
@@ -217,6 +217,11 @@ def command(params: LawParams, static: LawStatic, state: LawState, meas: Measure
     e = state.xy_ref - meas.pos[:2]
     a_xy = lam * (static.xy_kp * e - static.xy_kd * meas.vel[:2])
     a_xy = xp.clip(a_xy, -static.a_xy_max, static.a_xy_max)
+    # VO not tracking: no feedback on the held sample (hover thrust / zero velocity, level). Holding the last
+    # command instead holds one peak of the oscillation the law provokes: at u_max for a 0.3 s loss the vehicle
+    # falls ~1.4 m (the envelope's crashes: every one was a dropout at a saturated command)
+    u_z = xp.where(meas.valid, u_z, 0.0 * u_z)
+    a_xy = xp.where(meas.valid, a_xy, 0.0 * a_xy)
     return u_z, a_xy
 
 
