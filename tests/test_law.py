@@ -101,6 +101,27 @@ def test_commands_adaptive_and_clamped():
     assert u == pytest.approx(2.0 * (0.0 - 0.05))                      # eq. 37
 
 
+def test_rms_detector_removes_the_noise_power_the_mean_abs_detector_cannot():
+    """A sine of amplitude A on the command plus white noise of RMS σ: with the measured noise removed the RMS
+    detector reads the sine's RMS A/√2 (within sampling error); mean |u| less the same floor stays biased
+    (E|s + n| − E|n| is far below E|s| when σ is comparable to A)."""
+    rng = np.random.default_rng(1)
+    m, A, sigma, W = 2.0, 1.0, 1.5, 4000
+    t = np.arange(W) * DT
+    u = A * np.sin(2 * np.pi * 3.0 * t) + sigma * rng.standard_normal(W)
+    for det, expect in (("rms", A / np.sqrt(2)), ("mean_abs", 2 * A / np.pi)):
+        p, st, s = make(mass=m, detector=det, window_samples=W, noise_floor_gain=1.0)
+        # the floor as the law measures it at K = 1: ν̂ = E|n| of the command noise (fl_sum / fl_n / √2)
+        s = s._replace(k=1.0, fl_sum=np.sqrt(2) * sigma * np.sqrt(2 / np.pi) * 1000.0, fl_n=1000.0)
+        d = L.detector_value(p, st, s, np.sum(L.detector_sample(st, u, np)), np)
+        if det == "rms":
+            assert d * m == pytest.approx(expect, rel=0.05)
+        else:
+            assert d * m < 0.6 * expect            # the paper's floor subtraction loses most of the sine
+    with pytest.raises(Exception, match="law.detector = 'power'"):
+        LawConfig(detector="power")
+
+
 def test_lost_vo_commands_hover_not_the_held_sample():
     # a held sample during a tracking loss would hold one peak of the provoked oscillation (u_max for the whole
     # loss: a fall); with the VO lost the command is hover thrust / zero velocity and a level attitude

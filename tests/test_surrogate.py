@@ -35,12 +35,14 @@ def _run(impl, v, temp=None, static=STATIC, lp=LP):
 
 @pytest.mark.parametrize("name", list(_sequences()))
 @pytest.mark.parametrize("mode,temp,rtol", [("soft", 1e-5, 1e-3), ("st", 0.2, 1e-6)])
-@pytest.mark.parametrize("k_up_weight,kappa,boost", [(0.5, 0.0, 0.0), (0.0, 0.0, 0.0), (0.5, 1.5, 0.0), (0.0, 0.0, 2.0)])
-def test_limit_reproduces_hard_law_open_loop(name, mode, temp, rtol, k_up_weight, kappa, boost):
-    """Also with the noise-floor detector (κ > 0), measured the same way in both laws, and with the faster
-    decrease while D is above the threshold (fall_boost > 0)."""
+@pytest.mark.parametrize("k_up_weight,kappa,boost,det", [(0.5, 0.0, 0.0, L.MEAN_ABS), (0.0, 0.0, 0.0, L.MEAN_ABS),
+                                                      (0.5, 1.5, 0.0, L.MEAN_ABS), (0.0, 0.0, 2.0, L.MEAN_ABS),
+                                                      (0.0, 1.0, 0.0, L.RMS)])
+def test_limit_reproduces_hard_law_open_loop(name, mode, temp, rtol, k_up_weight, kappa, boost, det):
+    """Also with the noise-floor detector (κ > 0), measured the same way in both laws, with the faster
+    decrease while D is above the threshold (fall_boost > 0), and with the RMS detector."""
     v = _sequences()[name]
-    static = STATIC._replace(k_up_weight=k_up_weight, fall_boost=boost)
+    static = STATIC._replace(k_up_weight=k_up_weight, fall_boost=boost, detector=det)
     lp = LP._replace(noise_floor_gain=jnp.float32(kappa))
     sh, (kh, ph, dh) = _run(None, v, static=static, lp=lp)
     ss, (ks, ps, ds) = _run(S.SurrogateLaw(mode), v, temp, static=static, lp=lp)

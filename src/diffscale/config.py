@@ -436,6 +436,7 @@ class LawConfig:
     fall_boost: float = 0.0                 # step 2 decreases (1 + b·max(D/D_thr − 1, 0))× faster (0 = the paper)
     noise_floor_gain: float = 0.0           # κ: D − κ K ν̂ / m against D_thr (ν̂ = VO noise floor at K0; 0 = paper)
     noise_bias_gain: float = 0.0            # β: λ̂ = K_cr / α · exp(β ρ), ρ = K_cr ν̂ / (m D_thr) (calibrated; 0 = paper)
+    detector: str = "mean_abs"              # D from mean |u| (the paper's eq. 25) or "rms": √(mean u² − noise power)
     k_max: float = 1e4
     timeout_s: float = 45.0                 # no estimate by then -> failure
     # horizontal PID on unscaled X, Y (metric gains, scaled by the pseudo-scale, eq. 30)
@@ -456,12 +457,16 @@ class LawConfig:
             _check_number(w, k, getattr(self, k), lo=0.0)
         _check_number(w, "k_up_weight", self.k_up_weight, lo=0.0, hi=1.0)
         _check_number(w, "noise_bias_gain", self.noise_bias_gain, lo=-10.0, hi=10.0)
+        if self.detector not in DETECTORS:
+            raise ConfigError(f"{w}.detector = {self.detector!r}: expected one of {', '.join(DETECTORS)}")
         for k in ("window_samples", "n_windows", "n_windows_stable"):
             _check_number(w, k, getattr(self, k), lo=1, integer=True)
         if self.k0 > self.k_max:
             raise ConfigError(f"{w}.k0 = {self.k0!r}: must not exceed k_max ({self.k_max})")
 
 
+#: ``LawConfig.detector``: the paper's mean |u| (eq. 25), or the RMS of u with the VO noise power removed
+DETECTORS = ("mean_abs", "rms")
 TUNABLE = ("d_thr", "p_gain", "alpha", "k0", "decrease_rate_per_s", "noise_floor_gain")
 #: the thesis' law (its detector has no noise floor): ``TuneConfig(tuned=PAPER_TUNABLE)`` keeps κ at 0
 PAPER_TUNABLE = TUNABLE[:5]

@@ -34,6 +34,8 @@ from .config import LawConfig
 
 RISING, FALLING, DONE, FAILED = 0, 1, 2, 3
 THRUST, VELOCITY = 0, 1
+MEAN_ABS, RMS = 0, 1                    # LawStatic.detector (LawConfig.detector "mean_abs" / "rms")
+RMS_PER_MEAN_ABS = float(np.sqrt(np.pi / 2))   # RMS / mean |n| of Gaussian noise
 
 
 class LawParams(NamedTuple):
@@ -58,6 +60,7 @@ class LawStatic(NamedTuple):
     max_step_ratio: float
     k_up_weight: float            # K_cr = w k_up + (1 - w) k_down
     fall_boost: float             # step 2 decreases faster while D > D_thr (fall_speedup); 0 = the paper
+    detector: int                 # MEAN_ABS (the paper) or RMS (detector_value)
     k_max: float
     timeout_s: float
     u_max: float                  # clamp of the vertical command (N of thrust offset, or m/s)
@@ -122,6 +125,7 @@ def static_from_config(cfg: LawConfig, *, control: str, dt_s: float, mass_kg: fl
         window_samples=int(cfg.window_samples), n_windows=int(cfg.n_windows),
         n_windows_stable=int(cfg.n_windows_stable), max_step_ratio=float(cfg.max_step_ratio),
         k_up_weight=float(cfg.k_up_weight), fall_boost=float(cfg.fall_boost),
+        detector=RMS if cfg.detector == "rms" else MEAN_ABS,
         k_max=float(cfg.k_max), timeout_s=float(cfg.timeout_s), u_max=float(u_max),
         a_xy_max=float(9.81 * np.tan(max_tilt_rad)), xy_kp=float(cfg.xy_kp_per_s2),
         xy_kd=float(cfg.xy_kd_per_s), rtf_z_kp=float(cfg.rtf_z_kp_per_s2), rtf_z_kd=float(cfg.rtf_z_kd_per_s),
@@ -190,6 +194,29 @@ def floor_update(static: LawStatic, state, e, xp=np):
         fl_n=state.fl_n + xp.where(add, 1.0, 0.0), fl_ticks=state.fl_ticks + xp.where(calibrating, 1, 0))
 
 
+def detector_sample(static: LawStatic, u, xp=np):
+    """What one tick adds to the detector's window: ``|u|`` (the paper) or ``u²`` (``rms``)."""
+    return u * u if static.detector == RMS else xp.abs(u)
+
+
+def detector_value(params: LawParams, static: LawStatic, state, window_sum, xp=np):
+    """``D`` of the current sub-window from the sum of its samples (:func:`detector_sample`).
+
+    ``mean_abs`` (eq. 25, with the floor of :func:`noise_floor` subtracted): ``Σ|u| / (m W) − floor``.
+    ``rms``: ``√(Σu² / W − (m floor √(π/2))²) / m``. Noise and oscillation add in power, not in mean
+    |u|: with noise of RMS σ on the command, ``E|s + n|`` grows only as ``s² / 2σ`` for a small oscillation
+    ``s`` (the detection comes late and noise decides when), while ``E(s + n)² = s² + σ²``, so removing the
+    measured noise power leaves the oscillation's RMS (``√(π/2)`` turns the floor's mean |n| into the RMS
+    of Gaussian noise)."""
+    W = static.window_samples
+    m = static.mass_kg if static.control == THRUST else 1.0
+    floor = noise_floor(params, static, state, xp)
+    if static.detector == RMS:
+        sigma_u = m * floor * RMS_PER_MEAN_ABS
+        return xp.sqrt(xp.maximum(window_sum / W - sigma_u * sigma_u, 1e-12)) / m
+    return window_sum / (m * W) - floor
+
+
 def noise_floor(params: LawParams, static: LawStatic, state, xp=np):
     """``κ min(K ν̂, u_max) / m``: what VO noise alone adds to ``D`` at the current gain (``ν̂ = mean|Δe| / √2``;
     the command is clamped at ``u_max``; ``m`` = 1 in velocity mode). The detector compares ``D − floor`` with
@@ -226,15 +253,15 @@ def command(params: LawParams, static: LawStatic, state: LawState, meas: Measure
 
 
 def detector_update(params: LawParams, static: LawStatic, state: LawState, u_abs, xp=np) -> LawState:
-    """Feed ``|u|`` of this tick into the detector and the two-step adaptive law (eqs. 25–30)."""
+    """Feed this tick's sample ``u_abs`` (:func:`detector_sample`: ``|u|``, or ``u²`` for ``rms``) into the
+    detector and the two-step adaptive law (eqs. 25–30)."""
     W = static.window_samples
     dt = static.dt_s
     active = state.phase < DONE
     idx = state.count % W
     ring = xp.where(xp.arange(W) == idx, u_abs, state.ring)
     count = state.count + 1
-    norm = static.mass_kg * W if static.control == THRUST else float(W)
-    d_now = xp.sum(ring) / norm - noise_floor(params, static, state, xp)
+    d_now = detector_value(params, static, state, xp.sum(ring), xp)
     d = xp.where(count >= W, xp.maximum(state.d, d_now), state.d)
     rising = state.phase == RISING
     falling = state.phase == FALLING
@@ -288,7 +315,7 @@ def estimator_step(params: LawParams, static: LawStatic, state: LawState, meas: 
     was_active = state.phase < DONE
     measured = floor_update(static, state, detector_input(static, state, meas), xp)
     if update is None:
-        new = detector_update(params, static, measured, xp.abs(u_z), xp)
+        new = detector_update(params, static, measured, detector_sample(static, u_z, xp), xp)
     else:
         new = update(params, static, measured, u_z, xp)
     # VO not tracking: the detector skips the tick (only the clock runs on)

@@ -157,8 +157,7 @@ class SurrogateLaw:
         idx = s.count % W
         ring = xp.where(xp.arange(W) == idx, u_abs, s.ring)
         count = s.count + 1
-        norm = static.mass_kg * W if static.control == THRUST else float(W)
-        d_now = xp.sum(ring) / norm - L.noise_floor(params, static, s, xp)
+        d_now = L.detector_value(params, static, s, xp.sum(ring), xp)
         d = xp.where(count >= W, self.soft_max(s.d, d_now, tau * LSE_FRAC * thr, xp), s.d)
 
         # hard skeleton (timing), exactly as law.detector_update but on the smooth D
@@ -224,6 +223,8 @@ class SurrogateLaw:
                        xp=np) -> tuple[SurrogateState, Command]:
         """One control tick: :func:`diffscale.law.estimator_step` with the smooth detector/law update."""
         def update(params, static, state, u_z, xp):
+            if static.detector == L.RMS:           # u² is smooth already
+                return self.detector_update(params, static, state, u_z * u_z, xp)
             m = static.mass_kg if static.control == THRUST else 1.0
             eps = state.temp * ABS_FRAC * m * params.d_thr
             return self.detector_update(params, static, state, self.soft_abs(u_z, eps, xp), xp)

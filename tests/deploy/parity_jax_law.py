@@ -5,6 +5,7 @@ per-sequence LawParams, runs ``diffscale.law.estimator_step`` with ``xp = jax.nu
 ``jit(vmap(scan))`` and writes the gain, phase, command and scale sequences.
 """
 import sys
+import typing
 
 import jax
 
@@ -17,10 +18,8 @@ from diffscale import law as L  # noqa: E402
 
 def main(inp, out):
     d = np.load(inp, allow_pickle=False)
-    static = L.LawStatic(*[t(v) for t, v in zip(
-        (int, float, float, int, int, int, float, float, float, float, float, float, float, float, float, float,
-         float, float),
-        d["static"])])
+    types = list(typing.get_type_hints(L.LawStatic).values())
+    static = L.LawStatic(*[t(v) for t, v in zip(types, d["static"])])
 
     def one(pos, vel, valid, prm):
         lp = L.LawParams(*prm)
