@@ -99,7 +99,9 @@ class Flight:
     instead of the law, with the interface Flight uses of the estimator: ``reset(pos)``,
     ``step(pos, vel, ok) -> RuntimeCommand``, ``state`` (None: no law columns in the log), ``static.u_max``,
     ``in_rtf``, ``estimated``, ``scale``, and ``finished`` (True: its manoeuvre is over and Flight lands;
-    ``deploy.identify.IdentController``)."""
+    ``deploy.identify.IdentController``); optionally ``observe(st, sample, new_frame) -> [(event, detail)]``
+    (called every tick of the law's modes before ``step``) and ``summary_fields() -> dict`` (merged into the
+    summary): ``deploy.runtime_inertial.InertialEstimator``."""
 
     def __init__(self, art: Artifact, vehicle, vo, frames, flog: FlightLog, cfg: FlightConfig | None = None,
                  meta: dict | None = None, calib_present: bool = True, camera: dict | None = None,
@@ -299,6 +301,9 @@ class Flight:
         vo_ok = self.feed.ok(st.t_s)
         u_law, a_law, cmd, new_events = 0.0, np.zeros(2), None, []
         if self.mode in LAW_MODES:
+            if hasattr(self.est, "observe"):      # an estimator that reads more than the VO (deploy.runtime_inertial)
+                for name, detail in self.est.observe(st, s, self.feed.new):
+                    self._event(name, detail)
             if self.safety.action == NOMINAL:
                 cmd = self.est.step(s.pos, s.vel, vo_ok)
                 u_law, a_law = cmd.u_z, cmd.a_xy
@@ -460,6 +465,8 @@ class Flight:
                      k_cr=est.k_cr if est.estimated else None, n_adapt=int(est.state.n_adapt))
         else:
             s.update(phase=None, estimated=False, scale_est=None, t_est_s=None)
+        if hasattr(est, "summary_fields"):        # an estimator plug-in's own fields (deploy.runtime_inertial)
+            s.update(est.summary_fields())
         s.update(flight_metrics(self.recorder.trace, art=self.art, scale_est=s.get("scale_est"),
                                 t_rtf=self.t_rtf, rtf_hover_end=self._rtf_hover_end))
         if s["wall_time_s"] > 0:

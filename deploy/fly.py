@@ -11,6 +11,8 @@ Examples::
     python -m deploy.vehicles.loopback_autopilot --port 14560 --lockstep &
     python deploy/fly.py --vehicle mavlink --connect udpout:127.0.0.1:14560 --lockstep --camera sim \\
         --sim-scale 2 --log runs/mav
+    # the inertial estimator (VO vs accelerometer, the study's scale Kalman filter) with its vertical excitation
+    python deploy/fly.py --vehicle sim --estimator inertial --sim-scale 2 --sim-scene-distance-m 4 --log runs/imu
     # a real vehicle (PX4 OFFBOARD attitude setpoints), USB camera 0
     python deploy/fly.py --vehicle mavlink --connect /dev/ttyAMA0,921600 --camera 0 --calib cam.json \\
         --camera-fps 30 --camera-latency-ms 60 --autopilot px4 --log runs/flight1
@@ -107,7 +109,9 @@ def mavlink_vehicle(args, art, control: str):
                           mass_kg=args.vehicle_mass_kg or art.vehicle["mass_kg"],
                           hover_thrust_norm=art.vehicle["hover_thrust_norm"], lockstep=args.lockstep,
                           max_tilt_rad=art.limits["max_tilt_rad"],
-                          vision_message=getattr(args, "vision_message", "odometry"))
+                          vision_message=getattr(args, "vision_message", "odometry"),
+                          stream_hz={"HIGHRES_IMU": args.rate_hz} if getattr(args, "estimator", None) == "inertial"
+                          else None)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -149,6 +153,23 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--set-params", action="store_true",
                     help="mavlink: preflight sets the autopilot parameters the flight needs (deploy/README.md, "
                          "'Autopilot parameters') instead of refusing; the hover thrust is never set for you")
+    ap.add_argument("--estimator", choices=("stability", "inertial"), default="stability",
+                    help="stability: the artifact's law (self-induced oscillation); inertial: the study's scale Kalman "
+                         "filter on VO vs accelerometer (HIGHRES_IMU / SCALED_IMU) with a commanded vertical "
+                         "excitation (deploy/runtime_inertial.py); holds and lands if not excited enough")
+    ap.add_argument("--inertial-accel-mps2", type=cli.number(0, 2, lo_open=True), default=1.0,
+                    help="inertial: amplitude of the vertical excitation (acceleration, thrust/mass), m/s² (max 2)")
+    ap.add_argument("--inertial-freq-hz", type=cli.number(0.1, 5), default=0.7,
+                    help="inertial: frequency of the vertical excitation, Hz")
+    ap.add_argument("--inertial-timeout-s", type=cli.number(1, 600), default=45.0,
+                    help="inertial: no estimate by then after the take-over: 'not enough excitation', hold, land")
+    ap.add_argument("--imu-noise-density", type=cli.number(0, 1, lo_open=True), default=2e-3,
+                    help="accelerometer white-noise density, m/s²/√Hz: what the inertial filter assumes (the IMU's "
+                         "datasheet) and, with --vehicle sim, what the SITL's accelerometer has")
+    ap.add_argument("--imu-bias-walk", type=cli.number(0, 1), default=1e-4,
+                    help="accelerometer bias random walk, m/s³/√Hz (filter and SITL, as --imu-noise-density)")
+    ap.add_argument("--sim-imu-bias-mps2", type=cli.number(0, 1), default=0.05,
+                    help="SITL: 1-sigma initial accelerometer bias per axis, m/s²")
     ap.add_argument("--sim-scale", type=cli.number(0, 1e3, lo_open=True), default=1.0,
                     help="SITL: true world/VO scale λ, m per VO unit")
     ap.add_argument("--sim-scene-distance-m", type=cli.number(0.2, 100), default=4.0,
@@ -272,12 +293,15 @@ def _fly(args, argv, flog, meta, realism, calib, closers) -> int:
                   if args.camera_fps is not None and args.camera_latency_ms is not None else None)
         meta.update(camera=camera)
     if args.vehicle == "sim":
+        from deploy.vehicles.imu import ImuNoise
         from deploy.vehicles.sim import SimVehicle
         veh = SimVehicle(vehicle=art.vehicle["name"], control=control, rate_hz=args.rate_hz, seed=args.seed,
                          scene_distance_m=args.sim_scene_distance_m, image_px=tuple(int(x) for x in args.sim_image_px),
                          link_loss_at_s=args.sim_link_loss_at_s, gust_mps=args.sim_gust_mps,
                          wind_mps=(args.sim_wind_mps[0], args.sim_wind_mps[1], 0.0),
-                         camera_fps=camera["rate_hz"], camera_latency_s=camera["latency_s"], realism=realism)
+                         camera_fps=camera["rate_hz"], camera_latency_s=camera["latency_s"], realism=realism,
+                         imu=ImuNoise(noise_density=args.imu_noise_density, bias_initial=args.sim_imu_bias_mps2,
+                                      bias_walk=args.imu_bias_walk))
         if args.sim_vo_blackout:
             veh.camera.blackout(*args.sim_vo_blackout)
         cam_model, frames, truth = veh.camera.camera, veh.frame, veh.camera.true_center
@@ -320,8 +344,17 @@ def _fly(args, argv, flog, meta, realism, calib, closers) -> int:
     cfg = FlightConfig(duration_s=args.duration_s, rtf_hover_s=args.rtf_hover_s, waypoints=args.waypoints,
                        waypoint_hold_s=args.waypoint_hold_s, send_vision=args.send_vision,
                        set_params=args.set_params)
+    controller = None
+    meta.update(estimator=args.estimator)
+    if args.estimator == "inertial":
+        from deploy.runtime_inertial import InertialConfig, InertialEstimator
+        if not hasattr(veh, "imu_samples"):
+            return _refuse(flog, meta, f"--estimator inertial: the {args.vehicle} vehicle has no accelerometer stream")
+        controller = InertialEstimator(art, veh.imu_samples, InertialConfig(
+            accel_mps2=args.inertial_accel_mps2, freq_hz=args.inertial_freq_hz, timeout_s=args.inertial_timeout_s,
+            accel_density=args.imu_noise_density, bias_walk=args.imu_bias_walk))
     flight = Flight(art, veh, vo, frames, flog, cfg, meta=meta, calib_present=calib_present, camera=camera,
-                    truth_at=truth)
+                    truth_at=truth, controller=controller)
     try:
         with flight:
             flight.run()

@@ -3,13 +3,17 @@
 and the inertial Kalman filter (issue 18).
 
     python sweeps/compare_estimators.py [--scenarios F.toml] [--episodes N] [--seed S] --out DIR
-                                        [--params paper|FILE] [--excitations oscillation,hover,maneuver]
+                                        [--stability-params FILE|paper] [--excitations oscillation,hover,maneuver]
 
 The scenario file's [imu] / [altimeter] tables (diffscale.sensor_config) give the sensor grades; absent
 tables mean the defaults (consumer-to-tactical accelerometer, sonar). Writes DIR/summary.json
 (estimators: {name: {median_abs_scale_error, p90_abs_scale_error, failure_rate, median_t_est_s, ...,
 by_excitation}}), episodes.csv, report.html with figures, config.json and provenance.json (git revision).
 Same seed, same numbers.
+
+The stability row flies the shipped robust law by default (deploy/calibration/envelope_tuned_params.json: the
+envelope tuning with its delay-aware alpha(N), each episode using the alpha of its own delay); --stability-params
+paper flies the paper's parameters with alpha calibrated on another seed (the first comparison's row).
 """
 import logging
 import sys
@@ -17,13 +21,17 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
+ENVELOPE_LAW = Path(__file__).resolve().parents[1] / "deploy" / "calibration" / "envelope_tuned_params.json"
 
 
 def main(argv=None) -> int:
     from diffscale import cli
     ap = cli.ArgumentParser(description=__doc__)
     ap.add_argument("--scenarios", default=None, help="scenario TOML (default: the embedded distribution)")
-    ap.add_argument("--params", default="paper", help="the stability law: 'paper' (alpha calibrated) or a law file")
+    ap.add_argument("--stability-params", "--params", dest="params", default=str(ENVELOPE_LAW),
+                    help="the stability law: a tuned_params.json or law TOML (default: the shipped envelope law, "
+                         "deploy/calibration/envelope_tuned_params.json), or 'paper' (the paper's parameters, alpha "
+                         "calibrated on another seed)")
     ap.add_argument("--episodes", type=cli.count(), default=128, help="episodes per excitation")
     ap.add_argument("--seed", type=cli.seed, default=0, help="seed of the episode stream")
     ap.add_argument("--out", required=True, help="output folder")
@@ -88,7 +96,8 @@ def main(argv=None) -> int:
         for x in excitations:
             with tqdm(total=args.episodes, desc=x, disable=args.no_progress) as b:
                 parts.append(compare.evaluate(scenario, law, sens, es, episodes=args.episodes, seed=args.seed,
-                                              excitation=x, chunk_size=args.chunk_size, progress=b.update))
+                                              excitation=x, chunk_size=args.chunk_size, progress=b.update,
+                                              alpha_by_delay=info.get("alpha_by_delay")))
         res = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
         summary = compare_report.summarize(res, seed=args.seed)
         summary.update(episodes_per_excitation=args.episodes, excitations=excitations, seed=args.seed,

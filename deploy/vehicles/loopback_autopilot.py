@@ -20,7 +20,8 @@ AUTOPILOT_VERSION, TIMESYNC, vision checks):
 * Each received setpoint advances the simulation one control tick and is answered with the streams that
   are due at their intervals (defaults of the personality until ``SET_MESSAGE_INTERVAL``):
   ``LOCAL_POSITION_NED`` (ground truth, for the SITL camera and metrics only), ``EXTENDED_SYS_STATE``
-  and, last, ``ATTITUDE_QUATERNION`` (sim time in ``time_boot_ms``), which closes the reply. Without
+  and, last, ``ATTITUDE_QUATERNION`` (sim time in ``time_boot_ms``), which closes the reply; every simulated
+  tick also sends ``HIGHRES_IMU`` (the accelerometer of :mod:`deploy.vehicles.imu`, m/s², body FRD). Without
   setpoints for the personality's loss time (PX4 ``COM_OF_LOSS_T``, ArduPilot ``GUID_TIMEOUT``; wall
   clock) it runs in real time, and in OFFBOARD/GUIDED_NOGPS runs the firmware's loss action (PX4
   ``COM_OBL_RC_ACT``: 4 = LAND, else the pilot's hold; ArduPilot: level attitude, zero climb rate).
@@ -59,6 +60,7 @@ from deploy.vehicles.frames import (R_flu_enu_to_frd_ned, R_frd_ned_to_flu_enu, 
 from deploy.vehicles.loopback_services import Services  # noqa: E402
 from deploy.vehicles.mavlink import custom_mode_of, decode_mode, px4_custom_mode  # noqa: E402
 from deploy.vehicles.personality import parse_param_flags, personality  # noqa: E402
+from deploy.vehicles.imu import ImuModel, send_highres_imu  # noqa: E402
 from deploy.vehicles.sim_autopilot import SimAutopilot  # noqa: E402
 from deploy.vehicles.simquad import SimQuad  # noqa: E402
 
@@ -84,6 +86,8 @@ class LoopbackAutopilot:
         self.conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=self.sysid, source_component=1)
         self.quad = SimQuad(vehicle, control=control, rate_hz=rate_hz, seed=seed)
         self.sim = SimAutopilot(self.quad)          # the pilot/land modes (shared with the in-process SITL)
+        self.imu = ImuModel(seed=seed)              # HIGHRES_IMU once per simulated tick (deploy.vehicles.imu)
+        self._imu_sent_t = 0.0
         # lockstep: a companion that stalls (a busy CPU, a bundle adjustment) for less than this long
         # neither advances the physics in real time nor counts as setpoint loss, so a lockstep flight
         # is the same flight whatever the machine's load; a dropped link still fails over at once
@@ -168,6 +172,10 @@ class LoopbackAutopilot:
                     self.camera.heartbeat_send(M.MAV_TYPE_CAMERA, M.MAV_AUTOPILOT_INVALID, 0, 0, M.MAV_STATE_ACTIVE)
                 self.last_hb_sim = q.t_s
                 self.last_hb_wall = now
+            if q.t_s > self._imu_sent_t + 1e-9:      # each simulated tick's accelerometer sample, before the attitude
+                send_highres_imu(self.conn.mav, self.imu.sample(round(q.t_s * 1000) / 1000.0, q.specific_force_flu,
+                                                                 q.dt_s))
+                self._imu_sent_t = q.t_s
             # ATTITUDE_QUATERNION goes last: it closes a lockstep reply (the companion takes the state when
             # it arrives, so everything of this step must be there already)
             for name in STREAMS:

@@ -20,6 +20,12 @@ last one and, where ``LOCAL_POSITION_NED`` streams, for the position of the same
 attitude alone let the SITL camera render, at random ticks, from the previous step's position, which
 made lockstep flights depend on the machine's load).
 
+The accelerometer (the inertial scale estimator, ``fly.py --estimator inertial``): ``HIGHRES_IMU`` (m/s²) or
+``SCALED_IMU``/``SCALED_IMU2``/``SCALED_IMU3`` (mG) are read by :func:`deploy.vehicles.imu.imu_from_mavlink`
+(the first kind that arrives is used, the others ignored, so one IMU feeds the filter) and handed out by
+:meth:`MavlinkVehicle.imu_samples`, stamped on the flight clock (lockstep: the message's own time; else the
+TIMESYNC-corrected autopilot time, or the arrival time before TIMESYNC answered).
+
 Loopback-only extras (ignored by real autopilots): ``LOCAL_POSITION_NED`` is the simulator's ground
 truth (used only for the simulated camera and the summary, never for control) and
 ``MAV_CMD_USER_1`` asks the simulated pilot for the VO-initialization sway.
@@ -36,7 +42,10 @@ import numpy as np
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil  # noqa: E402
 
+from collections import deque  # noqa: E402
+
 from deploy.vehicles.base import Vehicle, VehicleState  # noqa: E402
+from deploy.vehicles.imu import IMU_MESSAGES, imu_from_mavlink  # noqa: E402
 from deploy.vehicles.mavlink_services import AUTOPILOT_NAMES, AutopilotServices  # noqa: E402
 from deploy.vehicles.frames import (R_flu_enu_to_frd_ned, R_frd_ned_to_flu_enu, R_to_euler_zyx, R_to_quat,  # noqa: E402
                                     attitude_setpoint, enu_to_ned, euler_zyx_to_R, ned_to_enu, quat_to_R,
@@ -144,6 +153,8 @@ class MavlinkVehicle(AutopilotServices, Vehicle):
         self._next_tick = None
         self.n_sent = 0
         self.acks: list = []
+        self.imu_source: str | None = None              # the IMU message used (the first of IMU_MESSAGES seen)
+        self._imu_buf: deque = deque(maxlen=1000)
 
     # ------------------------------------------------------------------ link
     def connect(self, timeout_s: float = 10.0) -> None:
@@ -229,10 +240,33 @@ class MavlinkVehicle(AutopilotServices, Vehicle):
         elif t == "EXTENDED_SYS_STATE":
             self._note_arrival(t, None)
             self._landed_state = msg.landed_state
+        elif t in IMU_MESSAGES:
+            self._handle_imu(msg, t)
         elif t == "COMMAND_ACK":
             self.acks.append((msg.command, msg.result))
             if msg.result != M.MAV_RESULT_ACCEPTED:
                 log.warning("autopilot rejected command %d (result %d)", msg.command, msg.result)
+
+    def _handle_imu(self, msg, t: str) -> None:
+        if self.imu_source is None:
+            self.imu_source = t
+            log.info("MAVLink: accelerometer from %s", t)
+        if t != self.imu_source:
+            return
+        s = imu_from_mavlink(msg, R_wb=self._R_wb)
+        if not self.lockstep:        # onto the flight clock (monotonic since start)
+            off = getattr(self, "timesync_offset_s", None)
+            t_flight = (s.t_s - self._t0 - off) if off is not None else time.monotonic() - self._t0
+            s = type(s)(t_s=t_flight, accel_frd_mps2=s.accel_frd_mps2, valid=s.valid, source=s.source, R_wb=s.R_wb)
+        self._imu_buf.append(s)
+
+    def imu_samples(self) -> list:
+        """The :class:`~deploy.vehicles.imu.ImuSample` s received since the last call (oldest first)."""
+        if self.conn is not None:
+            self._drain(0.0)
+        out = list(self._imu_buf)
+        self._imu_buf.clear()
+        return out
 
     def state(self, poll: bool = True) -> VehicleState:
         if poll and self.conn is not None:

@@ -11,6 +11,11 @@ companion ``camera_latency_s`` (default 50 ms) after capture; :meth:`SimVehicle.
 loop's frame source (None on ticks without a new frame). ``realism`` (default
 :class:`~deploy.vehicles.realism.RealismConfig`, all effects on; ``RealismConfig.off()`` = the study's
 twin) configures the effects the study does not model.
+
+The accelerometer (:mod:`deploy.vehicles.imu`, ``imu`` = :class:`~deploy.vehicles.imu.ImuNoise`): every tick
+one sample of MuJoCo's accelerometer sensor (the tick's mean, with the grade's noise and bias) is published as
+a ``HIGHRES_IMU`` frame and parsed back by the same reader a MAVLink vehicle uses; :meth:`SimVehicle.imu_samples`
+hands the flight the samples that arrived since its last call (none while the link is down).
 """
 from __future__ import annotations
 
@@ -18,7 +23,10 @@ import logging
 
 import numpy as np
 
+from collections import deque
+
 from deploy.vehicles.base import Vehicle, VehicleState
+from deploy.vehicles.imu import ImuModel, ImuNoise, ImuWire
 from deploy.vehicles.realism import RealismConfig
 from deploy.vehicles.sim_autopilot import SimAutopilot
 from deploy.vehicles.sim_camera import Frame, SimCamera
@@ -34,7 +42,8 @@ class SimVehicle(Vehicle):
     def __init__(self, *, vehicle: str = "ardrone", control: str = "thrust", rate_hz: float = 100.0, seed: int = 0,
                  scene_distance_m: float = 4.0, image_px=(320, 240), link_loss_at_s: float | None = None,
                  offboard_loss_s: float = 0.5, wind_mps=(0.0, 0.0, 0.0), gust_mps: float = 0.0,
-                 camera_fps: float = 30.0, camera_latency_s: float = 0.050, realism: RealismConfig | None = None):
+                 camera_fps: float = 30.0, camera_latency_s: float = 0.050, realism: RealismConfig | None = None,
+                 imu: ImuNoise | None = None):
         self.realism = RealismConfig() if realism is None else realism
         self.quad = SimQuad(vehicle, control=control, rate_hz=rate_hz, seed=seed, wind_mps=wind_mps,
                             gust_mps=gust_mps, realism=self.realism)
@@ -54,6 +63,9 @@ class SimVehicle(Vehicle):
         self._last_cmd = (0.0, np.zeros(2))
         self._last_cmd_t = 0.0
         self._takeoff = False
+        self.imu = ImuModel(imu, seed=seed)
+        self._imu_wire = ImuWire()
+        self._imu_buf: deque = deque(maxlen=1000)      # ~10 s at 100 Hz: a reader that stalls loses the oldest
 
     # ------------------------------------------------------------------ link
     def _link_up(self) -> bool:
@@ -104,7 +116,17 @@ class SimVehicle(Vehicle):
             log.warning("autopilot: offboard setpoints lost for %.2f s -> LAND", q.t_s - self._last_cmd_t)
             self.mode = "land"
         self.autopilot.step(self.mode, *self._last_cmd)
+        if self._link_up():           # this tick's accelerometer sample, over HIGHRES_IMU
+            t = round(q.t_s * 1000) / 1000.0
+            smp = self.imu.sample(t, q.specific_force_flu, q.dt_s)
+            self._imu_buf.append(self._imu_wire.roundtrip(smp, R_wb=q.R_wb))
         return self.state()
+
+    def imu_samples(self) -> list:
+        """The :class:`~deploy.vehicles.imu.ImuSample` s received since the last call (oldest first)."""
+        out = list(self._imu_buf)
+        self._imu_buf.clear()
+        return out
 
     def frame(self, st: VehicleState) -> Frame | None:
         """The frame source: the newest camera frame that reached the companion by ``st.t_s`` (rendered

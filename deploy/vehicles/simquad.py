@@ -33,6 +33,17 @@ log = logging.getLogger(__name__)
 SITL_PHYSICS_DT_S = 0.005
 #: How far back a pose history reaches, s (camera latency + exposure + readout must stay below it).
 POSE_HISTORY_S = 1.0
+#: The IMU added to the study's MJCF (at the body origin = its centre of mass): MuJoCo's accelerometer sensor.
+IMU_XML = ('<site name="imu" pos="0 0 0" size="0.005"/>', '<sensor><accelerometer name="accel" site="imu"/></sensor>')
+
+
+def with_imu(xml: str) -> str:
+    """The study's MJCF plus an ``accelerometer`` sensor at a site ``imu`` at the body origin (no dynamics change)."""
+    site, sensor = IMU_XML
+    i = xml.index("</body>")
+    xml = xml[:i] + "  " + site + "\n    " + xml[i:]
+    j = xml.rindex("</mujoco>")
+    return xml[:j] + "  " + sensor + "\n" + xml[j:]
 
 
 def quat_to_rot(q) -> np.ndarray:
@@ -123,7 +134,8 @@ class SimQuad:
         self.control = control
         self.vs = vehicle_static(self.cfg, control)
         self.vs_thrust = vehicle_static(self.cfg, "thrust")   # pilot/land modes fly on thrust
-        self.model = mujoco.MjModel.from_xml_string(mjcf(self.cfg))
+        self.model = mujoco.MjModel.from_xml_string(with_imu(mjcf(self.cfg)))
+        self._accel_adr = int(self.model.sensor_adr[mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_SENSOR, "accel")])
         self.data = mujoco.MjData(self.model)
         self.rng = np.random.default_rng(seed)
         self.data.qvel[0:3] = self.rng.normal(0.0, initial_velocity_mps, 3)
@@ -148,6 +160,10 @@ class SimQuad:
         self.armed_s = 0.0                              # time armed (battery sag)
         self.history = PoseHistory()
         self.history.record(0.0, self.R_wb, self.pos)
+        # the accelerometer's mean over the last tick (body FLU, m/s²) and, for checks, the world-frame mean of
+        # R f at each substep's start (with the Euler integrator: exactly Δv / T + g)
+        self.specific_force_flu = np.array([0.0, 0.0, G])
+        self.specific_force_world = np.array([0.0, 0.0, G])
 
     # ------------------------------------------------------------------ state
     @property
@@ -194,6 +210,7 @@ class SimQuad:
             raise ValueError(f"mode = {mode!r}: expected offboard, pilot or land")
         sub_dt = self.vs.sim_dt
         t_start = self.t_s
+        f_sum, fw_sum, n_acc = np.zeros(3), np.zeros(3), 0
         for j in range(self.vs.n_substeps):
             if self.on_ground and (not self.armed or mode == "land"):
                 break
@@ -222,7 +239,13 @@ class SimQuad:
                                                       self.realism.rotor_drag_xy_n_per_mps,
                                                       self.realism.rotor_drag_z_n_per_mps)
             self.data.xfrc_applied[1, 0:3] = f_drag
+            R_start = self.R_wb
             self._mujoco.mj_step(self.model, self.data)
+            # the sensor was evaluated on this substep's start state (mj_step's forward pass, before integrating)
+            f = self.data.sensordata[self._accel_adr:self._accel_adr + 3].copy()
+            f_sum += f
+            fw_sum += R_start @ f
+            n_acc += 1
             if self.armed:
                 self.armed_s += sub_dt
             if not self.on_ground:
@@ -234,6 +257,11 @@ class SimQuad:
                 self.on_ground = False
             self.history.record(t_start + (j + 1) * sub_dt, self.R_wb, self.data.qpos[0:3])
         self.t_s += self.dt_s
+        if n_acc == self.vs.n_substeps and not self.on_ground:
+            self.specific_force_flu, self.specific_force_world = f_sum / n_acc, fw_sum / n_acc
+        else:                       # on the ground (or touching down this tick): the ground holds it up
+            self.specific_force_flu, self.specific_force_world = self.R_wb.T @ np.array([0.0, 0.0, G]), \
+                np.array([0.0, 0.0, G])
         if self.history.latest_t_s < self.t_s - 0.5 * sub_dt:       # the substeps were skipped (on the ground)
             self.history.record(self.t_s, self.R_wb, self.data.qpos[0:3])
         if self.on_ground and mode == "land" and self.armed:

@@ -141,15 +141,32 @@ def _episode(env: rollout.Env, sc: SensorConfig, es: EstimatorSettings, ep, lp):
 
 
 @functools.lru_cache(maxsize=8)
-def _batched(env: rollout.Env, sc: SensorConfig, es: EstimatorSettings):
+def _batched(env: rollout.Env, sc: SensorConfig, es: EstimatorSettings, per_episode_params: bool = False):
     rollout.materialize(env)
-    return jax.jit(jax.vmap(lambda ep, lp: _episode(env, sc, es, ep, lp), in_axes=(0, None)))
+    return jax.jit(jax.vmap(lambda ep, lp: _episode(env, sc, es, ep, lp),
+                            in_axes=(0, 0 if per_episode_params else None)))
+
+
+def episode_law_params(law: LawConfig, delay_steps, alpha_by_delay) -> L.LawParams:
+    """The law's parameters per episode with each episode's own α(N) (a delay-aware calibration's table,
+    indexed by the episode's delay in ticks), as :func:`diffscale.montecarlo.evaluate` builds them."""
+    tab = np.asarray(alpha_by_delay, float)
+    d = np.asarray(delay_steps, int)
+    if d.max() >= len(tab):
+        raise ConfigError(f"alpha_by_delay: delay_steps up to {int(d.max())}, the table covers 0..{len(tab) - 1}")
+    base = L.params_from_config(law)
+    lp = L.LawParams(*[np.full(d.shape, float(v)) for v in base])._replace(alpha=tab[d])
+    return L.LawParams(*[jnp.asarray(v, jnp.float32) for v in lp])
 
 
 def evaluate(scenario: ScenarioConfig, law: LawConfig, sc: SensorConfig, es: EstimatorSettings, *,
              episodes: int, seed: int, excitation: str = "oscillation", start: int = 0,
-             chunk_size: int = 256, progress=None) -> dict:
-    """Per-episode results of every estimator (numpy; keys ``<estimator>_scale_error`` ...)."""
+             chunk_size: int = 256, progress=None, alpha_by_delay=None) -> dict:
+    """Per-episode results of every estimator (numpy; keys ``<estimator>_scale_error`` ...).
+
+    ``alpha_by_delay``: a delay-aware calibration's α(N) table (``info["alpha_by_delay"]`` of
+    :func:`diffscale.montecarlo.resolve_law`, e.g. the shipped envelope law): each episode's stability law then
+    uses the α of its own delay, as :func:`diffscale.montecarlo.evaluate` does."""
     if excitation not in EXCITATIONS:
         raise ConfigError(f"excitation = {excitation!r}: expected one of {list(EXCITATIONS)}")
     if sc.altimeter is not None and sc.altimeter.rate_hz > scenario.rate_hz:
@@ -159,14 +176,15 @@ def evaluate(scenario: ScenarioConfig, law: LawConfig, sc: SensorConfig, es: Est
     impl = ExcitedLaw(es.maneuver_accel_mps2, es.maneuver_freq_hz) if excitation == "maneuver" else None
     env = rollout.make_env(scenario, law_x, law_impl=impl)
     lp = rollout.law_params(law_x)
-    fn = _batched(env, sc, es)
+    fn = _batched(env, sc, es, alpha_by_delay is not None)
     outs = []
     for lo in range(start, start + episodes, chunk_size):
         n = min(chunk_size, start + episodes - lo)
         # every chunk has the same shape (one compile): the last is filled with the stream's next episodes,
         # dropped after (an episode's draws do not depend on the batch)
         ep = scenarios.sample(scenario, seed, min(chunk_size, episodes), start=lo)
-        outs.append(jax.tree.map(lambda x: np.asarray(x)[:n], fn(ep, lp)))
+        lp_ep = lp if alpha_by_delay is None else episode_law_params(law_x, ep.delay_steps, alpha_by_delay)
+        outs.append(jax.tree.map(lambda x: np.asarray(x)[:n], fn(ep, lp_ep)))
         if progress is not None:
             progress(n)
     res = {k: np.concatenate([o[k] for o in outs]) for k in outs[0]}
