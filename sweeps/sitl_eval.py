@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import concurrent.futures as cf
 import itertools
+import json
 import sys
 import time
 from pathlib import Path
@@ -48,7 +49,11 @@ def main(argv=None) -> int:
     ap.add_argument("--seeds", default="901", help="comma-separated integers")
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--out", required=True)
+    ap.add_argument("--estimator", choices=("stability", "inertial"), default=None,
+                    help="passed to deploy/fly.py --estimator (default: fly.py's, the stability law)")
     a = ap.parse_args(argv)
+    if a.estimator is not None:
+        extra = [*extra, "--estimator", a.estimator]
     try:
         seeds = [int(x) for x in a.seeds.split(",") if x.strip()]
     except ValueError:
@@ -74,9 +79,17 @@ def main(argv=None) -> int:
         for f in tqdm(cf.as_completed(futs), total=len(futs), desc="SITL flights", unit="flight"):
             lam, d, s = futs[f]
             r = f.result()
+            # λ_map of the flight itself (VO against the true camera centre at each frame's capture), the one its
+            # scale_error is against; run_flight's log recomputation uses the tick's true position, which lags the
+            # capture by the camera latency (it matters once the vehicle moves, e.g. the inertial excitation)
+            fs = out / f"lam{lam:g}_d{d:g}_s{s}" / "summary.json"
+            flight_true = json.loads(fs.read_text()).get("scale_true") if fs.exists() else None
             rows.append(dict(scale_requested=lam, scene_distance_m=d, seed=s, scale_est=r.get("scale_est"),
-                             scale_true=r.get("scale_true"), scale_error=r.get("scale_error"), t_est_s=r.get("t_est_s"),
+                             scale_true=flight_true if flight_true is not None else r.get("scale_true"),
+                             scale_true_log=r.get("scale_true"), scale_error=r.get("scale_error"), t_est_s=r.get("t_est_s"),
                              k_up=r.get("k_up"), k_down=r.get("k_down"), ended_by=r.get("ended_by"),
+                             estimator=r.get("estimator", "stability"),
+                             kf_rel_sd=(r.get("inertial") or {}).get("kf_rel_sd_at_estimate"),
                              failsafes=[e.get("name") for e in r.get("failsafes", [])], command=r.get("command"),
                              returncode=r.get("returncode")))
     rows.sort(key=lambda r: (r["scale_requested"], r["scene_distance_m"], r["seed"]))
@@ -91,7 +104,7 @@ def main(argv=None) -> int:
                 if ok.any() else None)
     summ["goals"] = GOALS
     summ["goals_met"] = {k: bool(summ[k] is not None and summ[k] <= v) for k, v in GOALS.items()}
-    doc = dict(summary=summ, artifact=str(a.artifact), fly_flags=extra, git_rev=git_rev(), argv=["sweeps/sitl_eval.py", *argv],
+    doc = dict(summary=summ, artifact=str(a.artifact), estimator=a.estimator or "stability", fly_flags=extra, git_rev=git_rev(), argv=["sweeps/sitl_eval.py", *argv],
                created=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), wall_s=time.time() - t0)
     atomic_write_json(out / "flights.json", dict(doc, flights=rows))
     atomic_write_json(out / "summary.json", doc)

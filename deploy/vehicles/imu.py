@@ -105,11 +105,11 @@ def imu_from_mavlink(msg, R_wb=None) -> ImuSample | None:
     if t == "HIGHRES_IMU":
         a = np.array([msg.xacc, msg.yacc, msg.zacc], float)
         flagged = (int(msg.fields_updated) & HIGHRES_ACCEL_BITS) == HIGHRES_ACCEL_BITS
-        return ImuSample(t_s=msg.time_usec * 1e-6, accel_frd_mps2=a, valid=bool(flagged and np.all(np.isfinite(a))),
+        return ImuSample(t_s=msg.time_usec / 1e6, accel_frd_mps2=a, valid=bool(flagged and np.all(np.isfinite(a))),
                          source=t, R_wb=R_wb)
     if t in ("SCALED_IMU", "SCALED_IMU2", "SCALED_IMU3"):
         a = np.array([msg.xacc, msg.yacc, msg.zacc], float) * (G_STANDARD / 1000.0)
-        return ImuSample(t_s=msg.time_boot_ms * 1e-3, accel_frd_mps2=a, valid=bool(np.all(np.isfinite(a))),
+        return ImuSample(t_s=msg.time_boot_ms / 1000.0, accel_frd_mps2=a, valid=bool(np.all(np.isfinite(a))),
                          source=t, R_wb=R_wb)
     return None
 

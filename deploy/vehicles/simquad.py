@@ -210,7 +210,7 @@ class SimQuad:
             raise ValueError(f"mode = {mode!r}: expected offboard, pilot or land")
         sub_dt = self.vs.sim_dt
         t_start = self.t_s
-        f_sum, fw_sum, n_acc = np.zeros(3), np.zeros(3), 0
+        f_sum, fw_sum, n_acc, contact = np.zeros(3), np.zeros(3), 0, False
         for j in range(self.vs.n_substeps):
             if self.on_ground and (not self.armed or mode == "land"):
                 break
@@ -252,14 +252,15 @@ class SimQuad:
                 r, p, _ = euler_from_quat(self.data.qpos[3:7], np)
                 self.max_tilt_seen = max(self.max_tilt_seen, float(np.hypot(r, p)))
             if self.data.qpos[2] <= self.ground_z_m:
+                contact = True
                 self._ground_contact()
             elif self.data.qpos[2] > self.ground_z_m + 0.02:
                 self.on_ground = False
             self.history.record(t_start + (j + 1) * sub_dt, self.R_wb, self.data.qpos[0:3])
         self.t_s += self.dt_s
-        if n_acc == self.vs.n_substeps and not self.on_ground:
+        if n_acc == self.vs.n_substeps and not contact:
             self.specific_force_flu, self.specific_force_world = f_sum / n_acc, fw_sum / n_acc
-        else:                       # on the ground (or touching down this tick): the ground holds it up
+        else:                       # resting on the ground (or touching it this tick): the ground holds it up
             self.specific_force_flu, self.specific_force_world = self.R_wb.T @ np.array([0.0, 0.0, G]), \
                 np.array([0.0, 0.0, G])
         if self.history.latest_t_s < self.t_s - 0.5 * sub_dt:       # the substeps were skipped (on the ground)
