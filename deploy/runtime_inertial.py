@@ -28,10 +28,10 @@ and the stability law's own oscillation is no better than hover), so after the t
 
 **Time alignment.** Accelerometer samples come once per control tick, stamped at the tick's end (SITL:
 HIGHRES_IMU ``time_usec`` = sim time); VO samples at the camera's rate, stamped at capture (the latency
-removed). Each accelerometer tick is fed to the filter once a VO frame at or after its stamp has arrived, with
-the VO height linearly interpolated between the two frames around it (invalid across a tracking loss, a frame
-gap over ``max_frame_gap_s`` or a new map). The filter thus runs one camera latency plus at most a frame
-behind; a VO map change (a new scale) restarts it. Missing accelerometer ticks enter as invalid ticks.
+removed). Each accelerometer tick is fed to the filter once two VO frames after its stamp have arrived, with
+the VO height interpolated by the cubic through the two frames around it and their neighbours (invalid across
+a tracking loss, a frame gap over ``max_frame_gap_s`` or a new map). The filter thus runs one camera latency
+plus at most two frames behind; a VO map change (a new scale) restarts it. Missing accelerometer ticks enter as invalid ticks.
 
 Every tick is in the flight log: ``d`` = the filter's relative std of λ̂, ``k`` = the excitation thrust (N),
 ``scale`` = the filter's λ̂ (errors-in-variables corrected), and the events name each phase change.
@@ -275,16 +275,29 @@ class InertialEstimator:
                                     f"starts (the scale is unobservable at hover)")]
 
     def _vo_at(self, t: float):
-        """VO height interpolated at ``t`` between the frames around it, and whether that is valid."""
+        """VO height at ``t``: the cubic through the two frames around ``t`` and one on either side (O(h⁴):
+        linear interpolation's chords cut the excitation's peaks, which biased λ̂ by +0.2..0.5 %, 1.5 σ), and
+        whether that is valid (all four frames tracking, one map, no gap over ``max_frame_gap_s``)."""
         fr = self._frames
-        for i in range(len(fr) - 1, 0, -1):
-            t1, z1, ok1, m1 = fr[i]
-            t0, z0, ok0, m0 = fr[i - 1]
+        for i in range(len(fr) - 3, 0, -1):        # pairs (i, i+1) with a neighbour on either side
+            t0, t1 = fr[i][0], fr[i + 1][0]
             if t0 <= t + 1e-9 <= t1 + 1e-9:
-                if not (ok0 and ok1 and m0 == m1) or t1 - t0 > self.cfg.max_frame_gap_s:
-                    return z1, False
-                w = 0.0 if t1 <= t0 else (t - t0) / (t1 - t0)
-                return (1.0 - w) * z0 + w * z1, True
+                pts = [fr[j] for j in (i - 1, i, i + 1, i + 2) if 0 <= j < len(fr)]
+                if len(pts) < 4:
+                    return fr[i][1], False
+                ts = [p[0] for p in pts]
+                if not all(p[2] for p in pts) or len({p[3] for p in pts}) > 1 or \
+                        max(b - a for a, b in zip(ts, ts[1:])) > self.cfg.max_frame_gap_s or min(
+                        b - a for a, b in zip(ts, ts[1:])) <= 0:
+                    return fr[i][1], False
+                z = 0.0
+                for j, (tj, zj, _, _) in enumerate(pts):            # Lagrange cubic through the four frames
+                    w = 1.0
+                    for k, (tk, _, _, _) in enumerate(pts):
+                        if k != j:
+                            w *= (t - tk) / (tj - tk)
+                    z += w * zj
+                return z, True
         return (fr[-1][1] if fr else 0.0), False
 
     def _drop_aligned(self) -> None:
@@ -294,7 +307,9 @@ class InertialEstimator:
     def _run_filter(self) -> None:
         if not self._frames:
             return
-        t_vo = self._frames[-1][0]
+        if len(self._frames) < 2:
+            return
+        t_vo = self._frames[-2][0]                 # the cubic needs a frame beyond the pair around t
         while self._imu_q and self._imu_q[0][0] <= t_vo + 1e-9:
             t, a, ok = self._imu_q.popleft()
             if self._last_imu_t is not None:
