@@ -70,6 +70,14 @@ FLIGHTS = {
                         "--sim-scene-distance-m", "4", "--seed", "14", "--autopilot", "ardupilot", "--set-params"],
                        ["--personality", "ardupilot", "--param", "MOT_THST_HOVER=0.5", "--foreign-heartbeat",
                         "--pilot-takeover-at-s", "13"]),
+    # issue 18: the inertial estimator (VO vs accelerometer, the study's scale KF, its own vertical excitation) on
+    # the default SITL (30 fps, 50 ms, realism on), and through the loopback autopilot's HIGHRES_IMU stream;
+    # scales, walls and seeds not flown by the inertial evaluation table (λ 0.5/1.3/2.7, walls 2/4/6, seed 901)
+    "inertial_lam1.6_d3": (["--vehicle", "sim", "--sim-scale", "1.6", "--sim-scene-distance-m", "3.0", "--seed", "41",
+                            *PIPELINE, "--estimator", "inertial"], None),
+    "mav_inertial_lam0.8_d5": (["--vehicle", "mavlink", "--lockstep", "--camera", "sim", "--sim-scale", "0.8",
+                                "--sim-scene-distance-m", "5.0", "--seed", "42", "--set-params", "--estimator",
+                                "inertial"], PX4_LOSS),
     # refused at preflight: ArduPilot without GUID_OPTIONS bit 3 (and no --set-params)
     "ardupilot_no_thrust_option": (["--vehicle", "mavlink", "--lockstep", "--camera", "sim", "--seed", "15",
                                     "--autopilot", "ardupilot"],

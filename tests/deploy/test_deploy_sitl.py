@@ -114,3 +114,41 @@ def test_pipeline_artifact_far_wall(flights):
     """6.5 m with the rolling shutter on: the VO's compensation (gyro + filter velocity) keeps the horizontal
     hold's pitch rate out of the depth (it read λ 25-35 % low there without it)."""
     _check_pipeline_estimate(_ok(flights.get("pipe_lam1.4_d6.5")))
+
+
+def _check_inertial(s):
+    """Issue 18: the inertial estimator's flight. The tolerance is the filter's own: 3 of its reported
+    standard deviations at the estimate (which must itself be below its 5 % convergence criterion)."""
+    assert s["estimator"] == "inertial" and s["estimated"], (s.get("inertial"), s["events"])
+    i = s["inertial"]
+    assert s["failsafes"] == [], s["failsafes"]
+    assert abs(s["scale_true"] / s["scale_requested"] - 1.0) <= 0.02, (s["scale_true"], s["scale_requested"])
+    sd = i["kf_rel_sd_at_estimate"]
+    assert 0 < sd < i["config"]["tol"]
+    assert abs(s["scale_est"] / s["scale_true"] - 1.0) <= 3.0 * sd, (s["scale_est"], s["scale_true"], sd)
+    assert i["windows"] >= i["config"]["min_windows"] and i["excitation_vo2"] >= i["required_excitation_vo2"]
+    assert i["imu_source"] == "HIGHRES_IMU" and i["imu_invalid"] == 0 and i["imu_missing_ticks"] == 0
+    assert s["t_est_s"] <= i["config"]["timeout_s"]
+    names = [e["name"] for e in s["events"]]
+    assert names.index("inertial_excite") < names.index("inertial_estimate")
+    assert s["rtf_hover_rmse_m"] <= 0.05
+    assert s["landed"] and s["ended_by"] == "plan_complete"
+
+
+def test_sitl_inertial_estimator_flight(flights):
+    s = _ok(flights.get("inertial_lam1.6_d3"))
+    _check_inertial(s)
+    amp_n = s["inertial"]["accel_amp_mps2"] * 0.42               # the excitation's thrust amplitude (ardrone 0.42 kg)
+    log = read_log(flights.get("inertial_lam1.6_d3")["log"])
+    adapt = log["flight_mode"] == "adapt"
+    # every tick of the estimate is logged: the filter's relative std (d), the excitation thrust (k), its λ̂
+    assert adapt.sum() > 500 and np.isfinite(log["k"][adapt]).all()
+    assert amp_n * 0.98 <= np.nanmax(np.abs(log["k"][adapt])) <= amp_n + 1e-6
+    assert np.nanmin(log["d"][adapt]) < 0.05
+
+
+def test_mavlink_inertial_estimator_flight_reads_highres_imu(flights):
+    res = flights.get("mav_inertial_lam0.8_d5")
+    _check_inertial(_ok(res))
+    assert res["autopilot"]["landed"] and res["autopilot"]["offboard_losses"] == 0
+
