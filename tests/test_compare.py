@@ -24,6 +24,37 @@ def test_law_outputs_equal_the_plain_rollout_on_the_same_episodes():
     np.testing.assert_allclose(res["stability_t_est_s"], ref["t_est_s"], rtol=1e-5)
 
 
+def test_delay_aware_law_flies_each_episodes_alpha_as_monte_carlo_does():
+    """The shipped envelope law is delay-aware (α(N)): the harness's stability row must equal sweeps/monte_carlo.py's
+    evaluation of the same episodes with the same table (issue 18: the comparison's default law)."""
+    from diffscale import montecarlo
+    tab = [30.0 - 2.0 * n for n in range(12)]
+    res = compare.evaluate(SC, LAW, SENS, ES, episodes=4, seed=5, excitation="oscillation", chunk_size=4,
+                           alpha_by_delay=tab)
+    ref = montecarlo.evaluate(SC, LAW, 4, 5, alpha_by_delay=tab)
+    np.testing.assert_array_equal(res["stability_estimated"], ref["estimated"])
+    np.testing.assert_allclose(res["stability_scale_est"], ref["scale_est"], rtol=1e-5)
+    lp = compare.episode_law_params(LAW, np.array([3, 0, 7]), tab)
+    np.testing.assert_allclose(lp.alpha, [24.0, 30.0, 16.0])
+    np.testing.assert_allclose(lp.d_thr, [LAW.d_thr] * 3)
+    with pytest.raises(ConfigError, match="delay_steps up to 12"):
+        compare.episode_law_params(LAW, np.array([12]), tab)
+
+
+def test_comparison_defaults_to_the_shipped_envelope_law():
+    import importlib.util
+    from pathlib import Path
+    from diffscale import montecarlo
+    root = Path(__file__).resolve().parents[1]
+    spec = importlib.util.spec_from_file_location("compare_estimators", root / "sweeps" / "compare_estimators.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    assert mod.ENVELOPE_LAW == root / "deploy" / "calibration" / "envelope_tuned_params.json"
+    heldout = load_scenarios(root / "sweeps" / "scenarios" / "sensors_heldout.toml")
+    law, info = montecarlo.resolve_law(str(mod.ENVELOPE_LAW), heldout, 7)
+    assert len(info["alpha_by_delay"]) > heldout.delay_steps[1]      # every held-out delay has its α
+
+
 def test_kf_converges_with_the_maneuver_and_not_at_hover():
     man = compare.evaluate(SC, LAW, SENS, ES, episodes=8, seed=1, excitation="maneuver", chunk_size=8)
     hov = compare.evaluate(SC, LAW, SENS, ES, episodes=8, seed=1, excitation="hover", chunk_size=8)
