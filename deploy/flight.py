@@ -326,7 +326,8 @@ class Flight:
                 self._set_mode(self._mode_before_hold)
             if self._rtf_hover_end is not None and self.mode in ("rtf", "waypoint"):
                 self._update_waypoint(st.t_s)
-            if self.cfg.send_vision and self.est.in_rtf and vo_ok and self.feed.new:     # once per frame, at capture
+            if (self.cfg.send_vision and self.est.in_rtf and vo_ok and self.feed.new      # once per frame, at capture
+                    and getattr(self.est, "vision_ok", True)):     # a plug-in without a metric scale sends none
                 hold = self.est.rtf_hold_vo()
                 sigma = 0.02 + VISION_REL_SIGMA * self.est.scale * float(np.linalg.norm(s.pos - hold))
                 self.vehicle.send_vision(s.t_s, self.est.scale * s.pos, self.est.scale * s.vel, self.feed.att.at(s.t_s),

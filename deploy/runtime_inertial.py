@@ -193,6 +193,11 @@ class InertialEstimator:
         return self.phase_name == "done"
 
     @property
+    def vision_ok(self) -> bool:
+        """Scaled VO may go to the autopilot's EKF (``--send-vision``) only with an estimate: never after a failure."""
+        return self.phase_name == "done"
+
+    @property
     def scale(self) -> float:
         """λ̂ after the estimate; while estimating, the filter's λ̂ once its relative std is below 30 %, else
         1 (VO units read as metres: the safety monitor's oscillation guard)."""

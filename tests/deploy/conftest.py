@@ -78,6 +78,10 @@ FLIGHTS = {
     "mav_inertial_lam0.8_d5": (["--vehicle", "mavlink", "--lockstep", "--camera", "sim", "--sim-scale", "0.8",
                                 "--sim-scene-distance-m", "5.0", "--seed", "42", "--set-params", "--estimator",
                                 "inertial"], PX4_LOSS),
+    # the inertial estimator with a 0.01 m/s² excitation and a 10 s timeout: "not enough excitation", hold, land
+    "inertial_not_excited": (["--vehicle", "sim", "--sim-scale", "1.2", "--sim-scene-distance-m", "4.0", "--seed", "43",
+                              *PIPELINE, "--estimator", "inertial", "--inertial-accel-mps2", "0.01",
+                              "--inertial-timeout-s", "10", "--send-vision"], None),
     # refused at preflight: ArduPilot without GUID_OPTIONS bit 3 (and no --set-params)
     "ardupilot_no_thrust_option": (["--vehicle", "mavlink", "--lockstep", "--camera", "sim", "--seed", "15",
                                     "--autopilot", "ardupilot"],

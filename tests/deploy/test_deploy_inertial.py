@@ -88,7 +88,7 @@ def test_estimate_lands_within_its_own_std_and_hands_over_to_rtf():
     for seed in range(10):
         lam = [0.4, 1.3, 3.5][seed % 3]
         est, cmds, events = fly(Plant(lam, seed=seed), seconds=30.0)
-        assert est.estimated and est.phase == L.DONE, (seed, est.failure)
+        assert est.estimated and est.phase == L.DONE and est.vision_ok, (seed, est.failure)
         names = [e[0] for e in events]
         assert names[:2] == ["inertial_excite", "inertial_estimate"]
         sd = est.rel_sd_at_estimate
@@ -112,6 +112,7 @@ def test_no_excitation_means_no_estimate_hold_and_land():
     cfg = InertialConfig(timeout_s=12.0)
     est, cmds, events = fly(Plant(1.3, seed=3, respond=False), cfg, seconds=20.0, stop_when_done=False)
     assert est.phase_name == "failed" and not est.estimated and est.in_rtf and est.phase == L.FAILED
+    assert not est.vision_ok                                  # no scaled VO to the autopilot's EKF without a scale
     assert [e[0] for e in events][-1] == "not_enough_excitation"
     assert "not enough excitation" in est.failure
     i = next(k for k, c in enumerate(cmds) if c.phase == L.FAILED)

@@ -152,3 +152,20 @@ def test_mavlink_inertial_estimator_flight_reads_highres_imu(flights):
     _check_inertial(_ok(res))
     assert res["autopilot"]["landed"] and res["autopilot"]["offboard_losses"] == 0
 
+
+def test_sitl_inertial_estimator_without_enough_excitation_holds_and_lands(flights):
+    """0.01 m/s² of excitation cannot make the scale observable in 7 s: the estimator says so, stops exciting,
+    claims no scale (so --send-vision sends nothing: InertialEstimator.vision_ok), and the flight lands."""
+    res = flights.get("inertial_not_excited")
+    s = _ok(res)
+    assert s["estimator"] == "inertial" and not s["estimated"] and s["scale_est"] is None
+    assert s["inertial"]["failure"].startswith("not enough excitation")
+    assert s["inertial"]["excitation_vo2"] < s["inertial"]["required_excitation_vo2"]
+    names = [e["name"] for e in s["events"]]
+    assert "not_enough_excitation" in names and "inertial_estimate" not in names
+    assert [f["name"] for f in s["failsafes"]] == ["estimate_failed"]
+    assert s["landed"]
+    log = read_log(res["log"])
+    after = log["t_s"] >= s["t_takeover_s"] + s["inertial"]["config"]["timeout_s"] + 0.05
+    assert after.sum() > 50 and (np.nan_to_num(log["k"][after]) == 0.0).all()     # no excitation after the failure
+
