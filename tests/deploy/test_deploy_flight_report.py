@@ -54,6 +54,6 @@ def test_flight_summary_keys_are_documented(flights):
     ref = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(ref)
     documented = set(ref.readme_names("flight summary.json"))
-    for name in ("sitl_lam1.1_d4.5", "mav_lam2_d5.5"):
+    for name in ("sitl_lam1.1_d4.5", "mav_lam2_d5.5", "inertial_lam1.6_d3"):
         keys = set(flights.get(name)["summary"])
         assert keys <= documented, sorted(keys - documented)
