@@ -1,6 +1,6 @@
 """Tune the estimator law's D_thr, P, α (and K0, decrease rate) by gradient descent through MJX rollouts.
 
-    python sweeps/tune_thresholds.py [--scenarios FILE.toml] [--episodes N] [--iterations K] [--seed S]
+    python sweeps/tune_thresholds.py [--scenarios FILE.toml|nominal] [--episodes N] [--iterations K] [--seed S]
                                      [--out DIR] [--resume] [--overwrite] [--allow-code-change]
                                      [--preset cpu|gpu] [--alpha-model constant|delay]
                                      [--coordinator HOST:PORT --num-processes N --process-id I]
@@ -13,7 +13,9 @@ with the delay model, the tuned multiplier is ``alpha_factor`` and α(N) = alpha
 ``DIR/state/`` holds the
 checkpoints that ``--resume`` continues from. ``DIR`` belongs to one run (``diffscale.outputs``): a second
 writer, a folder of another run, or ``--resume`` after a code change is refused before anything is written
-(exit 2, one ``error:`` line); ``--overwrite`` moves the old run aside. The embedded default (``--preset cpu``) finishes in about
+(exit 2, one ``error:`` line); ``--overwrite`` moves the old run aside. The default distribution is the flight
+envelope ``sweeps/scenarios/envelope.toml`` (λ 0.2–8, 2–8 ticks, walls 1.5–10 m, VO noise 0.01–0.05 m/s at 2 m,
+wind, gusts, tracking losses) with its ``[law]`` structure. The default (``--preset cpu``) finishes in about
 15 minutes on a 2-core CPU; ``--preset gpu`` runs thousands of episodes on one GPU. Several processes
 (hosts) run one job with the same arguments and their own ``--process-id`` (``diffscale.distributed``): the
 hard-law evaluations are sharded over every process's devices and process 0 alone writes ``DIR``.
@@ -26,10 +28,18 @@ import sys
 from pathlib import Path
 
 
+#: the main job's default distribution: a realistic flight envelope (issue 13), so the shipped law holds outside one
+#: vehicle's fixtures; ``--scenarios nominal`` is the narrower built-in ScenarioConfig()
+ENVELOPE = Path(__file__).resolve().parent / "scenarios" / "envelope.toml"
+NOMINAL = "nominal"
+
+
 def parse_args(argv):
     from diffscale import cli
     p = cli.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--scenarios", help="scenario TOML (default: the embedded default distribution)")
+    p.add_argument("--scenarios", help="scenario TOML (default: the flight envelope sweeps/scenarios/envelope.toml "
+                                       "with its [law]; 'nominal': the narrower built-in distribution, "
+                                       "diffscale.config.ScenarioConfig())")
     p.add_argument("--law", help="base law parameters (JSON/TOML; structural W, n, timeout... come from here); "
                                  "default: the [law] table of --scenarios, else LawConfig's defaults")
     p.add_argument("--preset", choices=("cpu", "gpu"), default="cpu",
@@ -92,9 +102,10 @@ def main(argv=None) -> int:
     try:
         if cluster is None:                # several processes: process 0's claim checks it, for every process
             outputs.check_writable(a.out)
-        scenario = config.load_scenarios(a.scenarios)
+        scen_file = None if a.scenarios == NOMINAL else (a.scenarios or str(ENVELOPE))
+        scenario = config.load_scenarios(scen_file)
         # base law: --law, else the scenario file's [law] table (a vehicle profile's law structure), else defaults
-        base = config.load_law(a.law) if a.law else (config.load_profile_law(a.scenarios) or config.LawConfig())
+        base = config.load_law(a.law) if a.law else (config.load_profile_law(scen_file) or config.LawConfig())
         over = {k: v for k, v in (("episodes", a.episodes), ("iterations", a.iterations),
                                    ("test_episodes", a.test_episodes), ("val_episodes", a.val_episodes),
                                    ("alpha_model", a.alpha_model), ("surrogate_mode", a.mode),

@@ -146,7 +146,8 @@ def _tune_cfg(seed: int) -> dict:
     """The inputs tune_thresholds.py resolves for its defaults and ``--seed``."""
     import dataclasses
     tc = dataclasses.replace(tune.PRESETS["cpu"], seed=seed)
-    return {"scenarios": config.ScenarioConfig().to_dict(), "law_base": config.to_dict(config.LawConfig()),
+    env = _script("tune_thresholds").ENVELOPE          # the default distribution and its [law]
+    return {"scenarios": config.load_scenarios(env).to_dict(), "law_base": config.to_dict(config.load_profile_law(env)),
             "tune": tc.to_dict()}
 
 
