@@ -1,0 +1,96 @@
+"""What defines a tuning run: :class:`TuneConfig` (validated on construction), its :data:`PRESETS` and the
+disjoint episode streams' seeds (:func:`seeds`)."""
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+
+from ..config import PAPER_TUNABLE, TUNABLE
+from ..montecarlo import CALIBRATION_SEED_OFFSET
+from .objectives import ObjectiveWeights
+
+SEED_MAX = 2 ** 31 - 1               # seeds(): seed * 10_007 + offsets stays a valid PRNG seed
+
+
+@dataclass(frozen=True)
+class TuneConfig:
+    """Everything that defines a tuning run (saved in ``config.json``)."""
+    seed: int = 0
+    episodes: int = 48                 # training episodes per gradient iteration
+    iterations: int = 24                # 24 x 48: make demo ~4 min on 2 CPU cores (README); 16 left the median at 5.2 %
+    train_duration_s: float = 25.0     # training episodes (the law's timeout there = this)
+    eval_duration_s: float = 35.0      # validation/test episodes (hard law); no estimate by then = failure
+    val_episodes: int = 128            # = eval_chunk: validation and test share one compiled shape
+    test_episodes: int = 1024
+    calibration_episodes: int = 256    # the paper's α regression batch
+    eval_chunk: int = 128              # episodes per compiled hard-evaluation call
+    tuned: tuple = PAPER_TUNABLE        # TUNABLE: also the noise floor's κ (sweeps/tune_thresholds.py --detector floor)
+    alpha_model: str = "delay"         # α(N) = alpha_factor α_0(N) (alpha_table), or "constant" (the paper's)
+    ship: str = "best_validation"      # which tuned law tuned_params.json carries (select_method)
+    surrogate_mode: str = "soft"       # or "st"
+    temp_start: float = 0.1
+    temp_end: float = 0.02
+    lr: float = 0.1                    # adam, in log-parameter units
+    warmup_iterations: int = 2
+    clip_norm: float = 1.0
+    val_every: int = 4
+    patience: int = 3                  # validation checks without improvement before stopping
+    checkpoint_every: int = 2
+    remat_ticks: int = 250             # ticks per jax.checkpoint chunk
+    cma_sigma: float = 0.3
+    cma_popsize: int = 8
+    baseline_episodes: int = 12        # episodes per candidate for random search / CMA-ES
+    rs_box: float = 1.4                # random search: θ0 ± rs_box (log units, ×/÷ 4)
+    baselines: tuple = ("paper", "random", "cma")
+    compare_alpha_models: bool = True  # α(N) vs constant α on a wide-delay distribution
+    calibrate: bool = True             # per-delay α(N) and noise_bias_gain calibrated after each search
+    compare_delay_steps: tuple = (0, 12)
+    compare_episodes: int = 128
+    weights: ObjectiveWeights = field(default_factory=ObjectiveWeights)
+
+    def __post_init__(self):
+        bad = [k for k in self.tuned if k not in TUNABLE]
+        if bad or not self.tuned:
+            raise ValueError(f"tuned = {self.tuned!r}: expected a non-empty subset of {TUNABLE}")
+        if self.alpha_model not in ("constant", "delay"):
+            raise ValueError(f"alpha_model = {self.alpha_model!r}: expected 'constant' or 'delay'")
+        if self.surrogate_mode not in ("soft", "st"):
+            raise ValueError(f"surrogate_mode = {self.surrogate_mode!r}: expected 'soft' or 'st'")
+        if self.ship not in ("best_validation", "gradient"):
+            raise ValueError(f"ship = {self.ship!r}: expected 'best_validation' or 'gradient'")
+        for k in ("episodes", "iterations", "val_episodes", "test_episodes", "calibration_episodes",
+                  "eval_chunk", "val_every", "checkpoint_every", "remat_ticks", "cma_popsize",
+                  "baseline_episodes"):
+            if int(getattr(self, k)) < 1:
+                raise ValueError(f"{k} = {getattr(self, k)!r}: expected >= 1")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or not 0 <= self.seed <= SEED_MAX:
+            raise ValueError(f"seed = {self.seed!r}: expected an integer 0..{SEED_MAX}")
+        for k in ("train_duration_s", "eval_duration_s", "temp_start", "temp_end", "lr", "clip_norm", "cma_sigma",
+                  "rs_box"):
+            v = getattr(self, k)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
+                raise ValueError(f"{k} = {v!r}: expected a finite number > 0")
+
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["tuned"], d["baselines"] = list(self.tuned), list(self.baselines)
+        d["compare_delay_steps"] = list(self.compare_delay_steps)
+        return d
+
+
+PRESETS = {
+    # fits <= 15 min on a 2-core CPU (measured; see README)
+    "cpu": TuneConfig(),
+    # one H100: thousands of episodes
+    "gpu": TuneConfig(episodes=1024, iterations=30, train_duration_s=30.0, eval_duration_s=45.0, val_episodes=1024,
+                      test_episodes=4096, calibration_episodes=1024, eval_chunk=1024, baseline_episodes=128,
+                      cma_popsize=8, val_every=5, patience=3, checkpoint_every=5, compare_episodes=1024,
+                      remat_ticks=300),
+}
+
+
+def seeds(seed: int) -> dict:
+    """Disjoint episode streams of one run."""
+    return {"train": seed * 10_007 + 101, "val": seed * 10_007 + 202, "test": seed * 10_007 + 303,
+            "baseline": seed * 10_007 + 404, "calibration": seed + CALIBRATION_SEED_OFFSET}

@@ -1,0 +1,205 @@
+"""The whole tuning job (:func:`run`): the stages in order, timed per phase, and the run folder's outputs."""
+from __future__ import annotations
+
+import contextlib
+import time
+from typing import Callable
+
+import numpy as np
+
+from .. import io as dio
+from .. import outputs
+from ..config import LawConfig, ScenarioConfig, to_dict
+from ..montecarlo import abs_errors_with_failures, bootstrap_median
+from ..params import write_tuned
+from .calibration import calibrate_stage
+from .checkpoints import Stages
+from .config import TuneConfig
+from .evaluation import alpha_model_stage, test_stage
+from .methods import cma_stage, gradient_stage, paper_stage, random_stage
+from .results import _alpha_cmp_summary, band_summary, make_tuned_params, method_summary, select_method
+from .runner import Runner
+from .space import Space, calibrated_space
+
+
+class PhaseClock:
+    """Wall time and rollout episodes per phase of a tuning run (``timings.json``'s ``phases``): where a
+    user waits, and whether each phase keeps the device busy (episodes/s)."""
+
+    def __init__(self, runner: "Runner"):
+        self.runner, self.rows = runner, {}
+
+    @contextlib.contextmanager
+    def __call__(self, name: str):
+        t0, n0 = time.perf_counter(), sum(self.runner.rollout_episodes.values())
+        try:
+            yield
+        finally:
+            row = self.rows.setdefault(name, {"wall_s": 0.0, "episodes": 0})
+            row["wall_s"] += time.perf_counter() - t0
+            row["episodes"] += sum(self.runner.rollout_episodes.values()) - n0
+            row["episodes_per_s"] = row["episodes"] / row["wall_s"] if row["wall_s"] > 0 else float("nan")
+
+
+def run(scenario: ScenarioConfig, tc: TuneConfig, out, *, base: LawConfig | None = None, resume: bool = False,
+        overwrite: bool = False, allow_code_change: bool = False, argv=None, progress: bool = True,
+        stop_after: int | None = None, log: Callable[[str], None] = print, report: bool = True) -> dict:
+    """The whole tuning job; writes ``out/`` (see ``sweeps/tune_thresholds.py``). Returns the results.
+
+    ``out`` is claimed first (:func:`diffscale.outputs.claim`): a folder another process writes, or one
+    holding another run, is refused before anything is written; ``resume`` continues the run of the same
+    configuration and code in it (``allow_code_change``: also after a code change); ``overwrite`` moves
+    what the folder holds aside.
+
+    Several processes (:mod:`diffscale.distributed`): every process runs the whole job on the same inputs,
+    the hard-law batches sharded over all their devices (the gradient is computed on each process's own);
+    process 0 owns ``out``, the others work in a scratch copy of its ``state/`` and write no report."""
+    from .. import distributed
+    base = base or LawConfig()
+    cfg = {"scenarios": scenario.to_dict(), "law_base": to_dict(base), "tune": tc.to_dict()}
+    with distributed.claim(out, "tune", cfg, mirror="state", resume=resume, overwrite=overwrite,
+                           allow_code_change=allow_code_change, argv=argv) as rf:
+        return _run(scenario, tc, rf, base, cfg, resume=resume, argv=argv, progress=progress,
+                    stop_after=stop_after, log=log, report=report and distributed.is_writer())
+
+
+def _run(scenario: ScenarioConfig, tc: TuneConfig, rf: "outputs.RunFolder", base: LawConfig, cfg: dict, *,
+         resume: bool, argv, progress: bool, stop_after: int | None, log: Callable[[str], None],
+         report: bool) -> dict:
+    t_start = time.perf_counter()
+    out = rf.path
+    prov = dio.write_resolved_config(out, cfg, argv, run=rf)
+    stages = Stages(out, resume, rf.run_key)
+    r = Runner(scenario, base, tc)
+    stamps = {}
+    phase = PhaseClock(r)
+
+    log("[1/6] paper defaults: alpha calibration (zero-intercept regression)")
+    with phase("paper"):
+        paper = paper_stage(r, stages)
+    log(f"      alpha_fit = {paper['alpha_fit']:.3f}, R^2 = {paper['r2_zero_intercept']:.3f}")
+    theta0 = paper["theta"]
+    log(f"[2/6] gradient descent ({tc.surrogate_mode}, alpha model {tc.alpha_model}): "
+        f"{tc.iterations} x {tc.episodes} episodes of {tc.train_duration_s:g} s")
+    with phase("gradient"):
+        grad = gradient_stage(r, stages, theta0, progress=progress, stop_after=stop_after, log=log)
+    stamps["tuned_params_s"] = time.perf_counter() - t_start
+    budget = int(grad["budget_episodes"])
+    res = {"paper": paper, "gradient": grad}
+    if "random" in tc.baselines:
+        log(f"[3/6] random search, {budget} episodes")
+        with phase("random"):
+            res["random"] = random_stage(r, stages, theta0, budget)
+    if "cma" in tc.baselines:
+        log(f"[4/6] CMA-ES, {budget} episodes")
+        with phase("cma"):
+            res["cma"] = cma_stage(r, stages, theta0, budget)
+    spaces = {k: r.space for k in res}
+    if tc.calibrate:
+        log(f"      calibration of alpha(N) and noise_bias_gain on {tc.calibration_episodes} episodes per method")
+        for name in ("gradient", "random", "cma"):
+            if name in res:
+                with phase("calibration"):
+                    cal = calibrate_stage(r, stages, name, res[name]["theta"])
+                spaces[name], res[name]["theta"] = calibrated_space(r.space, res[name]["theta"], cal)
+                res[name]["val_uncalibrated"], res[name]["val"] = res[name]["val"], cal["val"]
+                res[name]["calibration"] = cal
+    log(f"[5/6] hard-law test on {tc.test_episodes} held-out episodes")
+    paper_space = Space(base=paper["law"], names=("d_thr",), alpha_model="constant", table=(),
+                        n_nominal=r.space.n_nominal)
+    with phase("test"):
+        tests = {"paper": test_stage(r, stages, "paper", paper_space.theta0(paper["law"]), paper_space)}
+    spaces["paper"] = paper_space
+    if r.space.alpha_model == "delay":   # separates the α model's share of the gain from the tuning's
+        pd_space, pd_theta = r.space.without("noise_floor_gain", paper["theta"])   # the paper's detector: κ = 0
+        with phase("test"):
+            tests["paper_delay"] = test_stage(r, stages, "paper_delay", pd_theta, pd_space)
+        res["paper_delay"] = {"theta": pd_theta, "val": float("nan"), "budget_episodes": tc.calibration_episodes}
+        spaces["paper_delay"] = pd_space
+    for name in ("random", "cma", "gradient"):
+        if name in res:
+            with phase("test"):
+                tests[name] = test_stage(r, stages, name, res[name]["theta"], spaces[name])
+    t_sum = time.perf_counter()
+    summaries = {k: method_summary(r, m) for k, m in tests.items()}
+    errs = {k: abs_errors_with_failures(m) for k, m in tests.items()}
+    for k, s in summaries.items():
+        # paired bootstrap over the same test episodes: is a method's median |error| really different?
+        s["median_abs_scale_error_ci95"] = bootstrap_median(errs[k], seed=tc.seed)
+        if k != "gradient" and "gradient" in errs:
+            s["gradient_minus_this_median_ci95"] = bootstrap_median(errs["gradient"], errs[k], seed=tc.seed)
+        s.update(band_summary(scenario, tests[k], seed=tc.seed))
+        s["budget_episodes"] = res[k]["budget_episodes"] if k not in ("paper", "paper_delay") else \
+            tc.calibration_episodes
+        s["params"] = (paper_space.natural(paper_space.theta0(paper["law"])) | {"alpha": paper["alpha_fit"]}
+                       if k == "paper" else spaces[k].natural(res[k]["theta"]))
+        if k not in ("paper", "paper_delay"):
+            s["val_objective"] = res[k]["val"]
+    t_sum_wall = time.perf_counter() - t_sum      # summaries + bootstrap intervals (host work)
+    alpha_cmp = None
+    if tc.compare_alpha_models:
+        log(f"[6/6] alpha model comparison on delay_steps = {list(tc.compare_delay_steps)}")
+        with phase("alpha_models"):
+            alpha_cmp = alpha_model_stage(r, stages, r.space.law_config(grad["theta"]))
+    wall = time.perf_counter() - t_start
+    n_ep = r.rollout_episodes
+    timings = {"wall_s": wall, "wall_to_tuned_params_s": stamps["tuned_params_s"],
+               "gradient_wall_s": grad["wall_s"],
+               "episodes_simulated_this_process": dict(n_ep),
+               "episodes_per_s": (n_ep["train"] + n_ep["eval"]) / wall if wall > 0 else float("nan"),
+               "phases": phase.rows, "summaries_wall_s": t_sum_wall,
+               "resumed": bool(resume), "devices": _devices(), "peak_device_bytes": _peak_bytes()}
+    prev = stages.get("timings")
+    if prev is not None:        # a resumed run that had already finished: keep the original timings
+        timings = prev
+    stages.put("timings", timings)
+    # outputs
+    ship, vals = select_method(res, tc.ship)
+    if ship != "gradient":
+        log(f"shipping {ship}: its validation objective {vals[ship]:.4g} is below the gradient's "
+            f"{vals['gradient']:.4g} (--ship {tc.ship})")
+    metrics = {k: v for k, v in summaries[ship].items()}
+    paper_med = summaries["paper"]["median_abs_scale_error"]
+    metrics["reduction_vs_paper"] = 1.0 - metrics["median_abs_scale_error"] / paper_med if paper_med else None
+    metrics["test_episodes"] = tc.test_episodes
+    metrics["selected_by"] = tc.ship
+    metrics["validation_objectives"] = vals
+    write_tuned(out / "tuned_params.json", make_tuned_params(scenario, spaces[ship], res[ship]["theta"], metrics,
+                                                             prov, method=ship, objective="see diffscale.tune"))
+    for k in ("random", "cma"):
+        if k in res:
+            write_tuned(out / f"params_{k}.json", make_tuned_params(scenario, spaces[k], res[k]["theta"],
+                                                                    summaries[k], prov, method=k))
+    write_tuned(out / "params_paper.json", make_tuned_params(scenario, paper_space,
+                                                             paper_space.theta0(paper["law"]), summaries["paper"],
+                                                             prov, method="paper"))
+    hist = grad["history"]
+    if hist:
+        dio.write_csv_atomic(out / "history.csv", {k: np.array([h[k] for h in hist]) for k in hist[0]})
+    for k, m in tests.items():
+        dio.write_csv_atomic(out / f"test_episodes_{k}.csv", {kk: np.asarray(v) for kk, v in m.items()})
+    summary = {"methods": summaries, "timings": timings,
+               "alpha_models": None if alpha_cmp is None else _alpha_cmp_summary(alpha_cmp)}
+    dio.write_json_atomic(out / "summary.json", summary)
+    dio.write_json_atomic(out / "timings.json", timings)
+    result = {"res": res, "tests": tests, "summaries": summaries, "alpha_models": alpha_cmp, "timings": timings,
+              "ship": ship,
+              "space": r.space, "config": cfg, "provenance": prov}
+    if report:
+        from ..tune_report import write_report
+        write_report(out, result)
+    return result
+
+
+def _peak_bytes():
+    """Peak bytes in use on device 0 (GPU backends report it; None on CPU)."""
+    import jax
+    try:
+        return (jax.local_devices()[0].memory_stats() or {}).get("peak_bytes_in_use")
+    except Exception:  # noqa: BLE001 - backends without memory stats
+        return None
+
+
+def _devices() -> list[str]:
+    import jax
+    return [str(d.device_kind) for d in jax.local_devices()]

@@ -1,0 +1,80 @@
+"""The tuning objective ``J`` (package docstring): its weights, on hard-law metrics (:func:`hard_objective`)
+and on the smooth surrogate, differentiable in θ (:func:`soft_objective_fn`)."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from .. import law as L
+from ..montecarlo import valid_estimates
+
+if TYPE_CHECKING:
+    from .space import Space
+
+
+@dataclass(frozen=True)
+class ObjectiveWeights:
+    """Weights of the objective (module docstring)."""
+    err_cap: float = 1.0       # c_e: a log error beyond e^1 counts as e^1
+    failure: float = 1.0       # w_f
+    time: float = 0.005        # w_t (per t_est / t_max)
+    amp: float = 0.005         # w_a
+    amp_ref_m: float = 0.05    # A_ref
+
+
+def hard_objective(m: dict, w: ObjectiveWeights, t_max_s: float) -> tuple[float, dict]:
+    """The objective on hard-law metrics (``rollout.run_batch`` output). Returns (J, parts)."""
+    est = valid_estimates(m)
+    le2 = np.where(est, np.minimum(np.log(np.where(est, m["scale_error"] + 1.0, 1.0)) ** 2, w.err_cap), 0.0)
+    t = np.where(est, np.nan_to_num(m["t_est_s"], nan=t_max_s), t_max_s)
+    amp = np.nan_to_num(m["peak_amp_m"], nan=1.0)
+    parts = {"err": float(np.mean(le2)), "fail": float(np.mean(~est)), "time": float(np.mean(t / t_max_s)),
+             "amp": float(np.mean(amp / w.amp_ref_m))}
+    j = parts["err"] + w.failure * parts["fail"] + w.time * parts["time"] + w.amp * parts["amp"]
+    return float(j), parts
+
+
+def _soft_episode(env, ep, lp, temp, remat_ticks: int):
+    """One surrogate episode with time-chunked rematerialization; returns smooth outputs."""
+    import jax
+    import jax.numpy as jnp
+    from .. import rollout
+    s = rollout.env_init(env, ep, lp)
+    s = s._replace(law=s.law._replace(temp=jnp.asarray(temp, s.law.temp.dtype)))
+
+    def chunk(s, ep, lp, length):
+        body = lambda s, _: (rollout.env_step(env, ep, lp, s)[0], None)
+        return jax.lax.scan(body, s, None, length=length)[0]
+
+    n_out, rem = divmod(env.n_steps, remat_ticks)
+    full = jax.checkpoint(lambda s, ep, lp: chunk(s, ep, lp, remat_ticks))
+    if n_out:
+        s = jax.lax.scan(lambda s, _: (full(s, ep, lp), None), s, None, length=n_out)[0]
+    if rem:
+        s = jax.checkpoint(lambda s, ep, lp: chunk(s, ep, lp, rem))(s, ep, lp)
+    ls = s.law
+    finite = jnp.all(jnp.isfinite(s.qpos)) & jnp.isfinite(ls.k)
+    k_cr = L.critical_gain(env.ls, ls.k_up, ls.k_down)
+    return dict(est_per_scale=L.scale_estimate(lp, env.ls, ls, k_cr, jnp) / ep.scale, t_est=ls.t_est_s, done=(ls.phase == L.DONE) & ~s.met.crashed & finite,
+                peak=s.met.peak_amp, w_done=ls.w_done)
+
+
+def soft_objective_fn(env, space: Space, w: ObjectiveWeights, t_max_s: float, remat_ticks: int):
+    """``f(θ, ep, temp) -> (J_soft, aux)``, differentiable in θ (not jitted)."""
+    import jax
+    import jax.numpy as jnp
+
+    def f(theta, ep, temp):
+        lp = space.law_params(theta, ep.delay_steps, jnp)
+        out = jax.vmap(lambda e, p: _soft_episode(env, e, p, temp, remat_ticks))(ep, lp)
+        est = out["done"]
+        ratio = jnp.where(est, out["est_per_scale"], 1.0)
+        le2 = jnp.where(est, jnp.minimum(jnp.log(jnp.maximum(ratio, 1e-6)) ** 2, w.err_cap), 0.0)
+        t = jnp.where(est & jnp.isfinite(out["t_est"]), out["t_est"], t_max_s)
+        fail = 1.0 - est.astype(le2.dtype)
+        j = (jnp.mean(le2) + w.failure * jnp.mean(fail) + w.time * jnp.mean(t / t_max_s)
+             + w.amp * jnp.mean(out["peak"] / w.amp_ref_m))
+        return j, {"err": jnp.mean(le2), "fail": jnp.mean(fail)}
+    return f

@@ -1,0 +1,84 @@
+"""One tuning run's simulation: scenario, environments, cached episode sets, hard-law evaluations and the
+jitted gradient of the soft objective (:class:`Runner`)."""
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import numpy as np
+
+from .. import law as L
+from ..config import LawConfig, ScenarioConfig
+from .config import TuneConfig, seeds
+from .objectives import hard_objective, soft_objective_fn
+from .space import make_space
+
+
+class Runner:
+    """Holds the scenario, environments and cached episode sets of one tuning run."""
+
+    def __init__(self, scenario: ScenarioConfig, base: LawConfig, tc: TuneConfig):
+        from .. import rollout
+        from ..surrogate import SurrogateLaw
+        self.sc, self.base, self.tc = scenario, base, tc
+        self.seeds = seeds(tc.seed)
+        self.space = make_space(scenario, base, tc)
+        self.eval_env = rollout.materialize(rollout.make_env(scenario, base, duration_s=tc.eval_duration_s))
+        train_law = dataclasses.replace(base, timeout_s=tc.train_duration_s)
+        self.train_law = train_law
+        self.train_env_hard = rollout.materialize(rollout.make_env(scenario, train_law,
+                                                                   duration_s=tc.train_duration_s))
+        self.train_env_soft = rollout.materialize(rollout.make_env(
+            scenario, train_law, duration_s=tc.train_duration_s,
+            law_impl=SurrogateLaw(tc.surrogate_mode, tc.temp_start)))
+        self._eps = {}
+        self.rollout_episodes = {"train": 0, "eval": 0}   # bookkeeping for episodes/s
+
+    def episodes(self, stream: str, n: int, start: int = 0, scenario=None):
+        from .. import scenarios
+        sc = scenario or self.sc
+        key = (stream, n, start, id(sc) if scenario is not None else 0)
+        if key not in self._eps:
+            self._eps[key] = scenarios.sample(sc, self.seeds[stream], n, start=start)
+        return self._eps[key]
+
+    # ------------------------------------------------------------------ hard evaluations
+    def hard_eval(self, theta, ep, *, env=None, space=None, chunk=None) -> dict:
+        """Hard-law metrics of θ on episodes ``ep`` (per-episode parameter arrays: one compile)."""
+        from .. import rollout
+        env = env or self.eval_env
+        space = space or self.space
+        lp = space.law_params(np.asarray(theta, float), np.asarray(ep.delay_steps), np)
+        self.rollout_episodes["eval" if env is self.eval_env else "train"] += int(ep.scale.shape[0])
+        return rollout.run_batch(env, ep, lp, chunk_size=chunk or self.tc.eval_chunk)
+
+    def hard_eval_many(self, thetas, ep, *, env) -> list[float]:
+        """Hard objective of several θ on the same episodes, batched into one rollout call."""
+        import jax
+        from .. import rollout
+        n = int(ep.scale.shape[0])
+        k = len(thetas)
+        eps = jax.tree.map(lambda x: np.concatenate([np.asarray(x)] * k, axis=0), ep)
+        lps = [self.space.law_params(np.asarray(t, float), np.asarray(ep.delay_steps), np) for t in thetas]
+        lp = L.LawParams(*[np.concatenate([getattr(p, f) for p in lps]) for f in L.LawParams._fields])
+        m = rollout.run_batch(env, eps, lp)
+        self.rollout_episodes["train"] += n * k
+        t_max = env.law_cfg.timeout_s
+        return [hard_objective({kk: v[i * n:(i + 1) * n] for kk, v in m.items()}, self.tc.weights, t_max)[0]
+                for i in range(k)]
+
+    def objective_on(self, m) -> tuple[float, dict]:
+        return hard_objective(m, self.tc.weights, self.eval_env.law_cfg.timeout_s)
+
+    # ------------------------------------------------------------------ gradients
+    def grad_fn(self):
+        """``jit(value_and_grad(J_soft))``, shared by every Runner with the same env/space (one compile)."""
+        return _grad_fn(self.train_env_soft, self.space, self.tc.weights, self.tc.train_duration_s,
+                        self.tc.remat_ticks)
+
+
+@functools.lru_cache(maxsize=8)
+def _grad_fn(env, space, weights, t_max_s, remat_ticks):
+    import jax
+    f = soft_objective_fn(env, space, weights, t_max_s, remat_ticks)
+    return jax.jit(jax.value_and_grad(f, has_aux=True))
