@@ -96,6 +96,29 @@ def test_hard_objective_counts_failures():
     assert math.isclose(j, parts["err"] + w.failure * 0.5 + w.time * parts["time"] + w.amp * parts["amp"])
 
 
+def test_a_fixed_law_is_evaluated_as_through_a_search_space(runner):
+    """Runner.evaluate_law (a fixed LawConfig, no search space: the paper's row, the α-model comparison) runs the
+    law that hard_eval runs at θ0 of a one-parameter space around it: the same per-episode parameters (constant α,
+    and α(N) = factor · table[N]) and identical metrics on the same episodes."""
+    law = dataclasses.replace(PAPER_LAW, d_thr=1.5)
+    ep = runner.episodes("test", TC.test_episodes)
+    sp = tune.Space(base=law, names=("d_thr",), alpha_model="constant", table=())
+    f32 = lambda lp: [np.asarray(v, np.float32) for v in lp]
+    fixed, spaced = f32(tune.fixed_law_params(law, ep.delay_steps)), f32(sp.law_params(sp.theta0(law), ep.delay_steps))
+    for a, b in zip(fixed, spaced):
+        np.testing.assert_array_equal(a, b)
+    tab = np.linspace(20.0, 5.0, 16)
+    sp_d = tune.Space(base=law, names=("alpha",), alpha_model="delay", table=tuple(tab))
+    fixed, spaced = (f32(tune.fixed_law_params(law, ep.delay_steps, 1.3 * tab)),
+                     f32(sp_d.law_params(np.log([1.3]), ep.delay_steps)))
+    for a, b in zip(fixed, spaced):
+        np.testing.assert_array_equal(a, b)
+    m_law, m_space = runner.evaluate_law(law, ep), runner.hard_eval(sp.theta0(law), ep, space=sp)
+    assert set(m_law) == set(m_space)
+    for k in m_law:
+        np.testing.assert_array_equal(m_law[k], m_space[k], err_msg=k)
+
+
 def test_gradient_matches_central_differences(runner):
     """d J_soft / dθ_i from backprop through the checkpointed MJX scan vs central differences of the same
     smoothed objective (float32, step 0.02 in log units): relative error <= 10 % per component."""

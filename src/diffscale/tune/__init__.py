@@ -56,18 +56,19 @@ the shipped method, ``tuned_params.json``) and :mod:`.job` (:func:`run`).
 from .calibration import CAL_MIN_EPISODES, CALIBRATED_NOTE, calibrate_stage, fit_delay_calibration
 from .checkpoints import Stages
 from .config import PRESETS, SEED_MAX, TuneConfig, seeds
-from .evaluation import alpha_model_stage, test_stage
+from .evaluation import alpha_model_stage, test_law_stage, test_stage
 from .job import PhaseClock, run
 from .methods import cma_stage, gradient_stage, lr_schedule, paper_stage, random_stage
 from .objectives import ObjectiveWeights, hard_objective, soft_objective_fn
-from .results import SHIP_RULES, band_summary, make_tuned_params, method_summary, select_method
-from .runner import Runner, _grad_fn
+from .results import SHIP_RULES, band_summary, law_tuned_params, make_tuned_params, method_summary, select_method
+from .runner import Runner, _grad_fn, fixed_law_params
 from .space import (ALPHA_FACTOR_BOUNDS, ALPHA_TABLE_MARGIN, BOUNDS, THETA_START_IF_ZERO, Space, alpha_table,
                     calibrated_space, make_space)
 
 __all__ = ["ALPHA_FACTOR_BOUNDS", "ALPHA_TABLE_MARGIN", "BOUNDS", "CALIBRATED_NOTE", "CAL_MIN_EPISODES", "PRESETS",
-           "SEED_MAX", "SHIP_RULES", "THETA_START_IF_ZERO", "ObjectiveWeights", "PhaseClock", "Runner", "Space", "Stages",
-           "TuneConfig", "alpha_model_stage", "alpha_table", "band_summary", "calibrate_stage", "calibrated_space",
-           "cma_stage", "fit_delay_calibration", "gradient_stage", "hard_objective", "lr_schedule", "make_space",
-           "make_tuned_params", "method_summary", "paper_stage", "random_stage", "run", "seeds", "select_method",
-           "soft_objective_fn", "test_stage"]
+           "SEED_MAX", "SHIP_RULES", "THETA_START_IF_ZERO", "ObjectiveWeights", "PhaseClock", "Runner", "Space",
+           "Stages", "TuneConfig", "alpha_model_stage", "alpha_table", "band_summary", "calibrate_stage",
+           "calibrated_space", "cma_stage", "fit_delay_calibration", "fixed_law_params", "gradient_stage",
+           "hard_objective", "law_tuned_params", "lr_schedule", "make_space", "make_tuned_params", "method_summary",
+           "paper_stage", "random_stage", "run", "seeds", "select_method", "soft_objective_fn", "test_law_stage",
+           "test_stage"]

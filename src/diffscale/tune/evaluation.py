@@ -3,6 +3,7 @@ constant α against the delay model on a wide-delay distribution (:func:`alpha_m
 from __future__ import annotations
 
 import dataclasses
+from typing import Callable
 
 import numpy as np
 
@@ -15,13 +16,20 @@ from .space import Space, alpha_table
 
 def test_stage(r: Runner, stages: Stages, name: str, theta, space: Space | None = None) -> dict:
     """Hard-law metrics of θ on the shared test episodes (cached per method)."""
+    return _cached_test(r, stages, name, lambda ep: r.hard_eval(theta, ep, space=space))
+
+
+def test_law_stage(r: Runner, stages: Stages, name: str, law: LawConfig) -> dict:
+    """Hard-law metrics of one fixed law (the paper's defaults) on the shared test episodes (cached)."""
+    return _cached_test(r, stages, name, lambda ep: r.evaluate_law(law, ep))
+
+
+def _cached_test(r: Runner, stages: Stages, name: str, evaluate: Callable[[object], dict]) -> dict:
     got = stages.get(f"test_{name}")
-    if got is not None:
-        return got
-    ep = r.episodes("test", r.tc.test_episodes)
-    m = r.hard_eval(theta, ep, space=space)
-    stages.put(f"test_{name}", m)
-    return m
+    if got is None:
+        got = evaluate(r.episodes("test", r.tc.test_episodes))
+        stages.put(f"test_{name}", got)
+    return got
 
 
 def alpha_model_stage(r: Runner, stages: Stages, law: LawConfig) -> dict:
@@ -36,9 +44,8 @@ def alpha_model_stage(r: Runner, stages: Stages, law: LawConfig) -> dict:
     tc = r.tc
     sc = dataclasses.replace(r.sc, delay_steps=tuple(tc.compare_delay_steps))
     env = rollout.materialize(rollout.make_env(sc, r.base, duration_s=tc.eval_duration_s))
-    const = Space(base=law, names=("d_thr",), alpha_model="constant", table=())
     cal = r.episodes("calibration", tc.compare_episodes, start=5_000_000, scenario=sc)
-    m = r.hard_eval(const.theta0(law), cal, env=env, space=const)
+    m = r.evaluate_law(law, cal, env=env)
     ok = m["estimated"].astype(bool) & ~m["crashed"].astype(bool)
     alpha, r2 = fit_alpha(m["k_cr_est"][ok], m["scale"][ok])
     tab = alpha_table(sc, int(sc.delay_steps[1]))
@@ -46,10 +53,7 @@ def alpha_model_stage(r: Runner, stages: Stages, law: LawConfig) -> dict:
     test = r.episodes("test", tc.compare_episodes, start=5_000_000, scenario=sc)
     out = {"delay_steps": list(sc.delay_steps), "alpha_const": alpha, "r2_const": r2, "alpha_factor": factor,
            "r2_delay": r2c, "table": tab.tolist()}
-    law_c = dataclasses.replace(law, alpha=alpha)
-    sp_c = Space(base=law_c, names=("d_thr",), alpha_model="constant", table=())
-    out["constant"] = r.hard_eval(sp_c.theta0(law_c), test, env=env, space=sp_c)
-    sp_d = Space(base=law, names=("alpha",), alpha_model="delay", table=tuple(tab.tolist()))
-    out["delay"] = r.hard_eval(np.log([factor]), test, env=env, space=sp_d)
+    out["constant"] = r.evaluate_law(dataclasses.replace(law, alpha=alpha), test, env=env)
+    out["delay"] = r.evaluate_law(law, test, env=env, alpha_by_delay=factor * tab)
     stages.put("alpha_models", out)
     return out

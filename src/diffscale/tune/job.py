@@ -11,15 +11,16 @@ from .. import io as dio
 from .. import outputs
 from ..config import LawConfig, ScenarioConfig, to_dict
 from ..montecarlo import abs_errors_with_failures, bootstrap_median
-from ..params import write_tuned
+from ..params import AlphaModel, write_tuned
 from .calibration import calibrate_stage
 from .checkpoints import Stages
 from .config import TuneConfig
-from .evaluation import alpha_model_stage, test_stage
+from .evaluation import alpha_model_stage, test_law_stage, test_stage
 from .methods import cma_stage, gradient_stage, paper_stage, random_stage
-from .results import _alpha_cmp_summary, band_summary, make_tuned_params, method_summary, select_method
+from .results import (_alpha_cmp_summary, band_summary, law_tuned_params, make_tuned_params, method_summary,
+                      select_method)
 from .runner import Runner
-from .space import Space, calibrated_space
+from .space import calibrated_space
 
 
 class PhaseClock:
@@ -105,11 +106,8 @@ def _run(scenario: ScenarioConfig, tc: TuneConfig, rf: "outputs.RunFolder", base
                 res[name]["val_uncalibrated"], res[name]["val"] = res[name]["val"], cal["val"]
                 res[name]["calibration"] = cal
     log(f"[5/6] hard-law test on {tc.test_episodes} held-out episodes")
-    paper_space = Space(base=paper["law"], names=("d_thr",), alpha_model="constant", table=(),
-                        n_nominal=r.space.n_nominal)
     with phase("test"):
-        tests = {"paper": test_stage(r, stages, "paper", paper_space.theta0(paper["law"]), paper_space)}
-    spaces["paper"] = paper_space
+        tests = {"paper": test_law_stage(r, stages, "paper", paper["law"])}
     if r.space.alpha_model == "delay":   # separates the α model's share of the gain from the tuning's
         pd_space, pd_theta = r.space.without("noise_floor_gain", paper["theta"])   # the paper's detector: κ = 0
         with phase("test"):
@@ -131,8 +129,8 @@ def _run(scenario: ScenarioConfig, tc: TuneConfig, rf: "outputs.RunFolder", base
         s.update(band_summary(scenario, tests[k], seed=tc.seed))
         s["budget_episodes"] = res[k]["budget_episodes"] if k not in ("paper", "paper_delay") else \
             tc.calibration_episodes
-        s["params"] = (paper_space.natural(paper_space.theta0(paper["law"])) | {"alpha": paper["alpha_fit"]}
-                       if k == "paper" else spaces[k].natural(res[k]["theta"]))
+        s["params"] = ({"d_thr": paper["law"].d_thr, "alpha": paper["alpha_fit"]} if k == "paper"
+                       else spaces[k].natural(res[k]["theta"]))
         if k not in ("paper", "paper_delay"):
             s["val_objective"] = res[k]["val"]
     t_sum_wall = time.perf_counter() - t_sum      # summaries + bootstrap intervals (host work)
@@ -170,9 +168,9 @@ def _run(scenario: ScenarioConfig, tc: TuneConfig, rf: "outputs.RunFolder", base
         if k in res:
             write_tuned(out / f"params_{k}.json", make_tuned_params(scenario, spaces[k], res[k]["theta"],
                                                                     summaries[k], prov, method=k))
-    write_tuned(out / "params_paper.json", make_tuned_params(scenario, paper_space,
-                                                             paper_space.theta0(paper["law"]), summaries["paper"],
-                                                             prov, method="paper"))
+    paper_am = AlphaModel(mode="constant", nominal_delay_steps=r.space.n_nominal)
+    write_tuned(out / "params_paper.json", law_tuned_params(scenario, paper["law"], paper_am, summaries["paper"], prov,
+                                                            method="paper"))
     hist = grad["history"]
     if hist:
         dio.write_csv_atomic(out / "history.csv", {k: np.array([h[k] for h in hist]) for k in hist[0]})

@@ -13,7 +13,6 @@ from ..montecarlo import PAPER_D_THR, fit_alpha
 from .checkpoints import Stages
 from .config import TuneConfig
 from .runner import Runner
-from .space import Space
 
 
 def paper_stage(r: Runner, stages: Stages) -> dict:
@@ -23,9 +22,7 @@ def paper_stage(r: Runner, stages: Stages) -> dict:
     if got is not None:
         return got
     law = dataclasses.replace(r.base, d_thr=PAPER_D_THR[r.sc.control], noise_floor_gain=0.0)   # the thesis: no floor
-    cspace = Space(base=law, names=("d_thr",), alpha_model="constant", table=())
-    ep = r.episodes("calibration", r.tc.calibration_episodes)
-    m = r.hard_eval(cspace.theta0(law), ep, space=cspace)
+    m = r.evaluate_law(law, r.episodes("calibration", r.tc.calibration_episodes))
     ok = m["estimated"].astype(bool) & ~m["crashed"].astype(bool)
     alpha, r2 = fit_alpha(m["k_cr_est"][ok], m["scale"][ok])
     if not np.isfinite(alpha) or alpha <= 0:

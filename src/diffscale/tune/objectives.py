@@ -1,5 +1,5 @@
-"""The tuning objective ``J`` (package docstring): its weights, on hard-law metrics (:func:`hard_objective`)
-and on the smooth surrogate, differentiable in θ (:func:`soft_objective_fn`)."""
+"""The tuning objective ``J`` (stated in :mod:`diffscale.tune`'s docstring): its weights, on hard-law metrics
+(:func:`hard_objective`) and on the smooth surrogate, differentiable in θ (:func:`soft_objective_fn`)."""
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -16,7 +16,7 @@ if TYPE_CHECKING:
 
 @dataclass(frozen=True)
 class ObjectiveWeights:
-    """Weights of the objective (module docstring)."""
+    """Weights of the objective (:mod:`diffscale.tune` docstring)."""
     err_cap: float = 1.0       # c_e: a log error beyond e^1 counts as e^1
     failure: float = 1.0       # w_f
     time: float = 0.005        # w_t (per t_est / t_max)

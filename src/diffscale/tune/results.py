@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 
-from ..config import ScenarioConfig
+from ..config import LawConfig, ScenarioConfig
 from ..params import AlphaModel, TunedParams
 from .calibration import CALIBRATED_NOTE
 from .runner import Runner
@@ -29,11 +29,18 @@ def make_tuned_params(scenario: ScenarioConfig, space: Space, theta, metrics: di
         am = AlphaModel.delay(factor, space.table, space.n_nominal)
     else:
         am = AlphaModel(mode="constant", nominal_delay_steps=space.n_nominal)
-    return TunedParams(law=space.law_config(theta), control=scenario.control, rate_hz=scenario.rate_hz,
-                       vehicle=scenario.vehicle, metrics=metrics,
-                       provenance={k: prov[k] for k in ("git_rev", "config_hash", "created")},
-                       camera={"rate_hz": scenario.frame_rate_hz, "latency_s": space.n_nominal / scenario.rate_hz},
-                       alpha_model=am, scenario=scenario.to_dict(), method=method, objective=objective)
+    return law_tuned_params(scenario, space.law_config(theta), am, metrics, prov, method=method, objective=objective)
+
+
+def law_tuned_params(scenario: ScenarioConfig, law: LawConfig, alpha_model: AlphaModel, metrics: dict, prov: dict,
+                     *, method: str, objective: str | None = None) -> TunedParams:
+    """The ``tuned_params.json`` document of one law and α model (:func:`make_tuned_params` without a search
+    space: the paper's defaults); the camera latency is ``alpha_model.nominal_delay_steps`` ticks."""
+    return TunedParams(law=law, control=scenario.control, rate_hz=scenario.rate_hz, vehicle=scenario.vehicle,
+                       metrics=metrics, provenance={k: prov[k] for k in ("git_rev", "config_hash", "created")},
+                       camera={"rate_hz": scenario.frame_rate_hz,
+                               "latency_s": alpha_model.nominal_delay_steps / scenario.rate_hz},
+                       alpha_model=alpha_model, scenario=scenario.to_dict(), method=method, objective=objective)
 
 
 def band_summary(scenario: ScenarioConfig, m: dict, *, seed: int = 0) -> dict:

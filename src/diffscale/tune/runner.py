@@ -45,10 +45,19 @@ class Runner:
     # ------------------------------------------------------------------ hard evaluations
     def hard_eval(self, theta, ep, *, env=None, space=None, chunk=None) -> dict:
         """Hard-law metrics of θ on episodes ``ep`` (per-episode parameter arrays: one compile)."""
-        from .. import rollout
-        env = env or self.eval_env
         space = space or self.space
         lp = space.law_params(np.asarray(theta, float), np.asarray(ep.delay_steps), np)
+        return self._run_hard(lp, ep, env=env, chunk=chunk)
+
+    def evaluate_law(self, law: LawConfig, ep, *, alpha_by_delay=None, env=None) -> dict:
+        """Hard-law metrics of one fixed law on episodes ``ep``, outside any search space (the paper's defaults,
+        the α-model comparison): every episode runs ``law``, with ``α = alpha_by_delay[N]`` at its delay ``N``
+        where a table is given, else ``law.alpha``."""
+        return self._run_hard(fixed_law_params(law, ep.delay_steps, alpha_by_delay), ep, env=env)
+
+    def _run_hard(self, lp: L.LawParams, ep, *, env=None, chunk=None) -> dict:
+        from .. import rollout
+        env = env or self.eval_env
         self.rollout_episodes["eval" if env is self.eval_env else "train"] += int(ep.scale.shape[0])
         return rollout.run_batch(env, ep, lp, chunk_size=chunk or self.tc.eval_chunk)
 
@@ -75,6 +84,16 @@ class Runner:
         """``jit(value_and_grad(J_soft))``, shared by every Runner with the same env/space (one compile)."""
         return _grad_fn(self.train_env_soft, self.space, self.tc.weights, self.tc.train_duration_s,
                         self.tc.remat_ticks)
+
+
+def fixed_law_params(law: LawConfig, delay_steps, alpha_by_delay=None) -> L.LawParams:
+    """Per-episode LawParams (leading axis = episodes, as :meth:`Space.law_params` gives) of one fixed law:
+    ``law``'s values, with ``alpha = alpha_by_delay[N]`` per episode where a table is given."""
+    delay_steps = np.asarray(delay_steps)
+    out = {k: np.zeros(delay_steps.shape[0]) + getattr(law, k) for k in L.LawParams._fields}
+    if alpha_by_delay is not None:
+        out["alpha"] = np.asarray(alpha_by_delay, float)[delay_steps]
+    return L.LawParams(**out)
 
 
 @functools.lru_cache(maxsize=8)
