@@ -80,7 +80,7 @@ LIMIT_SPECS: dict[str, tuple] = {
     "vo_lost_s": ("s", 0.0, 10.0, 0.3),                # VO invalid this long -> level hold
     "level_hold_s": ("s", 0.0, 30.0, 2.0),             # level hold this long without VO -> land
     "link_lost_s": ("s", 0.05, 30.0, 1.0),             # no autopilot heartbeat this long -> land
-    "osc_amp_limit_m": ("m", 0.01, 5.0, 0.5),          # λ'-scaled vertical oscillation amplitude -> abort
+    "osc_amp_limit_m": ("m", 0.01, 5.0, 0.5),          # K/α_0-scaled vertical oscillation amplitude -> abort
     "geofence_radius_m": ("m", 0.1, 1e4, 3.0),         # horizontal distance from the RTF hold point (RTF only)
     "geofence_height_m": ("m", 0.1, 1e4, 1.5),         # vertical distance from the RTF hold point (RTF only)
     "min_vo_points": ("count", 0, None, 20),           # preflight: VO map points required
@@ -331,6 +331,24 @@ def load_artifact(path: str | Path) -> Artifact:
     except (UnicodeDecodeError, json.JSONDecodeError) as e:
         raise ArtifactError(f"{path}: not valid JSON ({e}); the file is corrupted or truncated") from None
     return validate(obj, path=str(path))
+
+
+def boundary_alpha(art: Artifact) -> float:
+    """``α_0(N)``: the fixed-gain stability boundary ``K_cr / λ`` at the artifact's delay (same unit as ``law.alpha``).
+
+    A delay-aware calibration (``provenance.alpha_model.mode == "delay"``, written by ``deploy.freeze``) flies
+    ``law.alpha = alpha_factor · α_0(N)``, so ``α_0(N) = law.alpha / alpha_factor``. Any other artifact (a constant
+    α, hand-set or flight-fitted) carries no boundary of its own: ``law.alpha``.
+
+    An oscillation that grows by itself needs ``K > K_cr = α_0 λ``, i.e. ``λ < K / α_0``: the flight's oscillation
+    limit scales the VO amplitude by ``K / α_0`` while adapting (:attr:`deploy.runtime.Estimator.monitor_scale`),
+    an upper bound of λ whenever the oscillation is the law's own."""
+    am = art.provenance.get("alpha_model") if isinstance(art.provenance, Mapping) else None
+    if isinstance(am, Mapping) and am.get("mode") == "delay":
+        c = am.get("alpha_factor")
+        if isinstance(c, (int, float)) and not isinstance(c, bool) and math.isfinite(c) and c > 0:
+            return float(art.law.alpha) / float(c)
+    return float(art.law.alpha)
 
 
 #: preflight tolerance on the camera rate (relative); the latency may differ by at most one control tick

@@ -307,7 +307,8 @@ class Flight:
             new_events = self.safety.update(
                 st.t_s, vo_ok=vo_ok, map_id=s.map_id, heartbeat_age_s=st.heartbeat_age_s,
                 adapting=not self.est.in_rtf, in_rtf=self.est.in_rtf, scale=self.est.scale,
-                vo_pos=s.pos if vo_ok else None, hold_vo=self.est.rtf_hold_vo() if self.est.in_rtf else None)
+                vo_pos=s.pos if vo_ok else None, hold_vo=self.est.rtf_hold_vo() if self.est.in_rtf else None,
+                osc_scale=getattr(self.est, "monitor_scale", None))
             for ev in new_events:
                 self.log.event(ev.t_s, ev.name, ev.detail)
             if self.safety.action == LAND:

@@ -22,7 +22,7 @@ import numpy as np
 
 from diffscale import law as L
 
-from deploy.artifact import Artifact
+from deploy.artifact import Artifact, boundary_alpha
 
 log = logging.getLogger(__name__)
 G = 9.81
@@ -72,6 +72,9 @@ class Estimator:
         self.static = law_static(art)
         self.scale_min = float(art.limits["scale_min"])
         self.scale_max = float(art.limits["scale_max"])
+        # λ' = K/α overstates λ by K/k_down while adapting (α is calibrated on where the law ends, k_down);
+        # the oscillation limit reads the amplitude with K/α_0 instead (see monitor_scale)
+        self._monitor_per_scale = float(art.law.alpha) / boundary_alpha(art)
         self.state: L.LawState | None = None
         self._last_pos = np.zeros(3)
         self._last_vel = np.zeros(3)
@@ -104,6 +107,18 @@ class Estimator:
     def scale(self) -> float:
         """λ' while adapting, λ̂ after the estimate, m per VO unit."""
         return float(self.state.scale_est)
+
+    @property
+    def monitor_scale(self) -> float:
+        """The scale (m per VO unit) the flight's oscillation limit applies to the VO amplitude.
+
+        While adapting: ``K / α_0(N)`` (:func:`deploy.artifact.boundary_alpha`), i.e. λ' × ``alpha_factor``. The law
+        detects and turns back well above the boundary (``k_up`` ≈ 1.3–2.5 ``K_cr``), where λ' = ``K / α`` reads
+        λ 2–3× too high and aborted flights whose true oscillation was 0.22 m against the 0.5 m limit; ``K / α_0``
+        is an upper bound of λ whenever the oscillation grows by itself (``K > α_0 λ``). After the estimate: λ̂."""
+        if self.in_rtf:
+            return self.scale
+        return self.scale * self._monitor_per_scale
 
     @property
     def t_est_s(self) -> float:

@@ -11,8 +11,10 @@ still invalid after            ``LAND`` (the autopilot's own LAND on its baro/IM
 ``level_hold_s`` more, or the
 VO came back on a new map
 no heartbeat > ``link_lost_s``  ``LAND`` (the autopilot also lands by itself on setpoint loss)
-λ'-scaled oscillation          ``LAND`` (adaptation aborted)
-amplitude > ``osc_amp_limit_m``
+oscillation amplitude          ``LAND`` (adaptation aborted)
+> ``osc_amp_limit_m`` (scaled
+by ``osc_scale``: the flight
+passes ``K / α_0``)
 RTF: outside the geofence      ``LAND``
 (``geofence_radius_m``
 horizontally, ``geofence_height_m``
@@ -72,7 +74,7 @@ class SafetyMonitor:
         return [self.event(t_s, name, detail)]
 
     def update(self, t_s: float, *, vo_ok: bool, map_id: int, heartbeat_age_s: float, adapting: bool,
-               in_rtf: bool, scale: float, vo_pos=None, hold_vo=None) -> list:
+               in_rtf: bool, scale: float, vo_pos=None, hold_vo=None, osc_scale: float | None = None) -> list:
         """Feed one tick; returns the new events (``self.action`` is the action to take now).
 
         Args:
@@ -80,6 +82,8 @@ class SafetyMonitor:
             heartbeat_age_s: time since the last autopilot heartbeat, s.
             adapting: the estimator is adapting (oscillation check); in_rtf: RTF mode (geofence).
             scale: λ' or λ̂ (m per VO unit); vo_pos: VO position (3,), VO units; hold_vo: RTF hold point.
+            osc_scale: the scale of the oscillation check while adapting (default ``scale``; the flight passes
+                :attr:`deploy.runtime.Estimator.monitor_scale`, ``K / α_0``).
         """
         lim, new = self.limits, []
         if heartbeat_age_s > lim["link_lost_s"]:
@@ -111,13 +115,14 @@ class SafetyMonitor:
             z = float(vo_pos[2])
             a = self.dt_s / 1.0
             self._z_ema = z if self._z_ema is None else (1 - a) * self._z_ema + a * z
-            amp = abs(scale * (z - self._z_ema))
+            s_osc = scale if osc_scale is None or not math.isfinite(osc_scale) else osc_scale
+            amp = abs(s_osc * (z - self._z_ema))
             if adapting:
                 self.peak_amp_m = max(self.peak_amp_m, amp)
                 if amp > lim["osc_amp_limit_m"]:
                     new += self._escalate(t_s, LAND, "oscillation_abort",
                                           f"oscillation amplitude {amp:.3f} m > {lim['osc_amp_limit_m']} m "
-                                          f"(λ' = {scale:.4g}): adaptation aborted")
+                                          f"(scale {s_osc:.4g}, λ' = {scale:.4g}): adaptation aborted")
             if in_rtf and hold_vo is not None:
                 d = scale * (np.asarray(vo_pos, float) - np.asarray(hold_vo, float))
                 r, h = float(np.hypot(d[0], d[1])), abs(float(d[2]))

@@ -84,3 +84,23 @@ def test_runtime_clamps_scale_and_reports_it():
     c = est.step(np.zeros(3), np.zeros(3), True)
     assert c.scale == pytest.approx(0.05) and "scale" in c.clamped      # λ' = 1/100 clamped up to 0.05
     assert abs(c.u_z) <= est.static.u_max and np.all(np.abs(c.a_xy) <= est.static.a_xy_max)
+
+
+def test_oscillation_limit_scale_is_the_fixed_gain_boundary():
+    """issue 12: while adapting the flight's oscillation limit reads the VO amplitude with K/α_0(N), the fixed-gain
+    boundary (an upper bound of λ whenever the oscillation grows by itself), not λ' = K/α: α = alpha_factor·α_0 is
+    calibrated on where the law ends (k_down), so λ' reads λ k/k_down (2-3x) too high near the detection. An
+    artifact without a delay calibration keeps λ'; after the estimate the limit is not applied (RTF: λ̂)."""
+    from deploy.artifact import boundary_alpha
+    law = LawConfig(k0=2.0, alpha=3.0)
+    veh = vehicle_block("ardrone")
+    plain = build_artifact(law, control="thrust", rate_hz=100.0, vehicle=veh)
+    delay = build_artifact(law, control="thrust", rate_hz=100.0, vehicle=veh, provenance={"alpha_model": {
+        "mode": "delay", "alpha_factor": 0.6, "delay_steps": 1, "alpha_by_delay_steps": [4.0, 3.0]}})
+    assert boundary_alpha(plain) == pytest.approx(3.0) and boundary_alpha(delay) == pytest.approx(5.0)
+    for art, want in ((plain, 2.0 / 3.0), (delay, 2.0 / 5.0)):
+        est = Estimator(art)
+        est.reset()
+        est.step(np.zeros(3), np.zeros(3), True)
+        assert est.scale == pytest.approx(2.0 / 3.0)               # λ' = K/α is what the law flies
+        assert est.monitor_scale == pytest.approx(want)

@@ -62,6 +62,14 @@ def test_oscillation_amplitude_aborts_adaptation(mon):
     assert _run(mon, 1, vo_pos=np.array([0, 0, 0.3]), scale=2.0) == ["oscillation_abort"] and mon.action == LAND
 
 
+def test_oscillation_check_reads_the_amplitude_with_osc_scale(mon):
+    _run(mon, 100, vo_pos=np.zeros(3))
+    # λ' = 2 would read 0.6 m; the flight's K/α_0 = 1.2 reads 0.36 m: no abort (the geofence still uses `scale`)
+    assert _run(mon, 1, vo_pos=np.array([0, 0, 0.3]), scale=2.0, osc_scale=1.2) == []
+    assert mon.peak_amp_m == pytest.approx(0.3 * 1.2, rel=0.02)
+    assert _run(mon, 1, vo_pos=np.array([0, 0, 0.5]), scale=2.0, osc_scale=1.2) == ["oscillation_abort"]
+
+
 def test_geofence_only_in_rtf(mon):
     far = np.array([LIM["geofence_radius_m"] + 0.5, 0, 0])
     hold = np.zeros(3)

@@ -103,11 +103,28 @@ def _check_pipeline_estimate(s):
     assert s["landed"] and s["ended_by"] == "plan_complete"
 
 
+def _true_peak_oscillation_m(log_dir) -> float:
+    """The true |z − z_ema| peak while adapting (the safety monitor's 1-s EMA, on the true height: test-only truth)."""
+    L = read_log(log_dir)
+    z = L["true_z_m"][L["flight_mode"] == "adapt"]
+    ema, peak = z[0], 0.0
+    for v in z:
+        ema = 0.99 * ema + 0.01 * v
+        peak = max(peak, abs(v - ema))
+    return peak
+
+
 @pytest.mark.parametrize("name", ["pipe_lam0.9_d3", "pipe_lam2.6_d4"])
 def test_pipeline_artifact_flies_the_default_sitl(flights, name):
     """The study's own artifact (identify -> tune -> freeze, no flight-fitted α) on the SITL with a 30 fps /
     50 ms camera and every realism effect on."""
-    _check_pipeline_estimate(_ok(flights.get(name)))
+    res = flights.get(name)
+    s = _ok(res)
+    _check_pipeline_estimate(s)
+    # issue 12 (the 45 fps abort): the oscillation limit reads the amplitude with K/α_0, an upper bound of λ for the
+    # law's own oscillation, so it never reads less than the true amplitude (λ' = K/α read it 2.2x too high)
+    true_peak = _true_peak_oscillation_m(res["log"])
+    assert s["peak_oscillation_m"] >= true_peak, (s["peak_oscillation_m"], true_peak)
 
 
 def test_pipeline_artifact_far_wall(flights):
