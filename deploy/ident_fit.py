@@ -679,7 +679,8 @@ def noise_from_fit(fl: FlightSeries, fit: ResponseFit, index: int, *, dt_s: floa
     frequency): the VO's amplitude response against frequency (the fitted ``g(t)``) is then part of the VO
     error there, as it is against ground truth; outside it (plain damping, hover) the fitted ``g(t)``.
 
-    Position: residual of the VO position against the fitted model, high-passed at ``hp_hz`` only
+    Position: residual of the VO position against the fitted model (less the least-squares part explained by slow
+    terms and by the model's own first and second derivatives, i.e. a latency / lag error of the fit), high-passed at ``hp_hz`` only
     (default the fit band's low edge: slower VO wander and unmodelled slow forces such as gusts are not
     counted; white noise keeps ~all its power, the same filter on white noise gives the correction),
     its robust σ. Velocity: the VO velocity against the VO's own filter run on the model positions; the
@@ -721,6 +722,17 @@ def noise_from_fit(fl: FlightSeries, fit: ResponseFit, index: int, *, dt_s: floa
         w = np.clip(np.minimum(tr_ - a, b - tr_) / 1.0, 0.0, 1.0)
         w = 0.5 * (1.0 - np.cos(np.pi * w))
         zmod = zmod + w * (np.asarray(fit.extra["model_vo_const_gain"][index], float) - zmod)
+    # nuisance regressors besides the slow terms N: the model's own first and second time derivatives (at the
+    # frames, held), the first-order effect of a latency or lag off by a fraction of their uncertainty
+    # (z(t + δ) ≈ z + δ ż, a lag error ≈ δτ z̈). Without them that timing error of the fit (20-30 µm against the
+    # chirp's 0.1-0.2 mm at 3-10 Hz) is read as VO noise and the VO filter differentiates it: the velocity noise
+    # read +28 % at 30 fps / 70 ms / 3 m against ground truth (+0.1 % with them)
+    nfi = np.flatnonzero(np.asarray(fl.new_frame, bool))
+    d1 = np.gradient(zmod[nfi], t_ref[nfi])
+    D = np.zeros((t.size, 2))
+    D[nfi, 0], D[nfi, 1] = d1, np.gradient(d1, t_ref[nfi])
+    D = np.nan_to_num(D, nan=0.0, posinf=0.0, neginf=0.0)
+    N = np.column_stack([N, D[hold]])
     yf = zero_phase(yh, sos)
     zf = zero_phase(zmod, sos)
     Nf = zero_phase(N, sos, axis=0)

@@ -239,12 +239,11 @@ def test_sitl_identification_recovers_position_noise(sitl_ident):
     assert abs(noise["position_sigma_m"] / truth_p - 1) < 0.35, (noise["position_sigma_m"], truth_p)
 
 
-@pytest.mark.xfail(strict=True, reason="issue 12 open: the VO's rolling-shutter translation (filter velocity x row "
-                                        "time) feeds the filter's noise back into the positions; identification then "
-                                        "reads the VO velocity noise 1.34 mm/s against 1.03 true (+29 %) here. "
-                                        "Averaging the velocity over 4 frames passes this, but put two test/held-out "
-                                        "flights at +11 ... +12 %")
 def test_sitl_identification_recovers_velocity_noise_within_25_percent(sitl_ident):
+    """issue 12: the fit's own latency / lag error (a fraction of its uncertainty) used to be read as VO noise and
+    put the velocity noise +28 % high here; noise_from_fit now takes the model's first and second derivatives out
+    of the residual with the slow terms (it was a strict xfail blamed on the rolling-shutter compensation, whose
+    effect the ground truth holds too)."""
     out, ident = sitl_ident
     _, truth_v = _truth_noise(Path(ident["per_flight"][0]["dir"]))
     noise = ident["per_flight"][0]["noise"]
