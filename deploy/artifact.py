@@ -342,7 +342,7 @@ def boundary_alpha(art: Artifact) -> float:
 
     An oscillation that grows by itself needs ``K > K_cr = α_0 λ``, i.e. ``λ < K / α_0``: the flight's oscillation
     limit scales the VO amplitude by ``K / α_0`` while adapting (:attr:`deploy.runtime.Estimator.monitor_scale`),
-    an upper bound of λ whenever the oscillation is the law's own."""
+    which is ≥ λ while the law's own oscillation grows and ≈ λ at its peak (K back at K_cr)."""
     am = art.provenance.get("alpha_model") if isinstance(art.provenance, Mapping) else None
     if isinstance(am, Mapping) and am.get("mode") == "delay":
         c = am.get("alpha_factor")

@@ -114,8 +114,10 @@ class Estimator:
 
         While adapting: ``K / α_0(N)`` (:func:`deploy.artifact.boundary_alpha`), i.e. λ' × ``alpha_factor``. The law
         detects and turns back well above the boundary (``k_up`` ≈ 1.3–2.5 ``K_cr``), where λ' = ``K / α`` reads
-        λ 2–3× too high and aborted flights whose true oscillation was 0.22 m against the 0.5 m limit; ``K / α_0``
-        is an upper bound of λ whenever the oscillation grows by itself (``K > α_0 λ``). After the estimate: λ̂."""
+        λ 2–3× too high and aborted flights whose true oscillation was 0.22 m against the 0.5 m limit. The law's own
+        oscillation grows only while ``K > α_0 λ``, so ``K / α_0`` ≥ λ while it grows and ≈ λ at its peak (K back at
+        the boundary; SITL flights: 0.97–1.5× the true peak, within the twin's few-% agreement). After the estimate:
+        λ̂."""
         if self.in_rtf:
             return self.scale
         return self.scale * self._monitor_per_scale

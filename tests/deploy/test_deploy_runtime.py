@@ -88,7 +88,7 @@ def test_runtime_clamps_scale_and_reports_it():
 
 def test_oscillation_limit_scale_is_the_fixed_gain_boundary():
     """issue 12: while adapting the flight's oscillation limit reads the VO amplitude with K/α_0(N), the fixed-gain
-    boundary (an upper bound of λ whenever the oscillation grows by itself), not λ' = K/α: α = alpha_factor·α_0 is
+    boundary (≥ λ while the law's own oscillation grows), not λ' = K/α: α = alpha_factor·α_0 is
     calibrated on where the law ends (k_down), so λ' reads λ k/k_down (2-3x) too high near the detection. An
     artifact without a delay calibration keeps λ'; after the estimate the limit is not applied (RTF: λ̂)."""
     from deploy.artifact import boundary_alpha

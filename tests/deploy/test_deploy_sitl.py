@@ -121,10 +121,11 @@ def test_pipeline_artifact_flies_the_default_sitl(flights, name):
     res = flights.get(name)
     s = _ok(res)
     _check_pipeline_estimate(s)
-    # issue 12 (the 45 fps abort): the oscillation limit reads the amplitude with K/α_0, an upper bound of λ for the
-    # law's own oscillation, so it never reads less than the true amplitude (λ' = K/α read it 2.2x too high)
+    # issue 12 (the 45 fps abort): the oscillation limit reads the amplitude with K/α_0, which is ≥ λ while the law's
+    # own oscillation grows and ≈ λ at its peak: the reading is the true amplitude in metres up to the twin's few-%
+    # disagreement on α_0, and well under λ' = K/α's (1.5-2.4x the true peak on 37 SITL flights)
     true_peak = _true_peak_oscillation_m(res["log"])
-    assert s["peak_oscillation_m"] >= true_peak, (s["peak_oscillation_m"], true_peak)
+    assert 0.9 * true_peak <= s["peak_oscillation_m"] < 1.5 / 0.9 * true_peak, (s["peak_oscillation_m"], true_peak)
 
 
 def test_pipeline_artifact_far_wall(flights):
