@@ -246,6 +246,23 @@ def test_tuned_params_carry_the_delay_model(tmp_path):
     np.testing.assert_allclose(lp.d_thr, [2.0, 2.0], rtol=1e-9)
 
 
+def test_cma_then_gradient_spends_the_same_budget_and_refines_cma_pick(tmp_path):
+    """The combined method: CMA-ES on half the budget, the gradient from its pick on the other half; its total
+    training budget equals every other method's, and its pick on validation is never worse than CMA-ES's half
+    (the starting law is the refinement's validated iteration 0)."""
+    tc = dataclasses.replace(TC, baselines=("paper", "cma", "cma_gradient"))
+    res = tune.run(SC, tc, tmp_path / "t", base=PAPER_LAW, progress=False, log=lambda s: None, report=False)
+    cg, grad = res["res"]["cma_gradient"], res["res"]["gradient"]
+    assert cg["budget_episodes"] == grad["budget_episodes"] == tc.iterations * tc.episodes
+    np.testing.assert_allclose(cg["candidates"][0]["theta"], cg["cma_half"]["theta"])
+    assert cg["candidates"][0]["val"] == pytest.approx(cg["cma_half"]["val"])
+    assert cg["val_uncalibrated"] <= cg["cma_half"]["val"] + 1e-12
+    assert len(cg["history"]) == tc.iterations // 2
+    summ = json.loads((tmp_path / "t" / "summary.json").read_text())["methods"]
+    assert {"cma", "cma_gradient", "gradient"} <= set(summ)
+    assert params.read_tuned(tmp_path / "t" / "params_cma_gradient.json").method == "cma_gradient"
+
+
 def test_shipped_method_is_the_best_validated_one():
     from diffscale.tune import TuneConfig, select_method
     res = {"gradient": {"val": 0.124}, "random": {"val": 0.0125}, "cma": {"val": 0.0136}}

@@ -42,7 +42,7 @@ class TuneConfig:
     cma_popsize: int = 8
     baseline_episodes: int = 12        # episodes per candidate for random search / CMA-ES
     rs_box: float = 1.4                # random search: θ0 ± rs_box (log units, ×/÷ 4)
-    baselines: tuple = ("paper", "random", "cma")
+    baselines: tuple = ("paper", "random", "cma", "cma_gradient")   # cma_gradient: CMA-ES then the gradient
     compare_alpha_models: bool = True  # α(N) vs constant α on a wide-delay distribution
     calibrate: bool = True             # per-delay α(N) and noise_bias_gain calibrated after each search
     compare_delay_steps: tuple = (0, 12)

@@ -16,7 +16,7 @@ from .calibration import calibrate_stage
 from .checkpoints import Stages
 from .config import TuneConfig
 from .evaluation import alpha_model_stage, test_law_stage, test_stage
-from .methods import cma_stage, gradient_stage, paper_stage, random_stage
+from .methods import cma_gradient_stage, cma_stage, gradient_stage, paper_stage, random_stage
 from .results import (_alpha_cmp_summary, band_summary, law_tuned_params, make_tuned_params, method_summary,
                       select_method)
 from .runner import Runner
@@ -40,6 +40,10 @@ class PhaseClock:
             row["wall_s"] += time.perf_counter() - t0
             row["episodes"] += sum(self.runner.rollout_episodes.values()) - n0
             row["episodes_per_s"] = row["episodes"] / row["wall_s"] if row["wall_s"] > 0 else float("nan")
+
+
+#: the tuned methods, the gradient first (the others are its baselines at the same budget)
+TUNED_METHODS = ("gradient", "random", "cma", "cma_gradient")
 
 
 def run(scenario: ScenarioConfig, tc: TuneConfig, out, *, base: LawConfig | None = None, resume: bool = False,
@@ -95,10 +99,14 @@ def _run(scenario: ScenarioConfig, tc: TuneConfig, rf: "outputs.RunFolder", base
         log(f"[4/6] CMA-ES, {budget} episodes")
         with phase("cma"):
             res["cma"] = cma_stage(r, stages, theta0, budget)
+    if "cma_gradient" in tc.baselines:
+        log(f"      CMA-ES on {budget // 2} episodes, then the gradient from its law on the rest")
+        with phase("cma_gradient"):
+            res["cma_gradient"] = cma_gradient_stage(r, stages, theta0, budget, progress=progress, log=log)
     spaces = {k: r.space for k in res}
     if tc.calibrate:
         log(f"      calibration of alpha(N) and noise_bias_gain on {tc.calibration_episodes} episodes per method")
-        for name in ("gradient", "random", "cma"):
+        for name in TUNED_METHODS:
             if name in res:
                 with phase("calibration"):
                     cal = calibrate_stage(r, stages, name, res[name]["theta"])
@@ -114,7 +122,7 @@ def _run(scenario: ScenarioConfig, tc: TuneConfig, rf: "outputs.RunFolder", base
             tests["paper_delay"] = test_stage(r, stages, "paper_delay", pd_theta, pd_space)
         res["paper_delay"] = {"theta": pd_theta, "val": float("nan"), "budget_episodes": tc.calibration_episodes}
         spaces["paper_delay"] = pd_space
-    for name in ("random", "cma", "gradient"):
+    for name in TUNED_METHODS:
         if name in res:
             with phase("test"):
                 tests[name] = test_stage(r, stages, name, res[name]["theta"], spaces[name])
@@ -164,7 +172,7 @@ def _run(scenario: ScenarioConfig, tc: TuneConfig, rf: "outputs.RunFolder", base
     metrics["validation_objectives"] = vals
     write_tuned(out / "tuned_params.json", make_tuned_params(scenario, spaces[ship], res[ship]["theta"], metrics,
                                                              prov, method=ship, objective="see diffscale.tune"))
-    for k in ("random", "cma"):
+    for k in TUNED_METHODS[1:]:
         if k in res:
             write_tuned(out / f"params_{k}.json", make_tuned_params(scenario, spaces[k], res[k]["theta"],
                                                                     summaries[k], prov, method=k))

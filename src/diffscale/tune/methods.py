@@ -47,21 +47,24 @@ def lr_schedule(tc: TuneConfig):
 
 
 def gradient_stage(r: Runner, stages: Stages, theta0, *, progress=True, stop_after: int | None = None,
-                   log: Callable[[str], None] = print) -> dict:
+                   log: Callable[[str], None] = print, key: str = "gradient", tc: TuneConfig | None = None,
+                   episode_start: int = 0) -> dict:
     """Adam (warmup + cosine decay, global-norm clipping) on the soft objective; temperature annealed
     geometrically; hard validation every ``val_every`` iterations with early stopping; checkpoint every
-    ``checkpoint_every`` iterations (``stop_after`` simulates an interruption, for tests)."""
+    ``checkpoint_every`` iterations (``stop_after`` simulates an interruption, for tests). ``key`` names the
+    stage (``key``, ``key_ckpt``); ``tc`` overrides the schedule (iterations, lr ...) of ``r.tc``;
+    ``episode_start`` offsets the training episode stream."""
     import jax
     import jax.numpy as jnp
     import optax
-    tc = r.tc
-    done = stages.get("gradient")
+    tc = tc or r.tc
+    done = stages.get(key)
     if done is not None:
         return done
     sched = lr_schedule(tc)
     opt = optax.chain(optax.clip_by_global_norm(tc.clip_norm), optax.adam(sched))
     lo, hi = jnp.asarray(r.space.lo, jnp.float32), jnp.asarray(r.space.hi, jnp.float32)
-    ck = stages.get("gradient_ckpt")
+    ck = stages.get(f"{key}_ckpt")
     if ck is None:
         theta = jnp.asarray(theta0, jnp.float32)
         st = {"it": 0, "theta": np.asarray(theta), "opt": jax.tree.map(np.asarray, opt.init(theta)),
@@ -76,7 +79,7 @@ def gradient_stage(r: Runner, stages: Stages, theta0, *, progress=True, stop_aft
     bar = None
     if progress:
         from tqdm import tqdm
-        bar = tqdm(total=tc.iterations, initial=st["it"], desc="gradient", unit="it", dynamic_ncols=True)
+        bar = tqdm(total=tc.iterations, initial=st["it"], desc=key.replace("_", " "), unit="it", dynamic_ncols=True)
     ratio = tc.temp_end / tc.temp_start
 
     def validate(th, it):
@@ -95,7 +98,7 @@ def gradient_stage(r: Runner, stages: Stages, theta0, *, progress=True, stop_aft
         it = st["it"]
         t0 = time.perf_counter()
         temp = tc.temp_start * ratio ** (it / max(tc.iterations - 1, 1))
-        ep = r.episodes("train", tc.episodes, start=it * tc.episodes)
+        ep = r.episodes("train", tc.episodes, start=episode_start + it * tc.episodes)
         (loss, aux), g = gfn(theta, ep, jnp.float32(temp))
         if not bool(jnp.all(jnp.isfinite(g))):
             log(f"iteration {it}: non-finite gradient {np.asarray(g)}; step skipped")
@@ -123,9 +126,9 @@ def gradient_stage(r: Runner, stages: Stages, theta0, *, progress=True, stop_aft
             bar.set_postfix(loss=f"{float(loss):.4f}", T=f"{temp:.3f}",
                             val=("-" if val is None else f"{val:.4f}"))
         if st["it"] % tc.checkpoint_every == 0 or st["stopped"] or st["it"] == tc.iterations:
-            stages.put("gradient_ckpt", st)
+            stages.put(f"{key}_ckpt", st)
         if stop_after is not None and st["it"] >= stop_after:
-            stages.put("gradient_ckpt", st)
+            stages.put(f"{key}_ckpt", st)
             if bar is not None:
                 bar.close()
             raise KeyboardInterrupt(f"stopped after iteration {st['it']} (stop_after)")
@@ -134,7 +137,7 @@ def gradient_stage(r: Runner, stages: Stages, theta0, *, progress=True, stop_aft
     best = min(st["candidates"], key=lambda c: c["val"])
     res = {"theta": best["theta"], "val": best["val"], "history": st["history"], "candidates": st["candidates"],
            "budget_episodes": st["it"] * tc.episodes, "stopped_early": st["stopped"], "wall_s": st["wall_s"]}
-    stages.put("gradient", res)
+    stages.put(key, res)
     return res
 
 
@@ -174,17 +177,17 @@ def random_stage(r: Runner, stages: Stages, theta0, budget: int, n_select: int =
     return res
 
 
-def cma_stage(r: Runner, stages: Stages, theta0, budget: int) -> dict:
+def cma_stage(r: Runner, stages: Stages, theta0, budget: int, key: str = "cma") -> dict:
     """CMA-ES (``cma`` package) on the hard training objective: each generation's population shares
     ``baseline_episodes`` fresh episodes; candidates = best-ever and the final mean, picked on validation."""
     import cma
-    got = stages.get("cma")
+    got = stages.get(key)
     if got is not None:
         return got
     tc = r.tc
     per, pop = tc.baseline_episodes, tc.cma_popsize
     gens = max(budget // (per * pop), 1)
-    ck = stages.get("cma_ckpt")
+    ck = stages.get(f"{key}_ckpt")
     if ck is None:
         es = cma.CMAEvolutionStrategy(np.asarray(theta0, float).tolist(), tc.cma_sigma,
                                       {"popsize": pop, "seed": int(r.seeds["baseline"] % (2 ** 31 - 1)) + 1,
@@ -202,9 +205,36 @@ def cma_stage(r: Runner, stages: Stages, theta0, budget: int) -> dict:
         ck["trace"].append({"gen": ck["gen"] + 1, "best_f": float(min(f)), "mean_f": float(np.mean(f)),
                             "mean": np.asarray(es.mean, float).tolist()})
         ck["gen"] += 1
-        stages.put("cma_ckpt", ck)
+        stages.put(f"{key}_ckpt", ck)
     cands = [ck["best"][1], np.asarray(es.mean, float)]
     theta, val, vals = _select_by_val(r, cands)
     res = {"theta": theta, "val": val, "val_candidates": vals, "trace": ck["trace"], "budget_episodes": gens * per * pop}
-    stages.put("cma", res)
+    stages.put(key, res)
+    return res
+
+
+#: the combined method's offset into the training stream (its gradient half sees episodes no other method saw)
+CMA_GRADIENT_EPISODE_START = 50_000_000
+
+
+def cma_gradient_stage(r: Runner, stages: Stages, theta0, budget: int, *, progress=True,
+                       log: Callable[[str], None] = print) -> dict:
+    """CMA-ES, then gradient refinement from its law, at the same total budget as every other method: CMA-ES on
+    half of it (``cma_half``), then the gradient's schedule over half its iterations from CMA-ES's pick
+    (``cma_gradient``), the starting law validated as the refinement's iteration 0, so the pick on validation is
+    never worse than CMA-ES's half. CMA-ES jumps over the objective's scale (its σ reaches a D_thr the gradient is
+    still climbing towards when its schedule ends); the gradient then refines locally, where the surrogate's
+    slope is informative."""
+    got = stages.get("cma_gradient")
+    if got is not None:
+        return got
+    tc = r.tc
+    half = cma_stage(r, stages, theta0, max(budget // 2, 1), key="cma_half")
+    tc2 = dataclasses.replace(tc, iterations=max(tc.iterations // 2, 1),
+                              warmup_iterations=min(tc.warmup_iterations, max(tc.iterations // 2 - 1, 1)))
+    grad = gradient_stage(r, stages, half["theta"], progress=progress, log=log, key="cma_gradient_refine", tc=tc2,
+                          episode_start=CMA_GRADIENT_EPISODE_START)
+    res = dict(grad, budget_episodes=int(half["budget_episodes"]) + int(grad["budget_episodes"]),
+               cma_half={k: half[k] for k in ("theta", "val", "budget_episodes")})
+    stages.put("cma_gradient", res)
     return res

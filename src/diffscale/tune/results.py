@@ -66,7 +66,7 @@ SHIP_RULES = ("best_validation", "gradient")
 def select_method(res: dict, rule: str = "best_validation") -> tuple:
     """Which tuned law ``tuned_params.json`` ships: ``(method, {method: validation objective})``.
 
-    ``best_validation``: the lowest validation objective among the gradient, the random search and CMA-ES
+    ``best_validation``: the lowest validation objective among the gradient, the random search, CMA-ES and CMA-ES → gradient
     (same budget, same validation episodes; ties go to the gradient); the test episodes play no part.
     The gradient cannot see failures (the hard completion flag has no gradient), and on a profile where
     late estimates are failures it can drift into a law that times out (SITL profile with k_up_weight 0:
@@ -74,7 +74,7 @@ def select_method(res: dict, rule: str = "best_validation") -> tuple:
     """
     if rule not in SHIP_RULES:
         raise ValueError(f"ship = {rule!r}: expected one of {SHIP_RULES}")
-    vals = {k: float(res[k]["val"]) for k in ("gradient", "random", "cma") if k in res}
+    vals = {k: float(res[k]["val"]) for k in ("gradient", "random", "cma", "cma_gradient") if k in res}
     if rule == "gradient":
         return "gradient", vals
     finite = {k: v for k, v in vals.items() if math.isfinite(v)}
