@@ -115,12 +115,8 @@ class VOConfig:
     kf_min_tracked_ratio: float = 0.7
     kf_baseline_ratio: float = 0.08
     tri_min_parallax_deg: float = 1.0
-    tri_refine_max_deg: float = 4.0
-    tri_refine_factor: float = 2.0
     ba_window_keyframes: int = 6
     ba_max_nfev: int = 8
-    ba_attitude_prior: bool = False
-    ba_cull_px: float = 4.0
     kf_max_rotation_deg: float = 15.0
     kf_min_live_tracks_ratio: float = 0.5
     klt_rescue_levels: int = 2
@@ -144,7 +140,7 @@ class VOConfig:
                     "init_min_flow_px", "init_good_flow_px", "init_depth_units", "pnp_reproj_px",
                     "min_tracked_points", "tri_min_parallax_deg", "ba_max_nfev",
                     "velocity_process_accel", "velocity_meas_sigma", "kf_baseline_ratio",
-                    "kf_max_rotation_deg", "tri_refine_factor", "reloc_keyframes", "reloc_orb_features", "reloc_min_inliers",
+                    "kf_max_rotation_deg", "reloc_keyframes", "reloc_orb_features", "reloc_min_inliers",
                     "reloc_reproj_px", "attitude_window_frames", "attitude_sigma_deg"]
         for key in positive:
             v = getattr(self, key)
@@ -152,7 +148,7 @@ class VOConfig:
                 raise ValueError(f"VOConfig.{key}={v!r}: expected a positive number")
         nonneg = ["klt_fb_max_px", "init_patience_s", "init_min_parallax_deg", "init_min_parallax_px", "ba_window_keyframes", "klt_levels", "reacquire_keyframes",
                   "klt_rescue_levels", "reloc_timeout_s", "attitude_exact_below_deg",
-                  "init_attitude_check_max_s", "ba_cull_px", "tri_refine_max_deg"]
+                  "init_attitude_check_max_s"]
         for key in nonneg:
             v = getattr(self, key)
             if not isinstance(v, (int, float)) or not np.isfinite(v) or v < 0:
@@ -169,7 +165,7 @@ class VOConfig:
             v = getattr(self, key)
             if isinstance(v, bool) or int(v) != v:
                 raise ValueError(f"VOConfig.{key}={v!r}: expected an integer count")
-        for key in ("lost_reinit", "anchor_refine", "ba_attitude_prior"):
+        for key in ("lost_reinit", "anchor_refine"):
             if not isinstance(getattr(self, key), bool):
                 raise ValueError(f"VOConfig.{key}={getattr(self, key)!r}: expected True or False")
         if self.ba_window_keyframes == 1:

@@ -59,7 +59,7 @@ from vo.attitude import AttitudePrior
 from vo.camera import PinholeCamera
 from vo.config import VOConfig
 from vo.frontend import build_pyramid, detect_corners, normalize_exposure, to_gray, track_klt
-from vo.geometry import as_rotation, parallax_deg, rodrigues, rot_to_quat, rotvec
+from vo.geometry import as_rotation, rodrigues, rot_to_quat, rotvec
 from vo.initializer import initialize_two_view
 from vo.prediction import RotationPredictor
 from vo.pose import fuse_attitude, reprojection_errors, solve_pnp
@@ -127,7 +127,6 @@ class _Keyframe:
     obs_pid: np.ndarray
     obs_px: np.ndarray
     n_inliers: int
-    R_att: np.ndarray | None = None      # the attitude's rotation at this keyframe (world-to-camera of the map)
 
     @property
     def center(self) -> np.ndarray:
@@ -180,7 +179,6 @@ class MonocularVO:
     def _start_new_map(self):
         self.state = TrackingState.INITIALIZING
         self.map_X = np.zeros((0, 3))
-        self._pt_par = np.zeros(0)        # parallax of each map point's last two-view triangulation, deg
         self.kfs: list[_Keyframe] = []
         self._pyr: dict[int, list] = {}
         self._trk_px = np.zeros((0, 2), np.float32)
@@ -344,7 +342,6 @@ class MonocularVO:
         t = res.t * s
         self.map_id += 1
         self.map_X = X
-        self._pt_par = parallax_deg(np.zeros(3), -res.R.T @ t, X)
         keep = res.inlier_index
         n = len(keep)
         uid_of_pid = self._ref["uid"][keep]
@@ -353,9 +350,8 @@ class MonocularVO:
         self._trk_anchor = self._trk_anchor[keep]
         self._trk_pid = pid
         self._trk_kf = np.zeros(n, int)
-        self.kfs = [_Keyframe(0, self._ref["t_s"], np.eye(3), np.zeros(3), pid.copy(), self._trk_anchor.copy(), n,
-                              None if R_prior is None else np.eye(3)),
-                    _Keyframe(1, t_s, res.R.copy(), t.copy(), pid.copy(), self._trk_px.copy(), n, R_prior)]
+        self.kfs = [_Keyframe(0, self._ref["t_s"], np.eye(3), np.zeros(3), pid.copy(), self._trk_anchor.copy(), n),
+                    _Keyframe(1, t_s, res.R.copy(), t.copy(), pid.copy(), self._trk_px.copy(), n)]
         self._pose = (res.R.copy(), t.copy())
         self._pose_prev = (np.eye(3), np.zeros(3))
         self._init_baseline = float(np.linalg.norm(t))
@@ -527,7 +523,7 @@ class MonocularVO:
         self._n_inliers = int(inl.sum())
         self._promote_candidates(R, t)
         if self._need_keyframe(R, t):
-            self._insert_keyframe(gray, pyr, t_s, R, t, R_a)
+            self._insert_keyframe(gray, pyr, t_s, R, t)
             events.append("keyframe")
         self._vel.update(self._R_out_c0 @ (-self._pose[0].T @ self._pose[1]), t_s)
         return rms
@@ -607,76 +603,48 @@ class MonocularVO:
 
     # ------------------------------------------------------------------ mapping
     def _promote_candidates(self, R, t):
-        """Candidate tracks whose parallax to their keyframe exceeds ``tri_min_parallax_deg`` become map
-        points (two-view triangulation, both reprojection errors under ``pnp_reproj_px``); map points
-        first triangulated with less than ``tri_refine_max_deg`` are triangulated again from their
-        track's keyframe and this frame once the parallax has grown by ``tri_refine_factor``.
-
-        Why the refinement: a point's depth error is the pose's angular error over its parallax, and
-        the points promoted at the threshold carry the largest share. With a real (noisy) attitude the
-        fused rotations are a few tenths of a degree off, comparable to a 1 deg parallax, so a map
-        built only from threshold-parallax points has depths tens of percent off, and the scale that
-        the next frames' PnP reads from them drifts. Promoting later instead (a higher threshold)
-        starves the map in a fast turn; refining keeps the early points for tracking and replaces
-        their depth as soon as the view allows a better one."""
         c = self.cfg
         cand = np.flatnonzero(self._trk_pid < 0)
-        refine = np.zeros(0, int)
-        if c.tri_refine_max_deg > 0 and len(self._pt_par):
-            pid = self._trk_pid
-            refine = np.flatnonzero((pid >= 0) & (self._pt_par[np.maximum(pid, 0)] < c.tri_refine_max_deg))
-        if len(cand) == 0 and len(refine) == 0:
+        if len(cand) == 0:
             return
         Kinv = np.linalg.inv(self.K)
         kf_by_id = {kf.kf_id: kf for kf in self.kfs}
-        new_X, new_idx, new_par = [], [], []
-        C = -R.T @ t
-        for sel_all, is_new in ((cand, True), (refine, False)):
-            for k in np.unique(self._trk_kf[sel_all]):
-                kf = kf_by_id.get(int(k))
-                if kf is None:
-                    continue
-                sel = sel_all[self._trk_kf[sel_all] == k]
-                n1 = np.hstack([self._trk_anchor[sel], np.ones((len(sel), 1))]) @ Kinv.T
-                n2 = np.hstack([self._trk_px[sel], np.ones((len(sel), 1))]) @ Kinv.T
-                d1 = n1 @ kf.R_cw  # world-frame ray directions (rows): R_cw^T n
-                d2 = n2 @ R
-                cosang = np.sum(d1 * d2, 1) / (np.linalg.norm(d1, axis=1) * np.linalg.norm(d2, axis=1))
-                par = np.degrees(np.arccos(np.clip(cosang, -1, 1)))
-                if is_new:
-                    go = par > c.tri_min_parallax_deg
-                else:
-                    go = par > c.tri_refine_factor * self._pt_par[self._trk_pid[sel]]
-                if not go.any():
-                    continue
-                sel, n1, n2 = sel[go], n1[go], n2[go]
-                P1 = np.hstack([kf.R_cw, kf.t_cw.reshape(3, 1)])
-                P2 = np.hstack([R, t.reshape(3, 1)])
-                Xh = cv2.triangulatePoints(P1, P2, n1[:, :2].T, n2[:, :2].T)
-                Xw = (Xh[:3] / Xh[3]).T
-                e1 = self._reproj_err(kf.R_cw, kf.t_cw, Xw, self._trk_anchor[sel])
-                e2 = self._reproj_err(R, t, Xw, self._trk_px[sel])
-                good = (e1 < c.pnp_reproj_px) & (e2 < c.pnp_reproj_px) & np.all(np.isfinite(Xw), 1)
-                if not is_new:
-                    ids = self._trk_pid[sel[good]]
-                    self.map_X[ids] = Xw[good]
-                    self._pt_par[ids] = parallax_deg(kf.center, C, Xw[good])
-                    continue
-                new_X.append(Xw[good])
-                new_idx.append(sel[good])
-                new_par.append(parallax_deg(kf.center, C, Xw[good]))
-                # register the anchor observation with the keyframe for BA
-                if good.any():
-                    base = len(self.map_X) + sum(len(x) for x in new_X[:-1])
-                    ids = base + np.arange(good.sum())
-                    kf.obs_pid = np.concatenate([kf.obs_pid, ids])
-                    kf.obs_px = np.vstack([kf.obs_px, self._trk_anchor[sel[good]]])
-            if is_new and new_X:
-                Xall = np.vstack(new_X)
-                idx = np.concatenate(new_idx)
-                self._trk_pid[idx] = len(self.map_X) + np.arange(len(idx))
-                self.map_X = np.vstack([self.map_X, Xall])
-                self._pt_par = np.concatenate([self._pt_par, np.concatenate(new_par)])
+        new_X, new_idx = [], []
+        for k in np.unique(self._trk_kf[cand]):
+            kf = kf_by_id.get(int(k))
+            if kf is None:
+                continue
+            sel = cand[self._trk_kf[cand] == k]
+            n1 = np.hstack([self._trk_anchor[sel], np.ones((len(sel), 1))]) @ Kinv.T
+            n2 = np.hstack([self._trk_px[sel], np.ones((len(sel), 1))]) @ Kinv.T
+            d1 = n1 @ kf.R_cw  # world-frame ray directions (rows): R_cw^T n
+            d2 = n2 @ R
+            cosang = np.sum(d1 * d2, 1) / (np.linalg.norm(d1, axis=1) * np.linalg.norm(d2, axis=1))
+            par = np.degrees(np.arccos(np.clip(cosang, -1, 1)))
+            go = par > c.tri_min_parallax_deg
+            if not go.any():
+                continue
+            sel, n1, n2 = sel[go], n1[go], n2[go]
+            P1 = np.hstack([kf.R_cw, kf.t_cw.reshape(3, 1)])
+            P2 = np.hstack([R, t.reshape(3, 1)])
+            Xh = cv2.triangulatePoints(P1, P2, n1[:, :2].T, n2[:, :2].T)
+            Xw = (Xh[:3] / Xh[3]).T
+            e1 = self._reproj_err(kf.R_cw, kf.t_cw, Xw, self._trk_anchor[sel])
+            e2 = self._reproj_err(R, t, Xw, self._trk_px[sel])
+            good = (e1 < c.pnp_reproj_px) & (e2 < c.pnp_reproj_px) & np.all(np.isfinite(Xw), 1)
+            new_X.append(Xw[good])
+            new_idx.append(sel[good])
+            # register the anchor observation with the keyframe for BA
+            if good.any():
+                base = len(self.map_X) + sum(len(x) for x in new_X[:-1])
+                ids = base + np.arange(good.sum())
+                kf.obs_pid = np.concatenate([kf.obs_pid, ids])
+                kf.obs_px = np.vstack([kf.obs_px, self._trk_anchor[sel[good]]])
+        if new_X:
+            Xall = np.vstack(new_X)
+            idx = np.concatenate(new_idx)
+            self._trk_pid[idx] = len(self.map_X) + np.arange(len(idx))
+            self.map_X = np.vstack([self.map_X, Xall])
 
     def _need_keyframe(self, R, t) -> bool:
         c = self.cfg
@@ -693,11 +661,11 @@ class MonocularVO:
         dmin = min(np.linalg.norm(C - kf.center) for kf in window)
         return dmin > c.kf_baseline_ratio * self._median_depth
 
-    def _insert_keyframe(self, gray, pyr, t_s, R, t, R_att=None):
+    def _insert_keyframe(self, gray, pyr, t_s, R, t):
         is_map = self._trk_pid >= 0
         kf_id = self.kfs[-1].kf_id + 1
         self.kfs.append(_Keyframe(kf_id, t_s, R.copy(), t.copy(), self._trk_pid[is_map].copy(),
-                                  self._trk_px[is_map].copy(), self._n_inliers, R_att))
+                                  self._trk_px[is_map].copy(), self._n_inliers))
         self._pyr[kf_id] = pyr
         self._kfdb.add(self.kfs[-1], gray)
         self._add_candidates(gray, kf_id)
@@ -778,46 +746,14 @@ class MonocularVO:
             opt.append(remap[kf.obs_pid[m]])
             opx.append(kf.obs_px[m])
         poses = [(self.kfs[i].R_cw, self.kfs[i].t_cw) for i in pose_idx]
-        rot_prior, sigma = None, 0.0
-        if c.ba_attitude_prior and not self._att.is_exact():
-            rot_prior = [self.kfs[i].R_att for i in pose_idx]
-            sigma = np.radians(c.attitude_sigma_deg)
         new_poses, X, rms = bundle_adjust(poses, fixed, self.map_X[pids], np.concatenate(op), np.concatenate(opt),
-                                          np.vstack(opx).astype(float), self.K, max_nfev=c.ba_max_nfev,
-                                          rot_prior=rot_prior, sigma_rot_rad=sigma)
+                                          np.vstack(opx).astype(float), self.K, max_nfev=c.ba_max_nfev)
         for (R, t), i, f in zip(new_poses, pose_idx, fixed):
             if not f:
                 self.kfs[i].R_cw, self.kfs[i].t_cw = R, t
         self.map_X[pids] = X
-        if c.ba_cull_px > 0:
-            self._cull(pose_idx, pids)
         last = self.kfs[-1]
         self._pose = (last.R_cw.copy(), last.t_cw.copy())
-
-    def _cull(self, pose_idx, pids):
-        """Map-point culling after the bundle adjustment: a point that one of the window's keyframes
-        sees more than ``ba_cull_px`` from its projection, or behind the camera, is a wrong track
-        (a KLT slip, an occlusion boundary, a moving object) that the robust loss kept in the map; its
-        observations are removed from every keyframe and its live tracks dropped, so it neither
-        pulls the next adjustments nor carries its wrong depth (a wrong scale) into later frames."""
-        c = self.cfg
-        bad = np.zeros(len(self.map_X), bool)
-        for i in pose_idx:
-            kf = self.kfs[i]
-            if not len(kf.obs_pid):
-                continue
-            e = self._reproj_err(kf.R_cw, kf.t_cw, self.map_X[kf.obs_pid], kf.obs_px)
-            bad[kf.obs_pid[~(e <= c.ba_cull_px)]] = True
-        if not bad.any():
-            return
-        for kf in self.kfs:
-            m = ~bad[kf.obs_pid]
-            if not m.all():
-                kf.obs_pid, kf.obs_px = kf.obs_pid[m], kf.obs_px[m]
-        keep = ~((self._trk_pid >= 0) & bad[np.maximum(self._trk_pid, 0)])
-        if not keep.all():
-            self._keep_tracks(keep)
-        log.debug("BA culled %d of %d window points", int(bad.sum()), len(pids))
 
     # ------------------------------------------------------------------ output
     def _estimate(self, t_s, events, rms) -> VOEstimate:

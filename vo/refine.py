@@ -29,8 +29,7 @@ def _rotate(rvecs: np.ndarray, pts: np.ndarray) -> np.ndarray:
 
 
 def bundle_adjust(poses: list, fixed: list, points: np.ndarray, obs_pose: np.ndarray, obs_point: np.ndarray,
-                  obs_px: np.ndarray, K: np.ndarray, max_nfev: int = 8, huber_px: float = 1.5,
-                  rot_prior: list | None = None, sigma_rot_rad: float = 0.0):
+                  obs_px: np.ndarray, K: np.ndarray, max_nfev: int = 8, huber_px: float = 1.5):
     """Refine poses and points.
 
     Args:
@@ -40,11 +39,6 @@ def bundle_adjust(poses: list, fixed: list, points: np.ndarray, obs_pose: np.nda
         obs_pose, obs_point: int arrays (O,) indexing poses / points of each observation.
         obs_px: Ox2 observed pixels.
         K: intrinsics.
-        rot_prior: optional list (same length as ``poses``) of measured rotations (world to camera, an
-            attitude) or None per pose; each free pose with one gets the residual
-            ``Log(R R_prior^T) / sigma_rot_rad`` (3 rows, in units of its 1-sigma, as the pixel rows are
-            in units of a 1-pixel sigma).
-        sigma_rot_rad: 1-sigma of those rotations per axis, rad (> 0 when ``rot_prior`` is used).
     Returns:
         (poses, points, rms_px): refined copies and the final RMS reprojection error (pixels).
     """
@@ -58,9 +52,6 @@ def bundle_adjust(poses: list, fixed: list, points: np.ndarray, obs_pose: np.nda
     x0 = np.concatenate([np.hstack([rv[free], tv[free]]).ravel(), points.ravel()])
     fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
     slot = np.array([free_slot.get(int(p), -1) for p in obs_pose])
-    pri = [] if rot_prior is None or not sigma_rot_rad > 0 else \
-        [(free_slot[i], np.asarray(rot_prior[i], float)) for i in free if rot_prior[i] is not None]
-    w_pri = 1.0 / sigma_rot_rad if pri else 0.0
 
     def unpack(x):
         pr = x[:6 * n_free].reshape(n_free, 6)
@@ -75,15 +66,10 @@ def bundle_adjust(poses: list, fixed: list, points: np.ndarray, obs_pose: np.nda
         z = np.maximum(Xc[:, 2], 1e-6)
         u = fx * Xc[:, 0] / z + cx
         v = fy * Xc[:, 1] / z + cy
-        e = np.column_stack([u - obs_px[:, 0], v - obs_px[:, 1]]).ravel()
-        if not pri:
-            return e
-        pr = x[:6 * n_free].reshape(n_free, 6)
-        e_pri = [w_pri * cv2.Rodrigues(cv2.Rodrigues(pr[j, :3])[0] @ Rp.T)[0].ravel() for j, Rp in pri]
-        return np.concatenate([e, np.concatenate(e_pri)])
+        return np.column_stack([u - obs_px[:, 0], v - obs_px[:, 1]]).ravel()
 
     n_obs = len(obs_point)
-    A = lil_matrix((2 * n_obs + 3 * len(pri), len(x0)), dtype=int)
+    A = lil_matrix((2 * n_obs, len(x0)), dtype=int)
     rows = np.arange(n_obs)
     for k in range(3):
         A[2 * rows, 6 * n_free + 3 * obs_point + k] = 1
@@ -92,12 +78,10 @@ def bundle_adjust(poses: list, fixed: list, points: np.ndarray, obs_pose: np.nda
     for k in range(6):
         A[2 * rows[has], 6 * slot[has] + k] = 1
         A[2 * rows[has] + 1, 6 * slot[has] + k] = 1
-    for m, (j, _) in enumerate(pri):
-        A[2 * n_obs + 3 * m:2 * n_obs + 3 * m + 3, 6 * j:6 * j + 3] = 1
     res = least_squares(residual, x0, jac_sparsity=A, method="trf", loss="huber", f_scale=huber_px,
                         max_nfev=max_nfev, x_scale="jac", verbose=0)
     r, t, X = unpack(res.x)
-    rms = float(np.sqrt(np.mean(res.fun[:2 * n_obs] ** 2))) if n_obs else 0.0
+    rms = float(np.sqrt(np.mean(res.fun ** 2))) if len(res.fun) else 0.0
     out = [(cv2.Rodrigues(r[i])[0], t[i].copy()) for i in range(n_pose)]
     log.debug("BA: %d poses (%d free), %d points, %d obs, rms %.3f px, nfev %d", n_pose, n_free, n_pt, n_obs, rms, res.nfev)
     return out, X, rms
