@@ -125,6 +125,8 @@ def checksum(obj: Mapping) -> str:
 
 #: law parameters added after artifacts were first frozen, with the value every older artifact's law used
 #: (an artifact without the key was frozen before the parameter existed and flies as it always did)
+#: law parameters that are names, not numbers (LawConfig validates the choice)
+LAW_CHOICES = ("detector",)
 LAW_ADDED_LATER = {"k_up_weight": 0.5, "noise_floor_gain": 0.0, "noise_bias_gain": 0.0, "fall_boost": 0.0,
                    "detector": "mean_abs"}
 
@@ -251,7 +253,7 @@ def _validate(obj: Any, path: str) -> Artifact:
     for k, v in law_raw.items():
         if k in ("window_samples", "n_windows", "n_windows_stable"):
             _num(f"law.{k}", v, 1, 100000, integer=True)
-        elif k in known:
+        elif k in known and k not in LAW_CHOICES:
             _num(f"law.{k}", v)
     law = law_from_dict(law_raw)
     units = {**{k: law_units(control)[k] for k in LAW_ADDED_LATER if k not in obj["law"]}, **obj["units"]}

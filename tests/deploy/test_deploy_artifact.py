@@ -153,3 +153,24 @@ def test_k_up_weight_round_trips_and_older_artifacts_keep_the_midpoint(tmp_path)
     assert back.law.k_up_weight == 0.0 and json.loads(p.read_text())["units"]["k_up_weight"] == "1"
     from deploy.runtime import law_static
     assert law_static(back).k_up_weight == 0.0 and law_static(old).k_up_weight == 0.5
+
+
+def test_rms_detector_round_trips_and_a_bad_name_is_refused(tmp_path):
+    """``detector`` is a name, not a number: an RMS law freezes and flies with the RMS detector; an artifact
+    without the key (frozen before it existed) keeps the paper's mean |u|; an unknown name is refused."""
+    import dataclasses
+    from deploy.artifact import write_artifact
+    from deploy.runtime import law_static
+    from diffscale import law as L
+    old = load_artifact(ROOT / "deploy" / "estimator_sitl_handset.json")
+    assert "detector" not in json.loads((ROOT / "deploy" / "estimator_sitl_handset.json").read_text())["law"]
+    assert old.law.detector == "mean_abs" and law_static(old).detector == L.MEAN_ABS
+    new = dataclasses.replace(old, law=dataclasses.replace(old.law, detector="rms"), sha256="", path=None)
+    p = tmp_path / "a.json"
+    write_artifact(dataclasses.replace(new, sha256=new.to_json_obj()["sha256"]), p)
+    back = load_artifact(p)
+    assert back.law.detector == "rms" and law_static(back).detector == L.RMS
+    assert json.loads(p.read_text())["units"]["detector"] == "-"
+    _edit(p, lambda o: o["law"].__setitem__("detector", "power"))
+    with pytest.raises(ArtifactError, match="detector"):
+        load_artifact(p)
