@@ -128,7 +128,8 @@ class Estimator:
 
     @property
     def k_cr(self) -> float:
-        return 0.5 * float(self.state.k_up + self.state.k_down)
+        """The law's K_cr from its end gains, weighted as the law weighs them (``law.critical_gain``)."""
+        return float(L.critical_gain(self.static, self.state.k_up, self.state.k_down))
 
     # ------------------------------------------------------------------ one tick
     def step(self, pos, vel, valid: bool = True) -> RuntimeCommand:
