@@ -42,19 +42,20 @@ def test_round_trip_keeps_every_law_parameter_with_units(frozen):
 
 
 def test_shipped_default_artifact_is_the_tuning_jobs_output(tmp_path):
-    """deploy/estimator_default.json = `python -m deploy.freeze deploy/calibration/tuned_params_demo.json`
-    (the output of `make demo`, a delay-aware tuning frozen at its nominal delay)."""
+    """deploy/estimator_default.json = `python -m deploy.freeze deploy/calibration/envelope_tuned_params.json`
+    (the output of `make demo` on the envelope, a delay-aware tuning frozen at its nominal delay)."""
     art = load_artifact(DEFAULT)
     assert not art.provenance.get("provisional")
     am = art.provenance["alpha_model"]
     assert am["mode"] == "delay" and art.law.alpha == pytest.approx(am["alpha_by_delay_steps"][am["delay_steps"]])
-    again = freeze(ROOT / "deploy" / "calibration" / "tuned_params_demo.json", tmp_path / "again.json")
+    src = ROOT / "deploy" / "calibration" / "envelope_tuned_params.json"
+    again = freeze(src, tmp_path / "again.json")
     assert again.law == art.law and again.control == art.control
     # another measured link delay picks another alpha from the same table
-    other = freeze(ROOT / "deploy" / "calibration" / "tuned_params_demo.json", tmp_path / "n2.json", delay_steps=2)
+    other = freeze(src, tmp_path / "n2.json", delay_steps=2)
     assert other.law.alpha == pytest.approx(am["alpha_by_delay_steps"][2]) and other.law.alpha > art.law.alpha
     with pytest.raises(ArtifactError, match="delay_steps = 999"):
-        freeze(ROOT / "deploy" / "calibration" / "tuned_params_demo.json", tmp_path / "bad.json", delay_steps=999)
+        freeze(src, tmp_path / "bad.json", delay_steps=999)
 
 
 def test_corrupted_bytes_refused(frozen):
