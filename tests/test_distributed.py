@@ -224,7 +224,10 @@ TUNE_CMD = [sys.executable, "-c", TUNE_DRIVER, str(ROOT / "sweeps"), "--no-progr
 
 def test_tuning_job_on_two_cpu_processes_matches_one_process(tmp_path):
     (tmp_path / "law.toml").write_text(TUNE_LAW)
-    args = lambda out: ["--law", str(tmp_path / "law.toml"), "--seed", "2", "--out", str(tmp_path / out)]
+    # the nominal distribution: on the envelope's tiny runs the gradient's and the random search's validation
+    # objectives tie within the sharded sums' rounding, and which one ships is then a coin toss
+    args = lambda out: ["--law", str(tmp_path / "law.toml"), "--scenarios", "nominal", "--seed", "2",
+                        "--out", str(tmp_path / out)]
     ref, job = _start(args("one"), 1, TUNE_CMD), _start(args("two"), 2, TUNE_CMD)
     (rc1, o1, e1), = _finish(ref)
     (rc0, o0, e0), (rcw, ow, ew) = _finish(job)
@@ -257,6 +260,6 @@ def test_tuning_job_on_two_cpu_processes_matches_one_process(tmp_path):
     t1, t2 = (json.loads((tmp_path / f / "tuned_params.json").read_text()) for f in ("one", "two"))
     assert t2["method"] == t1["method"]
     for k, v in t1["law"].items():
-        assert t2["law"][k] == pytest.approx(v, rel=RTOL), k
+        assert t2["law"][k] == (v if isinstance(v, str) else pytest.approx(v, rel=RTOL)), k
     assert "tuned (" in o0 and "tuned (" not in ow           # process 0 reports, the other process is silent
     assert sorted(p.name for p in (tmp_path / "two").iterdir()) == sorted(p.name for p in (tmp_path / "one").iterdir())
