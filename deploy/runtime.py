@@ -63,6 +63,13 @@ def law_static(art: Artifact) -> L.LawStatic:
     return st._replace(k_max=float(min(st.k_max, art.limits["k_max"])))
 
 
+def vo_sample(pos, vel, valid: bool) -> tuple:
+    """``(pos, vel, valid)`` of one VO sample as 3-vectors; a non-finite sample is not valid."""
+    pos = np.asarray(pos, float).reshape(3)
+    vel = np.asarray(vel, float).reshape(3)
+    return pos, vel, bool(valid) and bool(np.all(np.isfinite(pos)) and np.all(np.isfinite(vel)))
+
+
 class Estimator:
     """Stateful wrapper around the pure law. ``reset()`` then ``step()`` once per control tick."""
 
@@ -136,9 +143,7 @@ class Estimator:
         """One control tick. ``pos``/``vel`` VO units (and per s); invalid samples hold the last valid ones."""
         if self.state is None:
             raise RuntimeError("Estimator.step() before reset()")
-        pos = np.asarray(pos, float).reshape(3)
-        vel = np.asarray(vel, float).reshape(3)
-        valid = bool(valid) and bool(np.all(np.isfinite(pos)) and np.all(np.isfinite(vel)))
+        pos, vel, valid = vo_sample(pos, vel, valid)
         if valid:
             self._last_pos, self._last_vel = pos, vel
         meas = L.Measurement(pos=self._last_pos, vel=self._last_vel, valid=np.asarray(valid))

@@ -48,7 +48,7 @@ import numpy as np
 from diffscale import law as L
 from diffscale import scale_estimators as se
 
-from deploy.runtime import Estimator, RuntimeCommand
+from deploy.runtime import Estimator, RuntimeCommand, vo_sample
 from deploy.vehicles.imu import world_vertical_accel
 
 log = logging.getLogger(__name__)
@@ -395,9 +395,7 @@ class InertialEstimator:
     def step(self, pos, vel, valid: bool = True) -> RuntimeCommand:
         if self.law.state is None:
             raise RuntimeError("InertialEstimator.step() before reset()")
-        pos = np.asarray(pos, float).reshape(3)
-        vel = np.asarray(vel, float).reshape(3)
-        ok = bool(valid) and bool(np.all(np.isfinite(pos)) and np.all(np.isfinite(vel)))
+        pos, vel, ok = vo_sample(pos, vel, valid)
         if ok:
             self._pos, self._vel = pos, vel
         lam, rel = self._kf_now()

@@ -17,8 +17,8 @@ from .checkpoints import Stages
 from .config import TuneConfig
 from .evaluation import alpha_model_stage, test_law_stage, test_stage
 from .methods import cma_gradient_stage, cma_stage, gradient_stage, paper_stage, random_stage
-from .results import (_alpha_cmp_summary, band_summary, law_tuned_params, make_tuned_params, method_summary,
-                      select_method)
+from .results import (TUNED_METHODS, _alpha_cmp_summary, band_summary, law_tuned_params, make_tuned_params,
+                      method_summary, select_method)
 from .runner import Runner
 from .space import calibrated_space
 
@@ -40,10 +40,6 @@ class PhaseClock:
             row["wall_s"] += time.perf_counter() - t0
             row["episodes"] += sum(self.runner.rollout_episodes.values()) - n0
             row["episodes_per_s"] = row["episodes"] / row["wall_s"] if row["wall_s"] > 0 else float("nan")
-
-
-#: the tuned methods, the gradient first (the others are its baselines at the same budget)
-TUNED_METHODS = ("gradient", "random", "cma", "cma_gradient")
 
 
 def run(scenario: ScenarioConfig, tc: TuneConfig, out, *, base: LawConfig | None = None, resume: bool = False,

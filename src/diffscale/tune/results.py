@@ -63,6 +63,10 @@ def method_summary(r: Runner, m: dict) -> dict:
 SHIP_RULES = ("best_validation", "gradient")
 
 
+#: the tuned methods, the gradient first (the others are its baselines at the same budget)
+TUNED_METHODS = ("gradient", "random", "cma", "cma_gradient")
+
+
 def select_method(res: dict, rule: str = "best_validation") -> tuple:
     """Which tuned law ``tuned_params.json`` ships: ``(method, {method: validation objective})``.
 
@@ -74,7 +78,7 @@ def select_method(res: dict, rule: str = "best_validation") -> tuple:
     """
     if rule not in SHIP_RULES:
         raise ValueError(f"ship = {rule!r}: expected one of {SHIP_RULES}")
-    vals = {k: float(res[k]["val"]) for k in ("gradient", "random", "cma", "cma_gradient") if k in res}
+    vals = {k: float(res[k]["val"]) for k in TUNED_METHODS if k in res}
     if rule == "gradient":
         return "gradient", vals
     finite = {k: v for k, v in vals.items() if math.isfinite(v)}
