@@ -2,11 +2,13 @@
 """Throughput benchmark, side by side in one process, on whatever device JAX finds.
 
     python sweeps/benchmark.py [--batches 1024,4096,16384,65536] [--duration-s 60]
-        [--grad-batch 4096] [--rollout-batch 4096] [--devices 1,2,4] [--out DIR] [--quick]
+        [--grad-batch 4096] [--rollout-batch 4096] [--devices 1,2,4] [--tune-preset cpu|gpu] [--out DIR] [--quick]
 
 Prints a table (MJX closed-loop forward at each batch size, gradient of the tuning objective with
 peak device memory, mujoco.rollout on all CPU cores, a pure-JAX linear model) with ratios against
 mujoco.rollout, and writes DIR/benchmark.json with device name, versions and git revision.
+``--tune-preset gpu`` adds the main tuning job (``sweeps/tune_thresholds.py --preset gpu`` on its default
+distribution, in this process, output under DIR/tune) as one row per phase and a whole-job row, in episodes/s.
 ``--devices 1,2,4`` adds a scaling table (forward at the largest batch per device count) and checks
 that per-episode results agree across device counts.
 ``--distributed-batch B`` adds the forward row over the global mesh of every process's devices
@@ -36,6 +38,8 @@ def main(argv=None) -> int:
     ap.add_argument("--scaling-batch-per-device", type=int, default=16384)
     ap.add_argument("--substeps", type=int, default=0, help="physics substeps per control tick (0 = vehicle default)")
     ap.add_argument("--out", default="runs/benchmark")
+    ap.add_argument("--tune-preset", choices=("cpu", "gpu"), default=None,
+                    help="add the tuning job at this preset: episodes/s per phase and overall")
     ap.add_argument("--quick", action="store_true", help="tiny sizes (CPU smoke test)")
     ap.add_argument("--distributed-batch", type=int, default=0,
                     help="episodes of the forward row over every process's devices (0 skips; several processes: "
@@ -94,6 +98,8 @@ def main(argv=None) -> int:
         rows.append(bench.linear_jax(veh.mass_kg, veh.ctrl_dt_s, args.linear_batch, sc.n_steps))
     if args.distributed_batch:
         rows.append(_global_row(sc, law, veh, args.distributed_batch))
+    if args.tune_preset:
+        rows += _tune_rows(args.tune_preset, Path(args.out) / "tune", quick=args.quick)
     print()
     print(bench.format_table(rows, ref))
     scaling = []
@@ -133,6 +139,40 @@ def _global_row(sc, law, veh, batch: int) -> dict:
     r.pop("out")
     r.update(row="forward_global", processes=jax.process_count())
     return r
+
+
+def _tune_rows(preset: str, out: Path, *, quick: bool = False) -> list[dict]:
+    """The main tuning job at ``preset`` on its default distribution, run here: one row per phase of its
+    ``timings.json`` (``tune:<phase>``) and one for the whole job (``tune:job``), in episodes/s of simulated
+    hard-law and surrogate rollouts (env-steps are not comparable: phases use different episode lengths)."""
+    import dataclasses
+    import jax
+    from diffscale import config, tune
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from tune_thresholds import ENVELOPE
+    scenario = config.load_scenarios(str(ENVELOPE))
+    base = config.load_profile_law(str(ENVELOPE)) or config.LawConfig()
+    tc = tune.PRESETS[preset]
+    if quick:       # a smoke test of the row (tests/test_tune.py's sizes), not a measurement
+        scenario = config.ScenarioConfig(duration_s=3.0)
+        base = config.LawConfig(alpha=10.0, window_samples=10, n_windows=2, n_windows_stable=2, timeout_s=3.0)
+        tc = tune.TuneConfig(episodes=4, iterations=2, train_duration_s=3.0, eval_duration_s=3.0, val_episodes=8,
+                             test_episodes=16, calibration_episodes=16, eval_chunk=16, baseline_episodes=2,
+                             cma_popsize=4, val_every=2, checkpoint_every=1, remat_ticks=100,
+                             baselines=("paper", "random", "cma"), compare_alpha_models=False,
+                             alpha_model="constant")
+    res = tune.run(scenario, tc, out, base=base, overwrite=True, progress=False, report=False, log=lambda s: None)
+    t = res["timings"]
+    nd = len(jax.devices())
+    rows = [{"row": f"tune:{k}", "batch": float("nan"), "devices": nd, "run_s": v["wall_s"],
+             "env_steps_per_s": float("nan"), "episodes_per_s": v["episodes_per_s"], "episodes": v["episodes"]}
+            for k, v in t["phases"].items()]
+    n = sum(t["episodes_simulated_this_process"].values())
+    rows.append({"row": "tune:job", "batch": float("nan"), "devices": nd, "run_s": t["wall_s"],
+                 "env_steps_per_s": float("nan"), "episodes_per_s": t["episodes_per_s"], "episodes": n,
+                 "preset": preset, "shipped": res["ship"],
+                 "shipped_test_median_abs_error": res["summaries"][res["ship"]]["median_abs_scale_error"]})
+    return rows
 
 
 def _distributed_only(args) -> int:
