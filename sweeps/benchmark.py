@@ -145,7 +145,6 @@ def _tune_rows(preset: str, out: Path, *, quick: bool = False) -> list[dict]:
     """The main tuning job at ``preset`` on its default distribution, run here: one row per phase of its
     ``timings.json`` (``tune:<phase>``) and one for the whole job (``tune:job``), in episodes/s of simulated
     hard-law and surrogate rollouts (env-steps are not comparable: phases use different episode lengths)."""
-    import dataclasses
     import jax
     from diffscale import config, tune
     sys.path.insert(0, str(Path(__file__).resolve().parent))

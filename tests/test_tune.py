@@ -12,6 +12,7 @@ jax = pytest.importorskip("jax")
 import jax.numpy as jnp  # noqa: E402
 
 from diffscale import config, params, tune  # noqa: E402
+from diffscale import law as L  # noqa: E402
 
 LAW = config.LawConfig(alpha=10.0, window_samples=10, n_windows=2, n_windows_stable=2, timeout_s=3.0,
                        noise_floor_gain=0.8)
@@ -298,3 +299,14 @@ def test_delay_calibration_recovers_alpha_per_delay_and_the_noise_slope():
     tab0, b0 = tune.fit_delay_calibration(k, lam, d, rho, np.zeros(n, bool), base)
     np.testing.assert_array_equal(tab0, base)
     assert b0 == 0.0
+
+
+def test_paper_row_keeps_the_thesis_detector_when_the_run_tunes_rms():
+    """``--detector rms``: the paper's row (α calibration and its test) runs mean |u| (eq. 25), not the run's
+    RMS detector, which is environment structure (LawStatic), not a per-episode law parameter."""
+    r = tune.Runner(SC, dataclasses.replace(PAPER_LAW, detector="rms"), TC)
+    assert r.eval_env.ls.detector == L.RMS
+    assert r.paper_env.ls.detector == L.MEAN_ABS and r.paper_env is not r.eval_env
+    assert r.paper_env.law_cfg.timeout_s == r.eval_env.law_cfg.timeout_s
+    plain = tune.Runner(SC, PAPER_LAW, TC)
+    assert plain.paper_env is plain.eval_env          # no second environment (no second compile) for the paper

@@ -194,9 +194,12 @@ def floor_update(static: LawStatic, state, e, xp=np):
         fl_n=state.fl_n + xp.where(add, 1.0, 0.0), fl_ticks=state.fl_ticks + xp.where(calibrating, 1, 0))
 
 
-def detector_sample(static: LawStatic, u, xp=np):
-    """What one tick adds to the detector's window: ``|u|`` (the paper) or ``u²`` (``rms``)."""
-    return u * u if static.detector == RMS else xp.abs(u)
+def detector_sample(static: LawStatic, u, xp=np, abs_fn=None):
+    """What one tick adds to the detector's window: ``|u|`` (the paper) or ``u²`` (``rms``); ``abs_fn`` replaces
+    ``|u|`` (the surrogate's smooth absolute value; ``u²`` is smooth already)."""
+    if static.detector == RMS:
+        return u * u
+    return xp.abs(u) if abs_fn is None else abs_fn(u)
 
 
 def detector_value(params: LawParams, static: LawStatic, state, window_sum, xp=np):
@@ -252,55 +255,82 @@ def command(params: LawParams, static: LawStatic, state: LawState, meas: Measure
     return u_z, a_xy
 
 
+class WindowEvents(NamedTuple):
+    """What this tick ends or decides in the two-step law's window timing (shared by the hard law and the
+    surrogate, which differ only in how D and the gain's branches are weighted)."""
+    detect: object      # rising and D > D_thr: step 1 ends, step 2 starts at this gain (k_up)
+    end_rise: object    # rising, n_windows sub-windows without a detection: adapt K (eq. 29)
+    end_fall: object    # falling, n_windows_stable sub-windows done
+    stable: object      # ... and D stayed below D_thr: K_cr found (k_down)
+    timeout: object     # active, not stable, out of time
+    restart: object     # a window ends: the detector's ring and D restart
+
+
+def window_push(params: LawParams, static: LawStatic, state, sample, xp=np):
+    """This tick's sample into the sub-window ring: ``(ring, count, D_now)`` (D of the ring as it is now)."""
+    W = static.window_samples
+    idx = state.count % W
+    ring = xp.where(xp.arange(W) == idx, sample, state.ring)
+    count = state.count + 1
+    return ring, count, detector_value(params, static, state, xp.sum(ring), xp)
+
+
+def window_events(params: LawParams, static: LawStatic, state, count, d, t_s) -> WindowEvents:
+    """The law's timing on the window's D (its running max since the window started) after ``count`` samples."""
+    W = static.window_samples
+    rising, falling = state.phase == RISING, state.phase == FALLING
+    detect = rising & (d > params.d_thr)
+    end_rise = rising & (~detect) & (count >= static.n_windows * W)
+    end_fall = falling & (count >= static.n_windows_stable * W)
+    stable = end_fall & (d < params.d_thr)
+    timeout = (state.phase < DONE) & (~stable) & (t_s >= static.timeout_s)
+    return WindowEvents(detect, end_rise, end_fall, stable, timeout, detect | end_rise | end_fall)
+
+
+def gain_step(params: LawParams, static: LawStatic, k, d, xp=np):
+    """Eq. 29's increase at the end of a rising window, capped at ``max_step_ratio`` of K."""
+    d_safe = xp.maximum(d, 1e-6)
+    return xp.minimum(params.p_gain * k * (params.d_thr - d) / d_safe, static.max_step_ratio * k)
+
+
+def next_phase(phase, ev: WindowEvents, xp=np):
+    phase = xp.where(ev.detect, FALLING, phase)
+    phase = xp.where(ev.stable, DONE, phase)
+    return xp.where(ev.timeout, FAILED, phase)
+
+
 def detector_update(params: LawParams, static: LawStatic, state: LawState, u_abs, xp=np) -> LawState:
     """Feed this tick's sample ``u_abs`` (:func:`detector_sample`: ``|u|``, or ``u²`` for ``rms``) into the
     detector and the two-step adaptive law (eqs. 25–30)."""
-    W = static.window_samples
     dt = static.dt_s
     active = state.phase < DONE
-    idx = state.count % W
-    ring = xp.where(xp.arange(W) == idx, u_abs, state.ring)
-    count = state.count + 1
-    d_now = detector_value(params, static, state, xp.sum(ring), xp)
-    d = xp.where(count >= W, xp.maximum(state.d, d_now), state.d)
-    rising = state.phase == RISING
+    ring, count, d_now = window_push(params, static, state, u_abs, xp)
+    d = xp.where(count >= static.window_samples, xp.maximum(state.d, d_now), state.d)
     falling = state.phase == FALLING
-
-    # step 1: detection or end-of-window adaptation (eq. 29)
-    detect = rising & (d > params.d_thr)
-    end_rise = rising & (~detect) & (count >= static.n_windows * W)
-    d_safe = xp.maximum(d, 1e-6)
-    k_step = params.p_gain * state.k * (params.d_thr - d) / d_safe
-    k_step = xp.minimum(k_step, static.max_step_ratio * state.k)
-    k_adapted = xp.clip(state.k + k_step, 1e-6, static.k_max)
-    # step 2: slow decrease; a stable window ends it
-    end_fall = falling & (count >= static.n_windows_stable * W)
-    stable = end_fall & (d < params.d_thr)
+    t_s = state.t_s + dt
+    ev = window_events(params, static, state, count, d, t_s)
+    # step 1: end-of-window adaptation (eq. 29); step 2: slow decrease, which a stable window ends
+    k_adapted = xp.clip(state.k + gain_step(params, static, state.k, d, xp), 1e-6, static.k_max)
     k_fall = state.k * xp.exp(-params.decrease_rate_per_s * fall_speedup(static, d_now, params.d_thr, xp) * dt)
 
-    k = xp.where(end_rise, k_adapted, state.k)
-    k = xp.where(falling & ~stable, k_fall, k)
-    k_up = xp.where(detect, state.k, state.k_up)
-    k_down = xp.where(stable, state.k, state.k_down)
+    k = xp.where(ev.end_rise, k_adapted, state.k)
+    k = xp.where(falling & ~ev.stable, k_fall, k)
+    k_up = xp.where(ev.detect, state.k, state.k_up)
+    k_down = xp.where(ev.stable, state.k, state.k_down)
     k_cr = critical_gain(static, k_up, k_down)
-    t_s = state.t_s + dt
-    timeout = active & (~stable) & (t_s >= static.timeout_s)
 
-    phase = xp.where(detect, FALLING, state.phase)
-    phase = xp.where(stable, DONE, phase)
-    phase = xp.where(timeout, FAILED, phase)
-    restart = detect | end_rise | end_fall
-    scale_est = xp.where(stable, scale_estimate(params, static, state, k_cr, xp),
-                         xp.where(active & ~timeout, k / params.alpha, state.scale_est))
-    inactive_next = phase >= DONE
+    phase = next_phase(state.phase, ev, xp)
+    scale_est = xp.where(ev.stable, scale_estimate(params, static, state, k_cr, xp),
+                         xp.where(active & ~ev.timeout, k / params.alpha, state.scale_est))
+    reset = ev.restart | (phase >= DONE)
     return state._replace(
-        k=xp.where(stable, k_cr, k), phase=phase,
-        count=xp.where(restart | inactive_next, 0, count),
-        ring=xp.where(restart | inactive_next, 0.0 * ring, ring),
-        d=xp.where(restart | inactive_next, 0.0 * d, d),
+        k=xp.where(ev.stable, k_cr, k), phase=phase,
+        count=xp.where(reset, 0, count),
+        ring=xp.where(reset, 0.0 * ring, ring),
+        d=xp.where(reset, 0.0 * d, d),
         k_up=k_up, k_down=k_down, scale_est=xp.where(active, scale_est, state.scale_est),
-        t_s=t_s, t_est_s=xp.where(stable, t_s, state.t_est_s),
-        n_adapt=state.n_adapt + xp.where(end_rise, 1, 0))
+        t_s=t_s, t_est_s=xp.where(ev.stable, t_s, state.t_est_s),
+        n_adapt=state.n_adapt + xp.where(ev.end_rise, 1, 0))
 
 
 def estimator_step(params: LawParams, static: LawStatic, state: LawState, meas: Measurement,

@@ -40,7 +40,7 @@ from typing import NamedTuple
 import numpy as np
 
 from . import law as L
-from .law import DONE, FAILED, FALLING, RISING, THRUST, Command, LawParams, LawStatic, Measurement
+from .law import DONE, THRUST, Command, LawParams, LawStatic, Measurement
 
 ABS_FRAC = 0.05     # ε of the smooth |u|, per (m · D_thr · τ)
 LSE_FRAC = 0.05     # log-sum-exp temperature, per (D_thr · τ)
@@ -152,23 +152,15 @@ class SurrogateLaw:
     def detector_update(self, params: LawParams, static: LawStatic, s: SurrogateState, u_abs,
                         xp) -> SurrogateState:
         """Soft version of :func:`diffscale.law.detector_update` (same skeleton, soft weights)."""
-        W, dt, thr, tau = static.window_samples, static.dt_s, params.d_thr, s.temp
+        dt, thr, tau = static.dt_s, params.d_thr, s.temp
         active = s.phase < DONE
-        idx = s.count % W
-        ring = xp.where(xp.arange(W) == idx, u_abs, s.ring)
-        count = s.count + 1
-        d_now = L.detector_value(params, static, s, xp.sum(ring), xp)
-        d = xp.where(count >= W, self.soft_max(s.d, d_now, tau * LSE_FRAC * thr, xp), s.d)
+        ring, count, d_now = L.window_push(params, static, s, u_abs, xp)
+        d = xp.where(count >= static.window_samples, self.soft_max(s.d, d_now, tau * LSE_FRAC * thr, xp), s.d)
 
-        # hard skeleton (timing), exactly as law.detector_update but on the smooth D
-        rising, falling = s.phase == RISING, s.phase == FALLING
-        detect_h = rising & (d > thr)
-        end_rise = rising & (~detect_h) & (count >= static.n_windows * W)
-        end_fall = falling & (count >= static.n_windows_stable * W)
-        stable_h = end_fall & (d < thr)
+        # hard skeleton (timing): law.window_events, the hard law's own, on the smooth D
         t_s = s.t_s + dt
-        timeout = active & (~stable_h) & (t_s >= static.timeout_s)
-        restart = detect_h | end_rise | end_fall
+        ev = L.window_events(params, static, s, count, d, t_s)
+        end_rise, end_fall, stable_h, timeout, restart = ev.end_rise, ev.end_fall, ev.stable, ev.timeout, ev.restart
 
         # soft latches: rising -> falling inside the window (D only grows within a window)
         s_det = self.soft_gt(d, thr, tau, xp)
@@ -193,17 +185,12 @@ class SurrogateLaw:
         act_old = s.w_rise + s.w_fall + _TINY
         f_rise = s.w_rise / act_old
         f_fall = s.w_fall / act_old
-        d_safe = xp.maximum(d, 1e-6)
-        k_step = params.p_gain * s.k * (thr - d) / d_safe
-        k_step = xp.minimum(k_step, static.max_step_ratio * s.k)
-        k_adapted = xp.clip(s.k + f_rise * k_step, 1e-6, static.k_max)
+        k_adapted = xp.clip(s.k + f_rise * L.gain_step(params, static, s.k, d, xp), 1e-6, static.k_max)
         k = xp.where(end_rise, k_adapted, s.k)
         speed = L.fall_speedup(static, d_now, thr, xp)
         k = xp.where(active & ~stable_h, k * xp.exp(-f_fall * params.decrease_rate_per_s * speed * dt), k)
 
-        phase = xp.where(detect_h, FALLING, s.phase)
-        phase = xp.where(stable_h, DONE, phase)
-        phase = xp.where(timeout, FAILED, phase)
+        phase = L.next_phase(s.phase, ev, xp)
         scale_est = xp.where(stable_h, L.scale_estimate(params, static, s, k_cr, xp),
                              xp.where(active & ~timeout, k / params.alpha, s.scale_est))
         inactive_next = phase >= DONE
@@ -223,11 +210,10 @@ class SurrogateLaw:
                        xp=np) -> tuple[SurrogateState, Command]:
         """One control tick: :func:`diffscale.law.estimator_step` with the smooth detector/law update."""
         def update(params, static, state, u_z, xp):
-            if static.detector == L.RMS:           # u² is smooth already
-                return self.detector_update(params, static, state, u_z * u_z, xp)
             m = static.mass_kg if static.control == THRUST else 1.0
             eps = state.temp * ABS_FRAC * m * params.d_thr
-            return self.detector_update(params, static, state, self.soft_abs(u_z, eps, xp), xp)
+            sample = L.detector_sample(static, u_z, xp, abs_fn=lambda u: self.soft_abs(u, eps, xp))
+            return self.detector_update(params, static, state, sample, xp)
         return L.estimator_step(params, static, state, meas, xp, update=update)
 
 

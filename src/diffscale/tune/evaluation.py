@@ -14,14 +14,16 @@ from .runner import Runner
 from .space import Space, alpha_table
 
 
-def test_stage(r: Runner, stages: Stages, name: str, theta, space: Space | None = None) -> dict:
-    """Hard-law metrics of θ on the shared test episodes (cached per method)."""
-    return _cached_test(r, stages, name, lambda ep: r.hard_eval(theta, ep, space=space))
+def test_stage(r: Runner, stages: Stages, name: str, theta, space: Space | None = None, *, env=None) -> dict:
+    """Hard-law metrics of θ on the shared test episodes (cached per method); ``env``: the evaluation environment
+    unless given (``r.paper_env`` for the paper's detector)."""
+    return _cached_test(r, stages, name, lambda ep: r.hard_eval(theta, ep, space=space, env=env))
 
 
 def test_law_stage(r: Runner, stages: Stages, name: str, law: LawConfig) -> dict:
-    """Hard-law metrics of one fixed law (the paper's defaults) on the shared test episodes (cached)."""
-    return _cached_test(r, stages, name, lambda ep: r.evaluate_law(law, ep))
+    """Hard-law metrics of one fixed law (the paper's defaults, with the thesis' detector: ``r.paper_env``) on the
+    shared test episodes (cached)."""
+    return _cached_test(r, stages, name, lambda ep: r.evaluate_law(law, ep, env=r.paper_env))
 
 
 def _cached_test(r: Runner, stages: Stages, name: str, evaluate: Callable[[object], dict]) -> dict:

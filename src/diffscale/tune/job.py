@@ -115,7 +115,7 @@ def _run(scenario: ScenarioConfig, tc: TuneConfig, rf: "outputs.RunFolder", base
     if r.space.alpha_model == "delay":   # separates the α model's share of the gain from the tuning's
         pd_space, pd_theta = r.space.without("noise_floor_gain", paper["theta"])   # the paper's detector: κ = 0
         with phase("test"):
-            tests["paper_delay"] = test_stage(r, stages, "paper_delay", pd_theta, pd_space)
+            tests["paper_delay"] = test_stage(r, stages, "paper_delay", pd_theta, pd_space, env=r.paper_env)
         res["paper_delay"] = {"theta": pd_theta, "val": float("nan"), "budget_episodes": tc.calibration_episodes}
         spaces["paper_delay"] = pd_space
     for name in TUNED_METHODS:

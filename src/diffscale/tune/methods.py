@@ -17,12 +17,14 @@ from .runner import Runner
 
 def paper_stage(r: Runner, stages: Stages) -> dict:
     """The paper's choices: D_thr = 1.5 (thrust) and α by the zero-intercept regression on a calibration
-    batch from the same distribution with a different seed (as ``montecarlo.paper_law``)."""
+    batch from the same distribution with a different seed (as ``montecarlo.paper_law``), with the thesis'
+    detector (no noise floor, mean |u|) whatever detector the run tunes."""
     got = stages.get("paper")
     if got is not None:
         return got
-    law = dataclasses.replace(r.base, d_thr=PAPER_D_THR[r.sc.control], noise_floor_gain=0.0)   # the thesis: no floor
-    m = r.evaluate_law(law, r.episodes("calibration", r.tc.calibration_episodes))
+    law = dataclasses.replace(r.base, d_thr=PAPER_D_THR[r.sc.control], noise_floor_gain=0.0,   # the thesis: no floor
+                              detector="mean_abs")
+    m = r.evaluate_law(law, r.episodes("calibration", r.tc.calibration_episodes), env=r.paper_env)
     ok = m["estimated"].astype(bool) & ~m["crashed"].astype(bool)
     alpha, r2 = fit_alpha(m["k_cr_est"][ok], m["scale"][ok])
     if not np.isfinite(alpha) or alpha <= 0:
@@ -230,8 +232,7 @@ def cma_gradient_stage(r: Runner, stages: Stages, theta0, budget: int, *, progre
         return got
     tc = r.tc
     half = cma_stage(r, stages, theta0, max(budget // 2, 1), key="cma_half")
-    tc2 = dataclasses.replace(tc, iterations=max(tc.iterations // 2, 1),
-                              warmup_iterations=min(tc.warmup_iterations, max(tc.iterations // 2 - 1, 1)))
+    tc2 = dataclasses.replace(tc, iterations=max(tc.iterations // 2, 1))   # lr_schedule copes with warmup ≥ iterations
     grad = gradient_stage(r, stages, half["theta"], progress=progress, log=log, key="cma_gradient_refine", tc=tc2,
                           episode_start=CMA_GRADIENT_EPISODE_START)
     res = dict(grad, budget_episodes=int(half["budget_episodes"]) + int(grad["budget_episodes"]),

@@ -34,6 +34,17 @@ class Runner:
         self._eps = {}
         self.rollout_episodes = {"train": 0, "eval": 0}   # bookkeeping for episodes/s
 
+    @functools.cached_property
+    def paper_env(self):
+        """The evaluation environment with the thesis' detector (mean |u|, eq. 25) for the paper's row: the
+        evaluation environment itself unless the run tunes another detector (``--detector rms``), which is part
+        of the environment's static structure, not of the per-episode law parameters."""
+        from .. import rollout
+        if self.base.detector == "mean_abs":
+            return self.eval_env
+        law = dataclasses.replace(self.base, detector="mean_abs", timeout_s=self.eval_env.law_cfg.timeout_s)
+        return rollout.materialize(rollout.make_env(self.sc, law, duration_s=self.tc.eval_duration_s))
+
     def episodes(self, stream: str, n: int, start: int = 0, scenario=None):
         from .. import scenarios
         sc = scenario or self.sc
@@ -58,7 +69,8 @@ class Runner:
     def _run_hard(self, lp: L.LawParams, ep, *, env=None, chunk=None) -> dict:
         from .. import rollout
         env = env or self.eval_env
-        self.rollout_episodes["eval" if env is self.eval_env else "train"] += int(ep.scale.shape[0])
+        self.rollout_episodes["train" if any(env is e for e in (self.train_env_hard, self.train_env_soft))
+                              else "eval"] += int(ep.scale.shape[0])
         return rollout.run_batch(env, ep, lp, chunk_size=chunk or self.tc.eval_chunk)
 
     def hard_eval_many(self, thetas, ep, *, env) -> list[float]:
