@@ -277,8 +277,8 @@ def test_shipped_method_is_the_best_validated_one():
 
 def test_delay_calibration_recovers_alpha_per_delay_and_the_noise_slope():
     """Synthetic estimates K_cr = α(N) λ exp(−β ρ) · noise, with 5 % outliers: the fit returns α(N) within 1 %
-    and β within 0.03 of the truth; a delay without enough episodes follows the base table's shape from its
-    nearest calibrated neighbour; no estimate at all leaves the base table and β = 0."""
+    and the noise correction's coefficients (β, β_α, β₂) near the truth; a delay without enough episodes follows the
+    base table's shape from its nearest calibrated neighbour; no estimate at all leaves the base table and β = 0."""
     rng = np.random.default_rng(5)
     n = 2000
     alpha = np.array([40.0, 30.0, 20.0, 15.0, 12.0, 10.0, 9.0, 8.0])
@@ -286,19 +286,28 @@ def test_delay_calibration_recovers_alpha_per_delay_and_the_noise_slope():
     d = rng.integers(2, 7, n)                                    # delays 2..6 only
     lam = np.exp(rng.uniform(np.log(0.2), np.log(8.0), n))
     rho = rng.uniform(0.0, 1.5, n)
-    beta = 0.4
-    k = alpha[d] * lam * np.exp(-beta * rho) * np.exp(0.03 * rng.standard_normal(n))
+    beta, beta_a, beta_q = 0.4, -0.15, 0.1                        # slope 0.4 - 0.15 ln α(N), and a ρ² term
+    k = alpha[d] * lam * np.exp(-(beta + beta_a * np.log(alpha[d])) * rho - beta_q * rho ** 2) \
+        * np.exp(0.03 * rng.standard_normal(n))
     k[:100] *= 3.0                                               # outliers (a missed detection)
     ok = np.ones(n, bool)
     ok[100:130] = False                                          # failures are left out
-    tab, b = tune.fit_delay_calibration(k, lam, d, rho, ok, base)
+    tab, nb = tune.fit_delay_calibration(k, lam, d, rho, ok, base)
     np.testing.assert_allclose(tab[2:7], alpha[2:7], rtol=0.01)
-    assert abs(b - beta) < 0.03
+    assert abs(nb.noise_bias_gain - beta) < 0.05 and abs(nb.noise_bias_alpha_gain - beta_a) < 0.02
+    assert abs(nb.noise_bias_quad - beta_q) < 0.03
     assert tab[7] == pytest.approx(base[7] * tab[6] / base[6])   # no episodes at delay 7
     assert tab[0] == pytest.approx(base[0] * tab[2] / base[2])
-    tab0, b0 = tune.fit_delay_calibration(k, lam, d, rho, np.zeros(n, bool), base)
+    # the law's estimate with the fitted coefficients undoes the bias (law.scale_estimate's formula)
+    lp = L.LawParams(d_thr=1.0, p_gain=0.1, alpha=tab[d], k0=1.0, decrease_rate_per_s=0.1, **nb._asdict())
+    slope = lp.noise_bias_gain + lp.noise_bias_alpha_gain * np.log(lp.alpha)
+    est = k / lp.alpha * np.exp(slope * rho + lp.noise_bias_quad * rho ** 2)
+    assert np.median(np.abs(est[130:] / lam[130:] - 1)) < 0.03
+    tab1, nb1 = tune.fit_delay_calibration(k, lam, np.full(n, 3), rho, ok, base)    # one delay: no β_α
+    assert nb1.noise_bias_alpha_gain == 0.0 and abs(nb1.noise_bias_gain - (beta + beta_a * np.log(tab1[3]))) < 0.05
+    tab0, nb0 = tune.fit_delay_calibration(k, lam, d, rho, np.zeros(n, bool), base)
     np.testing.assert_array_equal(tab0, base)
-    assert b0 == 0.0
+    assert nb0 == tune.NoiseBias()
 
 
 def test_paper_row_keeps_the_thesis_detector_when_the_run_tunes_rms():

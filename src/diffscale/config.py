@@ -436,6 +436,8 @@ class LawConfig:
     fall_boost: float = 0.0                 # step 2 decreases (1 + b·max(D/D_thr − 1, 0))× faster (0 = the paper)
     noise_floor_gain: float = 0.0           # κ: D − κ K ν̂ / m against D_thr (ν̂ = VO noise floor at K0; 0 = paper)
     noise_bias_gain: float = 0.0            # β: λ̂ = K_cr / α · exp(β ρ), ρ = K_cr ν̂ / (m D_thr) (calibrated; 0 = paper)
+    noise_bias_alpha_gain: float = 0.0      # β_α: slope β + β_α ln α (α = α(N): changes with the delay; calibrated)
+    noise_bias_quad: float = 0.0            # β₂: + β₂ ρ² in the exponent (calibrated)
     detector: str = "mean_abs"              # D from mean |u| (the paper's eq. 25) or "rms": √(mean u² − noise power)
     k_max: float = 1e4
     timeout_s: float = 45.0                 # no estimate by then -> failure
@@ -456,7 +458,8 @@ class LawConfig:
         for k in ("decrease_rate_per_s", "rtf_settle_s", "noise_floor_gain", "fall_boost"):
             _check_number(w, k, getattr(self, k), lo=0.0)
         _check_number(w, "k_up_weight", self.k_up_weight, lo=0.0, hi=1.0)
-        _check_number(w, "noise_bias_gain", self.noise_bias_gain, lo=-10.0, hi=10.0)
+        for k in ("noise_bias_gain", "noise_bias_alpha_gain", "noise_bias_quad"):
+            _check_number(w, k, getattr(self, k), lo=-10.0, hi=10.0)
         if self.detector not in DETECTORS:
             raise ConfigError(f"{w}.detector = {self.detector!r}: expected one of {', '.join(DETECTORS)}")
         for k in ("window_samples", "n_windows", "n_windows_stable"):

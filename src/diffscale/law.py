@@ -47,6 +47,8 @@ class LawParams(NamedTuple):
     decrease_rate_per_s: object
     noise_floor_gain: object = 0.0   # κ of the noise-floor detector (0 = the paper's detector)
     noise_bias_gain: object = 0.0    # β: λ̂ = K_cr / α · exp(β ρ) (calibrated with α; 0 = the paper's estimate)
+    noise_bias_alpha_gain: object = 0.0   # β_α: the noise slope's change with ln α (α(N): with the delay)
+    noise_bias_quad: object = 0.0    # β₂: the correction's ρ² term
 
 
 class LawStatic(NamedTuple):
@@ -111,7 +113,8 @@ class Command(NamedTuple):
 
 def params_from_config(cfg: LawConfig) -> LawParams:
     return LawParams(float(cfg.d_thr), float(cfg.p_gain), float(cfg.alpha), float(cfg.k0),
-                     float(cfg.decrease_rate_per_s), float(cfg.noise_floor_gain), float(cfg.noise_bias_gain))
+                     float(cfg.decrease_rate_per_s), float(cfg.noise_floor_gain), float(cfg.noise_bias_gain),
+                     float(cfg.noise_bias_alpha_gain), float(cfg.noise_bias_quad))
 
 
 def static_from_config(cfg: LawConfig, *, control: str, dt_s: float, mass_kg: float,
@@ -150,10 +153,15 @@ def noise_ratio(params: LawParams, static: LawStatic, state, k, xp=np):
 
 
 def scale_estimate(params: LawParams, static: LawStatic, state, k_cr, xp=np):
-    """``λ̂ = K_cr / α · exp(β ρ(K_cr))``: eq. 22 with a first-order correction for the measured noise level
-    (noise seeds the near-critical response, so the detection comes at a lower K/K_cr the noisier the VO);
-    ``β = noise_bias_gain`` is calibrated together with α (:func:`diffscale.tune.calibrate_stage`)."""
-    return k_cr / params.alpha * xp.exp(params.noise_bias_gain * noise_ratio(params, static, state, k_cr, xp))
+    """``λ̂ = K_cr / α · exp((β + β_α ln α) ρ + β₂ ρ²)``, ``ρ = ρ(K_cr)``: eq. 22 with a correction for the
+    measured noise level (noise seeds the near-critical response, so the detection comes at another K/K_cr the
+    noisier the VO: lower at short delays, higher at long ones, hence a slope that changes with α(N), the
+    delay's fixed-gain ratio, and a ρ² term for the noisiest). ``β = noise_bias_gain``, ``β_α =
+    noise_bias_alpha_gain``, ``β₂ = noise_bias_quad`` are calibrated together with α
+    (:func:`diffscale.tune.calibrate_stage`); all 0 is the paper's ``K_cr / α``."""
+    rho = noise_ratio(params, static, state, k_cr, xp)
+    slope = params.noise_bias_gain + params.noise_bias_alpha_gain * xp.log(params.alpha)
+    return k_cr / params.alpha * xp.exp(slope * rho + params.noise_bias_quad * rho * rho)
 
 
 def fall_speedup(static: LawStatic, d_now, d_thr, xp=np):

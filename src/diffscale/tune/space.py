@@ -136,7 +136,8 @@ def make_space(scenario: ScenarioConfig, base: LawConfig, tc: TuneConfig, *, n_m
 
 def calibrated_space(space: Space, theta, cal: dict) -> tuple:
     """``(space, θ)`` whose law uses the calibrated α(N) (or α) and β."""
-    base = dataclasses.replace(space.base, noise_bias_gain=float(cal["beta"]))
+    nb = cal.get("noise_bias") or {"noise_bias_gain": cal["beta"]}     # checkpoints from before the two terms
+    base = dataclasses.replace(space.base, **{k: float(v) for k, v in nb.items()})
     if space.alpha_model == "delay":
         factor = space.natural(theta).get("alpha_factor", 1.0)
         return dataclasses.replace(space, base=base, table=tuple(np.asarray(cal["table"]) / factor),
