@@ -308,6 +308,27 @@ def test_delay_calibration_recovers_alpha_per_delay_and_the_noise_slope():
     tab0, nb0 = tune.fit_delay_calibration(k, lam, d, rho, np.zeros(n, bool), base)
     np.testing.assert_array_equal(tab0, base)
     assert nb0 == tune.NoiseBias()
+    # ρ ~ 1e-3 on every episode (a SITL profile's VO noise): no noise term is identifiable, α(N) alone
+    tiny = 1e-3 * (1.0 + 0.5 * rng.standard_normal(n))
+    tab2, nb2 = tune.fit_delay_calibration(alpha[d] * lam * np.exp(0.03 * rng.standard_normal(n)), lam, d, tiny, ok,
+                                           base)
+    assert nb2 == tune.NoiseBias()
+    np.testing.assert_allclose(tab2[2:7], alpha[2:7], rtol=0.01)
+
+
+def test_delay_calibration_drops_a_noise_term_beyond_the_laws_range():
+    """A fit whose ρ² coefficient leaves LawConfig's ±10 (ρ spread just above the floor, an outlying curvature)
+    drops that term and keeps the slope: every coefficient the calibration returns is a valid LawConfig."""
+    rng = np.random.default_rng(2)
+    n = 600
+    alpha = np.array([40.0, 30.0, 20.0, 15.0, 12.0])
+    d = rng.integers(2, 5, n)
+    lam = np.exp(rng.uniform(np.log(0.3), np.log(5.0), n))
+    rho = rng.uniform(0.0, 0.12, n)
+    k = alpha[d] * lam * np.exp(-0.5 * rho + 40.0 * rho ** 2) * np.exp(0.01 * rng.standard_normal(n))
+    tab, nb = tune.fit_delay_calibration(k, lam, d, rho, np.ones(n, bool), alpha)
+    assert nb.noise_bias_quad == 0.0 and all(abs(v) <= tune.NOISE_BIAS_MAX for v in nb)
+    config.LawConfig(**nb._asdict())                        # validates
 
 
 def test_paper_row_keeps_the_thesis_detector_when_the_run_tunes_rms():

@@ -53,7 +53,8 @@ hard evaluations, the gradient), :mod:`.checkpoints` (:class:`Stages`), :mod:`.m
 search, CMA-ES), :mod:`.calibration`, :mod:`.evaluation` (test episodes, α models), :mod:`.results` (summaries,
 the shipped method, ``tuned_params.json``) and :mod:`.job` (:func:`run`).
 """
-from .calibration import CAL_MIN_EPISODES, CALIBRATED_NOTE, NoiseBias, calibrate_stage, fit_delay_calibration
+from .calibration import (CAL_MIN_EPISODES, CALIBRATED_NOTE, NOISE_BIAS_MAX, RHO_SPREAD_MIN, NoiseBias, calibrate_stage,
+                          fit_delay_calibration)
 from .checkpoints import Stages
 from .config import PRESETS, SEED_MAX, TuneConfig, seeds
 from .evaluation import alpha_model_stage, test_law_stage, test_stage
@@ -68,7 +69,7 @@ from .space import (ALPHA_FACTOR_BOUNDS, ALPHA_TABLE_MARGIN, BOUNDS, THETA_START
 __all__ = ["ALPHA_FACTOR_BOUNDS", "ALPHA_TABLE_MARGIN", "BOUNDS", "CALIBRATED_NOTE", "CAL_MIN_EPISODES", "PRESETS",
            "SEED_MAX", "SHIP_RULES", "THETA_START_IF_ZERO", "ObjectiveWeights", "PhaseClock", "Runner", "Space",
            "Stages", "TuneConfig", "alpha_model_stage", "alpha_table", "band_summary", "calibrate_stage",
-           "NoiseBias", "calibrated_space", "cma_stage", "fit_delay_calibration", "fixed_law_params", "gradient_stage",
+           "NOISE_BIAS_MAX", "NoiseBias", "RHO_SPREAD_MIN", "calibrated_space", "cma_stage", "fit_delay_calibration", "fixed_law_params", "gradient_stage",
            "hard_objective", "law_tuned_params", "lr_schedule", "make_space", "make_tuned_params", "method_summary",
            "paper_stage", "random_stage", "run", "seeds", "select_method", "soft_objective_fn", "test_law_stage",
            "test_stage"]

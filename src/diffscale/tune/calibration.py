@@ -16,6 +16,8 @@ CALIBRATED_NOTE = ("alpha(N) calibrated per delay N (control ticks) after the tu
                    "squares on the calibration episodes (diffscale.tune.calibrate_stage); delays without calibration "
                    "episodes follow the fixed-gain shape; alpha_factor is the tuned multiplier before calibration")
 CAL_MIN_EPISODES = 8      # a delay needs this many estimated calibration episodes for its own α(N)
+RHO_SPREAD_MIN = 0.05     # ρ's p90 − p10 below this: no noise term is identifiable (they stay 0)
+NOISE_BIAS_MAX = 10.0     # |coefficient| beyond this (LawConfig's range): the fit drops its last noise term
 
 
 class NoiseBias(NamedTuple):
@@ -33,9 +35,12 @@ def fit_delay_calibration(k_cr, scale, delay, rho, ok, base_table) -> tuple[np.n
     shipped law): p90 |error| 10.4 % with one slope, 8.8 % with this model; without it the noise bias has
     opposite signs at short and long delays (−28 % at 2 ticks, +8 % at 8 ticks for the noisiest third).
 
-    β_α is fitted only with ≥ 2 calibrated delays, β₂ only with ≥ 3 × the coefficients in episodes. ``ln α``
-    in the slope is the law's own α(N), i.e. the fitted intercepts: the fit starts from ``base_table`` and is
-    repeated with the fitted table (three fits; the first one's residuals make the 4-MAD cut).
+    β_α is fitted only with ≥ 2 calibrated delays, β₂ only with ≥ 3 × the coefficients in episodes, and no noise
+    term at all where ρ's spread (p90 − p10 over the episodes) is below :data:`RHO_SPREAD_MIN`: there the terms are
+    not identifiable (a SITL profile's VO noise gives ρ ~ 1e-3 on every episode, and one slope fitted -29). A
+    coefficient beyond :data:`NOISE_BIAS_MAX` (``LawConfig``'s range) drops the last term (β₂, then β_α, then β)
+    and refits. ``ln α`` in the slope is the law's own α(N), i.e. the fitted intercepts: the fit starts from
+    ``base_table`` and is repeated with the fitted table (three fits; the first one's residuals make the 4-MAD cut).
 
     Delays with fewer than :data:`CAL_MIN_EPISODES` episodes keep ``base_table``'s shape, scaled by the ratio of
     the nearest calibrated delay; with none at all the table is ``base_table`` and every coefficient 0."""
@@ -48,42 +53,40 @@ def fit_delay_calibration(k_cr, scale, delay, rho, ok, base_table) -> tuple[np.n
     if not use:
         return base.copy(), NoiseBias()
     sel = ok & np.isin(n, use)
-    with_alpha = len(use) >= 2
-    with_quad = int(sel.sum()) >= 3 * (len(use) + 3)
-    ln_a0 = np.log(np.maximum(base, 1e-12))
-
-    def design(mask):
-        c = [(n[mask] == d).astype(float) for d in use] + [-rho[mask]]
-        if with_alpha:
-            c.append(-rho[mask] * ln_a0[n[mask]])
-        if with_quad:
-            c.append(-rho[mask] ** 2)
-        return np.column_stack(c)
-
-    def fit(mask):
-        coef, *_ = np.linalg.lstsq(design(mask), y[mask], rcond=None)
-        log_a = np.zeros(len(base))
-        log_a[use] = coef[:len(use)]
-        rest = list(coef[len(use):])
-        nb = NoiseBias(float(rest.pop(0)), float(rest.pop(0)) if with_alpha else 0.0,
-                       float(rest.pop(0)) if with_quad else 0.0)
-        return log_a, nb
-
+    terms = []
+    if np.subtract(*np.quantile(rho[sel], [0.9, 0.1])) >= RHO_SPREAD_MIN:
+        terms = ["slope"] + (["alpha"] if len(use) >= 2 else []) \
+            + (["quad"] if int(sel.sum()) >= 3 * (len(use) + 3) else [])
     near = np.array([min(use, key=lambda u: (abs(u - d), u)) for d in range(len(base))])   # per delay
 
     def table(log_a):
         return np.where(np.isin(np.arange(len(base)), use), np.exp(log_a), base * np.exp(log_a[near]) / base[near])
 
-    keep = sel
-    for it in range(3):     # ln α in the slope is the law's own α(N): the fit's intercepts, so iterate
-        log_a, nb = fit(keep)
-        tab = table(log_a)
-        if it == 0:         # one outlier cut on the first fit's residuals
-            r = y - (log_a[n] - (nb.noise_bias_gain + nb.noise_bias_alpha_gain * ln_a0[n]) * rho
-                     - nb.noise_bias_quad * rho ** 2)
-            mad = np.median(np.abs(r[sel] - np.median(r[sel]))) + 1e-12
-            keep = sel & (np.abs(r) <= 4.0 * 1.4826 * mad)
-        ln_a0 = np.log(np.maximum(tab, 1e-12))
+    def fit(mask, terms, ln_a):
+        cols = {"slope": -rho, "alpha": -rho * ln_a[n], "quad": -rho ** 2}
+        X = np.column_stack([(n[mask] == d).astype(float) for d in use] + [cols[t][mask] for t in terms])
+        coef, *_ = np.linalg.lstsq(X, y[mask], rcond=None)
+        log_a = np.zeros(len(base))
+        log_a[use] = coef[:len(use)]
+        c = dict(zip(terms, (float(v) for v in coef[len(use):])))
+        return log_a, NoiseBias(c.get("slope", 0.0), c.get("alpha", 0.0), c.get("quad", 0.0))
+
+    def predict(log_a, nb, ln_a):
+        return log_a[n] - (nb.noise_bias_gain + nb.noise_bias_alpha_gain * ln_a[n]) * rho - nb.noise_bias_quad * rho ** 2
+
+    while True:
+        ln_a, keep = np.log(np.maximum(base, 1e-12)), sel
+        for it in range(3):     # ln α in the slope is the law's own α(N): the fit's intercepts, so iterate
+            log_a, nb = fit(keep, terms, ln_a)
+            tab = table(log_a)
+            if it == 0:         # one outlier cut on the first fit's residuals
+                r = y - predict(log_a, nb, ln_a)
+                mad = np.median(np.abs(r[sel] - np.median(r[sel]))) + 1e-12
+                keep = sel & (np.abs(r) <= 4.0 * 1.4826 * mad)
+            ln_a = np.log(np.maximum(tab, 1e-12))
+        if not terms or max(abs(v) for v in nb) <= NOISE_BIAS_MAX:
+            break
+        terms = terms[:-1]
     return tab, nb
 
 
