@@ -52,6 +52,18 @@ RISE_SHARE = 0.6
 #: detection puts it a whole rung higher; within one delay the study's k_down/λ deviates 1.8 % (median, p90
 #: 3.3 %) against 3.8 % (p90 8.2 %) for the paper's midpoint (SITL profile, 1024 test episodes)
 K_UP_WEIGHT = 0.0
+#: velocity mode's step 2 (LawConfig.step2): above a few cm of oscillation the vertical velocity loop saturates (the
+#: rotor thrust clamp) and the oscillation outlives K_cr: with the paper's slow decrease from the detected gain k_down
+#: ends at K_cr/2-K_cr/4 (docs/sitl/velocity_mode.md). The fall back to the last gain without detection ends the
+#: oscillation while it is small, and the slow rise from there detects K_cr from below
+VELOCITY_STEP2 = "fallback"
+#: the slow rise's start value of decrease_rate_per_s (tuned): from the fall-back gain (up to x(1 + step) below K_cr)
+#: to K_cr in ln(1.3)/0.15 = 1.7 s, so the estimate still comes within the time-out after the capped rise
+VELOCITY_RISE_RATE_PER_S = 0.15
+#: velocity mode's fall_boost: the settling at the fall-back gain leaves a large (saturated) oscillation faster than
+#: the slow rise's rate, which sets the estimate (one decrease_rate_per_s serves both); SITL profile, 96 episodes at
+#: the rate 0.15/s: median peak oscillation 0.24 -> 0.12 m, the error unchanged (5.5 / 5.7 %)
+VELOCITY_FALL_BOOST = 3.0
 #: the scale range the identification gains must be safe for (m per VO unit)
 SAFE_SCALE = (0.2, 10.0)
 # fly.py flags identify takes over as they are (the vehicle, camera and SITL ones)
@@ -61,7 +73,8 @@ _FLY_SKIP = {"sim_scene_distance_m"}       # identify flies --distances instead
 
 
 def law_structure(scale_range, rate_hz: float, estimate_within_s: float, *, step_ratio: float = LAW_STEP_RATIO,
-                  window_samples: int | None = None) -> dict:
+                  window_samples: int | None = None, control: str = "thrust", velocity_tau_s: float = 0.0,
+                  delay_steps_max: int = 0) -> dict:
     """The law's structural parameters for an envelope: ``[law]`` of the profile (the base of the tuning).
 
     From a start below the smallest ``K_cr`` the eq.-29 rise, capped at ``x(1 + step_ratio)`` per main window
@@ -69,6 +82,11 @@ def law_structure(scale_range, rate_hz: float, estimate_within_s: float, *, step
     to reach the largest. ``n_windows`` is the longest main window (at most the default) for which that rise
     takes at most ``RISE_SHARE`` of ``estimate_within_s``, which becomes the law's ``timeout_s``: an estimate
     later than that is a failure in the study, as it is for the user.
+
+    Velocity mode also gets step 2's fall back (:data:`VELOCITY_STEP2`), the slow rise's rate and ``k0`` one capped
+    step below the smallest ``K_cr`` (theory's ``α`` of the identified velocity loop at the largest delay, x the
+    smallest scale): the rise above needs the start below the envelope, and from the default ``K0`` = 1 the capped
+    rise reaches no ``K_cr`` of the envelope within the time-out.
     """
     from diffscale.config import LawConfig
     lo, hi = (float(x) for x in scale_range)
@@ -84,9 +102,16 @@ def law_structure(scale_range, rate_hz: float, estimate_within_s: float, *, step
         raise F.IdentError(f"an envelope of λ {lo:g}..{hi:g} ({rungs} capped x{1 + step_ratio:g} rises of >= 2 x "
                            f"{sub_s:g} s) cannot be estimated within {estimate_within_s:g} s: narrow --envelope-scale "
                            f"or raise --estimate-within-s")
-    return dict(max_step_ratio=float(step_ratio), n_windows=int(n), timeout_s=float(estimate_within_s),
-                k_up_weight=K_UP_WEIGHT,
-                rise_windows=int(rungs), rise_s=float(rungs * n * sub_s))
+    out = dict(max_step_ratio=float(step_ratio), n_windows=int(n), timeout_s=float(estimate_within_s),
+               k_up_weight=K_UP_WEIGHT,
+               rise_windows=int(rungs), rise_s=float(rungs * n * sub_s))
+    if control == "velocity":
+        from diffscale.theory import alpha_prediction
+        alpha = alpha_prediction(ts_s=1.0 / float(rate_hz), delay_steps=int(delay_steps_max), mode="velocity",
+                                 tau_s=float(velocity_tau_s))
+        out.update(step2=VELOCITY_STEP2, decrease_rate_per_s=VELOCITY_RISE_RATE_PER_S, fall_boost=VELOCITY_FALL_BOOST,
+                   k0=float(f"{alpha * lo / (1.0 + step_ratio):.4g}"), alpha_theory=float(alpha))
+    return out
 
 
 # --------------------------------------------------------------------------- the controller
@@ -679,6 +704,16 @@ def profile_toml(res: dict, *, git_rev: str, created: str, position_noise: str =
     lines.append(f"k_up_weight = {lw['k_up_weight']!r}    # K_cr = w k_up + (1 - w) k_down: k_up is on the x"
                  f"{1 + lw['max_step_ratio']:g} ladder, k_down (where the decrease found the loop stable) is 2x tighter "
                  "in the study")
+    if "step2" in lw:
+        lines.append(f"step2 = {lw['step2']!r}    # on detection back to the last gain without detection, then a slow rise "
+                     "to the next detection (= k_down): the velocity loop's oscillation saturates above a few cm and "
+                     "then outlives K_cr")
+        lines.append(f"decrease_rate_per_s = {lw['decrease_rate_per_s']!r}    # start of the tuning: the slow rise's "
+                     "rate, fall-back gain to K_cr within ~2 s")
+        lines.append(f"fall_boost = {lw['fall_boost']!r}    # settling at the fall-back gain leaves a large oscillation "
+                     "faster than the slow rise's rate")
+        lines.append(f"k0 = {lw['k0']!r}    # one capped step below the smallest K_cr: theory's alpha "
+                     f"{lw['alpha_theory']:.3g} (velocity loop, largest delay) x the smallest scale")
     return "\n".join(lines) + "\n"
 
 
@@ -736,7 +771,9 @@ def main(argv=None) -> int:
         else:
             dirs = _fly(args, out)
         res = analyse(dirs, envelope_distances=args.envelope_distances, envelope_scale=args.envelope_scale)
-        res["law"] = law_structure(args.envelope_scale, res["rate_hz"], args.estimate_within_s)
+        res["law"] = law_structure(args.envelope_scale, res["rate_hz"], args.estimate_within_s, control=res["control"],
+                                   velocity_tau_s=res["response"].get("tau_s", 0.0),
+                                   delay_steps_max=int(res["latency"]["delay_steps_range"][1]))
     except F.IdentError as e:
         log.error("%s", e)
         return 1

@@ -113,3 +113,11 @@ def test_profile_law_table(tmp_path):
     p.write_text('[vehicle]\nthrust_gain = 0\n')
     with pytest.raises(ConfigError, match="thrust_gain = 0"):
         config.load_scenarios(p)
+
+
+def test_law_step2_is_a_validated_choice_and_defaults_to_the_paper():
+    from diffscale.config import ConfigError, LawConfig, law_from_dict
+    assert LawConfig().step2 == "decrease"
+    assert law_from_dict({"law": {"step2": "fallback"}}).step2 == "fallback"
+    with pytest.raises(ConfigError, match=r"law\.step2 = 'bisect'"):
+        law_from_dict({"step2": "bisect"})

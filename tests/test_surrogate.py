@@ -35,14 +35,17 @@ def _run(impl, v, temp=None, static=STATIC, lp=LP):
 
 @pytest.mark.parametrize("name", list(_sequences()))
 @pytest.mark.parametrize("mode,temp,rtol", [("soft", 1e-5, 1e-3), ("st", 0.2, 1e-6)])
-@pytest.mark.parametrize("k_up_weight,kappa,boost,det", [(0.5, 0.0, 0.0, L.MEAN_ABS), (0.0, 0.0, 0.0, L.MEAN_ABS),
-                                                      (0.5, 1.5, 0.0, L.MEAN_ABS), (0.0, 0.0, 2.0, L.MEAN_ABS),
-                                                      (0.0, 1.0, 0.0, L.RMS)])
-def test_limit_reproduces_hard_law_open_loop(name, mode, temp, rtol, k_up_weight, kappa, boost, det):
+@pytest.mark.parametrize("k_up_weight,kappa,boost,det,step2", [
+    (0.5, 0.0, 0.0, L.MEAN_ABS, L.DECREASE), (0.0, 0.0, 0.0, L.MEAN_ABS, L.DECREASE),
+    (0.5, 1.5, 0.0, L.MEAN_ABS, L.DECREASE), (0.0, 0.0, 2.0, L.MEAN_ABS, L.DECREASE),
+    (0.0, 1.0, 0.0, L.RMS, L.DECREASE), (0.0, 0.0, 0.0, L.MEAN_ABS, L.FALLBACK),
+    (0.5, 1.0, 2.0, L.MEAN_ABS, L.FALLBACK)])
+def test_limit_reproduces_hard_law_open_loop(name, mode, temp, rtol, k_up_weight, kappa, boost, det, step2):
     """Also with the noise-floor detector (κ > 0), measured the same way in both laws, with the faster
-    decrease while D is above the threshold (fall_boost > 0), and with the RMS detector."""
+    decrease while D is above the threshold (fall_boost > 0), with the RMS detector and with step 2's fall
+    back to the last gain without detection and the slow rise to the next detection (step2 "fallback")."""
     v = _sequences()[name]
-    static = STATIC._replace(k_up_weight=k_up_weight, fall_boost=boost, detector=det)
+    static = STATIC._replace(k_up_weight=k_up_weight, fall_boost=boost, detector=det, step2=step2)
     lp = LP._replace(noise_floor_gain=jnp.float32(kappa))
     sh, (kh, ph, dh) = _run(None, v, static=static, lp=lp)
     ss, (ks, ps, ds) = _run(S.SurrogateLaw(mode), v, temp, static=static, lp=lp)
@@ -67,11 +70,29 @@ def test_sequences_cover_both_outcomes():
     assert phases["burst"] == L.DONE and phases["noise"] == L.DONE
 
 
+def test_fallback_sequences_rise_again_to_the_next_detection():
+    """step2 "fallback": after a detection the gain drops to the last gain without detection and, once a window
+    there is stable, rises slowly until D exceeds D_thr again; that gain is k_down."""
+    static = STATIC._replace(step2=L.FALLBACK)
+    for name in ("noise", "burst"):
+        sh, (kh, ph, _) = _run(None, _sequences()[name], static=static)
+        kh, ph = np.asarray(kh), np.asarray(ph)
+        assert int(sh.phase) == L.DONE, name
+        i = int(np.argmax(ph == L.FALLING))                 # first tick after the detection
+        rungs = np.unique(kh[:i][ph[:i] == L.RISING])
+        assert kh[i] == pytest.approx(rungs[-2]) and kh[i] < kh[i - 1], name   # at once, to the rung before
+        fall = kh[i:][ph[i:] == L.FALLING]
+        assert fall[-1] > fall.min() and float(sh.k_down) == pytest.approx(fall[-1]), name   # rose to k_down
+        assert float(sh.k_down) > kh[i], name
+
+
 def test_soft_weights_are_a_partition_and_smooth():
     v = _sequences()["burst"]
     ss, _ = _run(S.SurrogateLaw("soft"), v, 0.3)
     total = float(ss.w_rise + ss.w_fall + ss.w_done)
     assert abs(total - 1.0) < 1e-5
+    sf, _ = _run(S.SurrogateLaw("soft"), v, 0.3, static=STATIC._replace(step2=L.FALLBACK))
+    assert abs(float(sf.w_rise + sf.w_fall + sf.w_creep + sf.w_done) - 1.0) < 1e-5
     # at a finite temperature the end gains are averages over several ticks, not the hard picks
     sh, _ = _run(None, v)
     assert float(ss.k_up) != float(sh.k_up)

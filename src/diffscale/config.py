@@ -437,6 +437,10 @@ class LawConfig:
     noise_floor_gain: float = 0.0           # κ: D − κ K ν̂ / m against D_thr (ν̂ = VO noise floor at K0; 0 = paper)
     noise_bias_gain: float = 0.0            # β: λ̂ = K_cr / α · exp(β ρ), ρ = K_cr ν̂ / (m D_thr) (calibrated; 0 = paper)
     detector: str = "mean_abs"              # D from mean |u| (the paper's eq. 25) or "rms": √(mean u² − noise power)
+    # step 2: "decrease" (the paper: slow decrease from the detected gain, k_down where a window is stable) or
+    # "fallback": K returns to the last gain whose window showed no detection, settles there (the decrease and
+    # stable window as in "decrease"), then rises at decrease_rate_per_s until D > D_thr again: k_down = that gain
+    step2: str = "decrease"
     k_max: float = 1e4
     timeout_s: float = 45.0                 # no estimate by then -> failure
     # horizontal PID on unscaled X, Y (metric gains, scaled by the pseudo-scale, eq. 30)
@@ -459,6 +463,8 @@ class LawConfig:
         _check_number(w, "noise_bias_gain", self.noise_bias_gain, lo=-10.0, hi=10.0)
         if self.detector not in DETECTORS:
             raise ConfigError(f"{w}.detector = {self.detector!r}: expected one of {', '.join(DETECTORS)}")
+        if self.step2 not in STEP2_MODES:
+            raise ConfigError(f"{w}.step2 = {self.step2!r}: expected one of {', '.join(STEP2_MODES)}")
         for k in ("window_samples", "n_windows", "n_windows_stable"):
             _check_number(w, k, getattr(self, k), lo=1, integer=True)
         if self.k0 > self.k_max:
@@ -467,6 +473,10 @@ class LawConfig:
 
 #: ``LawConfig.detector``: the paper's mean |u| (eq. 25), or the RMS of u with the VO noise power removed
 DETECTORS = ("mean_abs", "rms")
+#: ``LawConfig.step2``: the paper's slow decrease from the detected gain, or the fall back to the last gain without
+#: detection and a slow rise to the next detection (velocity mode: the loop's oscillation must stay small, see
+#: docs/sitl/velocity_mode.md)
+STEP2_MODES = ("decrease", "fallback")
 TUNABLE = ("d_thr", "p_gain", "alpha", "k0", "decrease_rate_per_s", "noise_floor_gain")
 #: the thesis' law (its detector has no noise floor): ``TuneConfig(tuned=PAPER_TUNABLE)`` keeps κ at 0
 PAPER_TUNABLE = TUNABLE[:5]

@@ -35,6 +35,7 @@ from .config import LawConfig
 RISING, FALLING, DONE, FAILED = 0, 1, 2, 3
 THRUST, VELOCITY = 0, 1
 MEAN_ABS, RMS = 0, 1                    # LawStatic.detector (LawConfig.detector "mean_abs" / "rms")
+DECREASE, FALLBACK = 0, 1               # LawStatic.step2 (LawConfig.step2 "decrease" / "fallback")
 RMS_PER_MEAN_ABS = float(np.sqrt(np.pi / 2))   # RMS / mean |n| of Gaussian noise
 
 
@@ -61,6 +62,7 @@ class LawStatic(NamedTuple):
     k_up_weight: float            # K_cr = w k_up + (1 - w) k_down
     fall_boost: float             # step 2 decreases faster while D > D_thr (fall_speedup); 0 = the paper
     detector: int                 # MEAN_ABS (the paper) or RMS (detector_value)
+    step2: int                    # DECREASE (the paper) or FALLBACK (detector_update)
     k_max: float
     timeout_s: float
     u_max: float                  # clamp of the vertical command (N of thrust offset, or m/s)
@@ -92,6 +94,9 @@ class LawState(NamedTuple):
     fl_sum: object       # Σ |Δe| over frames that changed e
     fl_n: object         # number of such frames
     fl_ticks: object     # valid ticks seen (the floor is measured over the first W)
+    # step2 "fallback"
+    k_last: object       # gain of the last main window that ended without detection (K0 / (1 + max_step_ratio) at first)
+    creep: object        # 0: settling at the fall-back gain; 1: rising slowly to the next detection (int)
 
 
 class Measurement(NamedTuple):
@@ -126,6 +131,7 @@ def static_from_config(cfg: LawConfig, *, control: str, dt_s: float, mass_kg: fl
         n_windows_stable=int(cfg.n_windows_stable), max_step_ratio=float(cfg.max_step_ratio),
         k_up_weight=float(cfg.k_up_weight), fall_boost=float(cfg.fall_boost),
         detector=RMS if cfg.detector == "rms" else MEAN_ABS,
+        step2=FALLBACK if cfg.step2 == "fallback" else DECREASE,
         k_max=float(cfg.k_max), timeout_s=float(cfg.timeout_s), u_max=float(u_max),
         a_xy_max=float(9.81 * np.tan(max_tilt_rad)), xy_kp=float(cfg.xy_kp_per_s2),
         xy_kd=float(cfg.xy_kd_per_s), rtf_z_kp=float(cfg.rtf_z_kp_per_s2), rtf_z_kd=float(cfg.rtf_z_kd_per_s),
@@ -172,7 +178,8 @@ def init(params: LawParams, static: LawStatic, xp=np, *, pos0=None) -> LawState:
         ring=xp.zeros(static.window_samples), d=zero, k_up=zero, k_down=zero,
         scale_est=params.k0 / params.alpha + zero, t_s=zero, t_est_s=zero + np.inf, n_adapt=xp.asarray(0),
         z_ref=pos0[2] + zero, z_hold=zero, xy_ref=pos0[:2] + zero,
-        e_prev=zero, fl_sum=zero, fl_n=zero, fl_ticks=xp.asarray(0))
+        e_prev=zero, fl_sum=zero, fl_n=zero, fl_ticks=xp.asarray(0),
+        k_last=params.k0 / (1.0 + static.max_step_ratio) + zero, creep=xp.asarray(0))
 
 
 def detector_input(static: LawStatic, state, meas: Measurement):
@@ -273,13 +280,24 @@ def detector_update(params: LawParams, static: LawStatic, state: LawState, u_abs
     k_step = params.p_gain * state.k * (params.d_thr - d) / d_safe
     k_step = xp.minimum(k_step, static.max_step_ratio * state.k)
     k_adapted = xp.clip(state.k + k_step, 1e-6, static.k_max)
-    # step 2: slow decrease; a stable window ends it
+    # step 2: slow decrease; a stable window ends it ("fallback": a stable window ends the settling at the
+    # fall-back gain, and the slow rise after it ends at the next detection)
     end_fall = falling & (count >= static.n_windows_stable * W)
-    stable = end_fall & (d < params.d_thr)
+    fallback = static.step2 == FALLBACK
+    creeping = falling & (state.creep > 0) if fallback else falling & False
+    settling = falling & ~creeping
+    settled = end_fall & (d < params.d_thr) & settling
+    stable = (creeping & (d > params.d_thr)) if fallback else settled
     k_fall = state.k * xp.exp(-params.decrease_rate_per_s * fall_speedup(static, d_now, params.d_thr, xp) * dt)
+    k_creep = state.k * xp.exp(params.decrease_rate_per_s * dt)
 
     k = xp.where(end_rise, k_adapted, state.k)
-    k = xp.where(falling & ~stable, k_fall, k)
+    if fallback:
+        k = xp.where(detect, state.k_last, k)
+        k = xp.where(settling & ~settled, k_fall, k)
+        k = xp.where(creeping & ~stable, k_creep, k)
+    else:
+        k = xp.where(falling & ~stable, k_fall, k)
     k_up = xp.where(detect, state.k, state.k_up)
     k_down = xp.where(stable, state.k, state.k_down)
     k_cr = critical_gain(static, k_up, k_down)
@@ -300,7 +318,9 @@ def detector_update(params: LawParams, static: LawStatic, state: LawState, u_abs
         d=xp.where(restart | inactive_next, 0.0 * d, d),
         k_up=k_up, k_down=k_down, scale_est=xp.where(active, scale_est, state.scale_est),
         t_s=t_s, t_est_s=xp.where(stable, t_s, state.t_est_s),
-        n_adapt=state.n_adapt + xp.where(end_rise, 1, 0))
+        n_adapt=state.n_adapt + xp.where(end_rise, 1, 0),
+        k_last=xp.where(end_rise, state.k, state.k_last),
+        creep=xp.where(settled & fallback, 1, state.creep))
 
 
 def estimator_step(params: LawParams, static: LawStatic, state: LawState, meas: Measurement,

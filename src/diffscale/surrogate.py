@@ -75,6 +75,10 @@ class SurrogateState(NamedTuple):
     fl_sum: object
     fl_n: object
     fl_ticks: object
+    k_last: object       # step2 "fallback" (law.LawState): the fall-back gain, hard skeleton like phase
+    creep: object        # skeleton: 0 settling, 1 rising slowly to the next detection
+    w_creep: object      # soft weight of the slow rise (step2 "fallback"; 0 otherwise)
+    w_creep0: object     # w_creep at the start of the current window
 
     @property
     def k_up(self):
@@ -147,7 +151,8 @@ class SurrogateLaw:
             n_adapt=h.n_adapt, z_ref=h.z_ref, z_hold=h.z_hold, xy_ref=h.xy_ref,
             w_rise=one, w_fall=zero, w_done=zero, w_rise0=one, kup_num=zero, kup_den=zero,
             kdn_num=zero, kdn_den=zero, t_num=zero, temp=zero + self.temperature,
-            e_prev=h.e_prev, fl_sum=h.fl_sum, fl_n=h.fl_n, fl_ticks=h.fl_ticks)
+            e_prev=h.e_prev, fl_sum=h.fl_sum, fl_n=h.fl_n, fl_ticks=h.fl_ticks,
+            k_last=h.k_last, creep=h.creep, w_creep=zero, w_creep0=zero)
 
     def detector_update(self, params: LawParams, static: LawStatic, s: SurrogateState, u_abs,
                         xp) -> SurrogateState:
@@ -162,10 +167,13 @@ class SurrogateLaw:
 
         # hard skeleton (timing), exactly as law.detector_update but on the smooth D
         rising, falling = s.phase == RISING, s.phase == FALLING
+        fallback = static.step2 == L.FALLBACK
         detect_h = rising & (d > thr)
         end_rise = rising & (~detect_h) & (count >= static.n_windows * W)
         end_fall = falling & (count >= static.n_windows_stable * W)
-        stable_h = end_fall & (d < thr)
+        creeping = falling & (s.creep > 0) if fallback else falling & False
+        settled_h = end_fall & (d < thr) & ~creeping
+        stable_h = (creeping & (d > thr)) if fallback else settled_h
         t_s = s.t_s + dt
         timeout = active & (~stable_h) & (t_s >= static.timeout_s)
         restart = detect_h | end_rise | end_fall
@@ -178,8 +186,21 @@ class SurrogateLaw:
         # falling -> done at the end of a window that is stable; the skeleton's stop takes the rest
         s_stab = 1.0 - s_det
         end_win = end_rise | end_fall
-        dw_done = xp.where(stable_h, w_fall, xp.where(end_win & active, w_fall * s_stab, 0.0))
-        w_fall = w_fall - dw_done
+        if fallback:
+            # slow rise -> done on a detection inside the window (a latch like rising -> falling); settling ->
+            # slow rise at the end of a stable window; the skeleton's stop takes the rest
+            w_creep = xp.where(active, s.w_creep0 * (1.0 - s_det), s.w_creep)
+            dw_done = s.w_creep - w_creep
+            dw_creep = xp.where(settled_h, w_fall, xp.where(end_win & active, w_fall * s_stab, 0.0))
+            w_fall = w_fall - dw_creep
+            w_creep = w_creep + dw_creep
+            dw_done = dw_done + xp.where(stable_h, w_fall + w_creep, 0.0)
+            w_fall = xp.where(stable_h, 0.0 * w_fall, w_fall)
+            w_creep = xp.where(stable_h, 0.0 * w_creep, w_creep)
+        else:
+            w_creep = s.w_creep
+            dw_done = xp.where(stable_h, w_fall, xp.where(end_win & active, w_fall * s_stab, 0.0))
+            w_fall = w_fall - dw_done
         w_done = s.w_done + dw_done
 
         kup_num = s.kup_num + dw_fall * s.k
@@ -190,7 +211,7 @@ class SurrogateLaw:
         k_cr = L.critical_gain(static, kup_num / (kup_den + _TINY), kdn_num / (kdn_den + _TINY))
 
         # mean-field gain: eq. 29 step scaled by the rising fraction, decrease by the falling fraction
-        act_old = s.w_rise + s.w_fall + _TINY
+        act_old = s.w_rise + s.w_fall + s.w_creep + _TINY
         f_rise = s.w_rise / act_old
         f_fall = s.w_fall / act_old
         d_safe = xp.maximum(d, 1e-6)
@@ -199,7 +220,15 @@ class SurrogateLaw:
         k_adapted = xp.clip(s.k + f_rise * k_step, 1e-6, static.k_max)
         k = xp.where(end_rise, k_adapted, s.k)
         speed = L.fall_speedup(static, d_now, thr, xp)
-        k = xp.where(active & ~stable_h, k * xp.exp(-f_fall * params.decrease_rate_per_s * speed * dt), k)
+        if fallback:
+            # the detected share of the mass falls back to k_last; settling decreases, the slow rise increases
+            k = k + xp.where(active, dw_fall / act_old, 0.0) * (s.k_last - k)
+            f_creep = s.w_creep / act_old
+            settle_go = active & ~settled_h & ~stable_h
+            rate = -f_fall * speed * xp.where(settle_go, 1.0, 0.0) + f_creep * xp.where(active & ~stable_h, 1.0, 0.0)
+            k = k * xp.exp(rate * params.decrease_rate_per_s * dt)
+        else:
+            k = xp.where(active & ~stable_h, k * xp.exp(-f_fall * params.decrease_rate_per_s * speed * dt), k)
 
         phase = xp.where(detect_h, FALLING, s.phase)
         phase = xp.where(stable_h, DONE, phase)
@@ -217,7 +246,9 @@ class SurrogateLaw:
             w_rise=keep(w_rise, s.w_rise), w_fall=keep(w_fall, s.w_fall), w_done=keep(w_done, s.w_done),
             w_rise0=xp.where(active & restart, w_rise, s.w_rise0),
             kup_num=keep(kup_num, s.kup_num), kup_den=keep(kup_den, s.kup_den),
-            kdn_num=keep(kdn_num, s.kdn_num), kdn_den=keep(kdn_den, s.kdn_den), t_num=keep(t_num, s.t_num))
+            kdn_num=keep(kdn_num, s.kdn_num), kdn_den=keep(kdn_den, s.kdn_den), t_num=keep(t_num, s.t_num),
+            k_last=xp.where(end_rise, s.k, s.k_last), creep=xp.where(settled_h & fallback, 1, s.creep),
+            w_creep=keep(w_creep, s.w_creep), w_creep0=xp.where(active & restart, w_creep, s.w_creep0))
 
     def estimator_step(self, params: LawParams, static: LawStatic, state: SurrogateState, meas: Measurement,
                        xp=np) -> tuple[SurrogateState, Command]:

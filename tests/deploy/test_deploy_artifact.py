@@ -156,6 +156,29 @@ def test_k_up_weight_round_trips_and_older_artifacts_keep_the_midpoint(tmp_path)
     assert law_static(back).k_up_weight == 0.0 and law_static(old).k_up_weight == 0.5
 
 
+def test_step2_fallback_round_trips_and_older_artifacts_keep_the_decrease(tmp_path):
+    """``step2`` is a name: a fallback law freezes and flies with the fall back; every artifact frozen before the key
+    existed (the shipped ones) keeps the paper's slow decrease and its checksum; an unknown name is refused."""
+    import dataclasses
+    from deploy.artifact import write_artifact
+    from deploy.runtime import law_static
+    from diffscale import law as L
+    for f in ("estimator_sitl_handset.json", "estimator_sitl.json", "estimator_default.json"):
+        old = load_artifact(ROOT / "deploy" / f)
+        assert "step2" not in json.loads((ROOT / "deploy" / f).read_text())["law"]
+        assert old.law.step2 == "decrease" and law_static(old).step2 == L.DECREASE
+        assert old.to_json_obj()["sha256"] == old.sha256, f
+    new = dataclasses.replace(old, law=dataclasses.replace(old.law, step2="fallback"), sha256="", path=None)
+    p = tmp_path / "a.json"
+    write_artifact(dataclasses.replace(new, sha256=new.to_json_obj()["sha256"]), p)
+    back = load_artifact(p)
+    assert back.law.step2 == "fallback" and law_static(back).step2 == L.FALLBACK
+    assert json.loads(p.read_text())["units"]["step2"] == "-"
+    _edit(p, lambda o: o["law"].__setitem__("step2", "bisect"))
+    with pytest.raises(ArtifactError, match="step2"):
+        load_artifact(p)
+
+
 def test_rms_detector_round_trips_and_a_bad_name_is_refused(tmp_path):
     """``detector`` is a name, not a number: an RMS law freezes and flies with the RMS detector; an artifact
     without the key (frozen before it existed) keeps the paper's mean |u|; an unknown name is refused."""

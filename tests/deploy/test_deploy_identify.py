@@ -263,3 +263,20 @@ def test_law_structure_fits_the_rise_over_the_envelope_into_the_time_limit():
         law_structure((0.1, 10.0), 100.0, 10.0)
     with pytest.raises(IdentError, match="--estimate-within-s"):
         law_structure((0.3, 5.0), 100.0, float("nan"))
+
+
+def test_velocity_law_structure_falls_back_and_starts_below_the_envelope():
+    """Velocity mode: step 2 falls back to the last gain without detection (the paper's slow decrease from the
+    detected gain ends at K_cr/2-K_cr/4 once the velocity loop saturates) and K0 sits one capped step below the
+    smallest K_cr of the envelope (theory's alpha of the identified loop at the largest delay); thrust mode keeps
+    the paper's step 2 and K0."""
+    from deploy.identify import law_structure
+    from diffscale.config import LawConfig
+    from diffscale.theory import alpha_prediction
+    thrust = law_structure((0.3, 5.0), 100.0, 30.0)
+    assert "step2" not in thrust and "k0" not in thrust
+    v = law_structure((0.3, 5.0), 100.0, 30.0, control="velocity", velocity_tau_s=0.08, delay_steps_max=6)
+    a = alpha_prediction(ts_s=0.01, delay_steps=6, mode="velocity", tau_s=0.08)
+    assert v["step2"] == "fallback" and v["k0"] == pytest.approx(a * 0.3 / 1.3, rel=1e-3) and v["fall_boost"] > 0
+    assert v["n_windows"] == thrust["n_windows"]
+    LawConfig(**{k: v[k] for k in ("step2", "k0", "decrease_rate_per_s", "fall_boost", "max_step_ratio", "n_windows")})

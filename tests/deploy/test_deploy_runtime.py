@@ -22,8 +22,8 @@ def test_runtime_imports_no_jax_no_mujoco():
     assert json.loads(out.strip().splitlines()[-1]) == []
 
 
-def _parity_artifact():
-    law = LawConfig(window_samples=10, n_windows=2, n_windows_stable=2, timeout_s=3.5, k0=1.0)
+def _parity_artifact(step2="decrease"):
+    law = LawConfig(window_samples=10, n_windows=2, n_windows_stable=2, timeout_s=3.5, k0=1.0, step2=step2)
     return build_artifact(law, control="thrust", rate_hz=100.0, vehicle=vehicle_block("ardrone"),
                           limits={"scale_min": 1e-3, "scale_max": 1e9})
 
@@ -45,9 +45,10 @@ def _inputs(n_seq=120, n_t=400, seed=0):
     return pos, vel, valid, params
 
 
-def test_runtime_matches_jax_law(tmp_path):
+@pytest.mark.parametrize("step2", ["decrease", "fallback"])
+def test_runtime_matches_jax_law(tmp_path, step2):
     pytest.importorskip("jax", reason="the parity reference is the study's JAX law ([sim]); .[deploy] has no JAX")
-    art = _parity_artifact()
+    art = _parity_artifact(step2)
     static = law_static(art)
     pos, vel, valid, params = _inputs()
     np.savez(tmp_path / "in.npz", pos=pos, vel=vel, valid=valid, params=params, static=np.array(static, float))

@@ -14,6 +14,9 @@ CALIBRATED_NOTE = ("alpha(N) calibrated per delay N (control ticks) after the tu
                    "delays without calibration episodes follow the fixed-gain shape; alpha_factor is the tuned multiplier "
                    "before calibration")
 CAL_MIN_EPISODES = 8      # a delay needs this many estimated calibration episodes for its own α(N)
+#: |β| beyond this (LawConfig.noise_bias_gain's range) is not a noise slope but a fit on a ρ range too narrow to show
+#: one (a SITL profile's VO noise: ρ ~ 1e-3 across all episodes gave β = -29): β = 0 and α(N) refitted without it
+BETA_MAX = 10.0
 
 
 def fit_delay_calibration(k_cr, scale, delay, rho, ok, base_table) -> tuple[np.ndarray, float]:
@@ -21,7 +24,8 @@ def fit_delay_calibration(k_cr, scale, delay, rho, ok, base_table) -> tuple[np.n
     least squares over the estimated episodes ``ok``, refitted once without the residuals beyond 4 MADs.
 
     Delays with fewer than :data:`CAL_MIN_EPISODES` episodes keep ``base_table``'s shape, scaled by the ratio of
-    the nearest calibrated delay; with none at all the table is ``base_table`` and β = 0."""
+    the nearest calibrated delay; with none at all the table is ``base_table`` and β = 0. A β beyond
+    :data:`BETA_MAX` is refused (β = 0, α(N) refitted alone)."""
     base = np.asarray(base_table, float)
     ok = np.asarray(ok, bool) & np.isfinite(k_cr) & (np.asarray(k_cr) > 0)
     y = np.log(np.where(ok, k_cr, 1.0) / np.asarray(scale, float))
@@ -30,18 +34,23 @@ def fit_delay_calibration(k_cr, scale, delay, rho, ok, base_table) -> tuple[np.n
     use = [d for d in range(len(base)) if np.sum(ok & (n == d)) >= CAL_MIN_EPISODES]
     if not use:
         return base.copy(), 0.0
-    def fit(sel):
-        X = np.column_stack([(n[sel] == d).astype(float) for d in use] + [-rho[sel]])
+    def fit(sel, with_beta=True):
+        X = np.column_stack([(n[sel] == d).astype(float) for d in use] + ([-rho[sel]] if with_beta else []))
         coef, *_ = np.linalg.lstsq(X, y[sel], rcond=None)
         log_a = np.zeros(len(base))
-        log_a[use] = coef[:-1]
-        return log_a, float(coef[-1])
+        log_a[use] = coef[:len(use)]
+        return log_a, float(coef[-1]) if with_beta else 0.0
 
     sel = ok & np.isin(n, use)
     log_a, beta = fit(sel)
+    with_beta = abs(beta) <= BETA_MAX
+    if not with_beta:
+        log_a, beta = fit(sel, False)
     r = y - (log_a[n] - beta * rho)
     mad = np.median(np.abs(r[sel] - np.median(r[sel]))) + 1e-12
-    log_a, beta = fit(sel & (np.abs(r) <= 4.0 * 1.4826 * mad))
+    log_a, beta = fit(sel & (np.abs(r) <= 4.0 * 1.4826 * mad), with_beta)
+    if abs(beta) > BETA_MAX:
+        log_a, beta = fit(sel & (np.abs(r) <= 4.0 * 1.4826 * mad), False)
     near = np.array([min(use, key=lambda u: (abs(u - d), u)) for d in range(len(base))])   # per delay
     tab = np.where(np.isin(np.arange(len(base)), use), np.exp(log_a), base * np.exp(log_a[near]) / base[near])
     return tab, beta

@@ -21,6 +21,10 @@ BOUNDS = {"d_thr": (0.1, 20.0), "p_gain": (0.02, 3.0), "alpha": (0.3, 1000.0), "
 # where θ starts for a parameter whose base value is 0 (log units cannot hold it): κ = 1 removes the
 # white-noise floor estimate once
 THETA_START_IF_ZERO = {"noise_floor_gain": 1.0}
+# velocity mode: D is mean |u| in m/s against a clamp of 2 m/s, and the loop must be caught while its oscillation is
+# a few cm (above that the vertical velocity loop saturates and the oscillation outlives K_cr, see
+# docs/sitl/velocity_mode.md): the threshold may go far below thrust mode's 0.1 m/s²
+BOUNDS_BY_CONTROL = {"velocity": {"d_thr": (0.005, 2.0)}}
 ALPHA_FACTOR_BOUNDS = (0.1, 10.0)    # the delay model's alpha_factor
 
 
@@ -72,15 +76,19 @@ class Space:
     table: tuple          # α_0(N), fixed-gain K_cr/λ per delay N (delay model)
     n_nominal: int = 0    # the delay whose α goes into LawConfig.alpha (delay model)
     calibrated: bool = False   # table = calibrated α(N) / alpha_factor (calibrate_stage), not the fixed-gain α_0
+    control: str = "thrust"    # BOUNDS_BY_CONTROL
+
+    def bounds(self, name: str) -> tuple:
+        return BOUNDS_BY_CONTROL.get(self.control, {}).get(name, BOUNDS[name])
 
     @property
     def lo(self) -> np.ndarray:
-        return np.log([ALPHA_FACTOR_BOUNDS[0] if (n == "alpha" and self.alpha_model == "delay") else BOUNDS[n][0]
+        return np.log([ALPHA_FACTOR_BOUNDS[0] if (n == "alpha" and self.alpha_model == "delay") else self.bounds(n)[0]
                        for n in self.names])
 
     @property
     def hi(self) -> np.ndarray:
-        return np.log([ALPHA_FACTOR_BOUNDS[1] if (n == "alpha" and self.alpha_model == "delay") else BOUNDS[n][1]
+        return np.log([ALPHA_FACTOR_BOUNDS[1] if (n == "alpha" and self.alpha_model == "delay") else self.bounds(n)[1]
                        for n in self.names])
 
     @property
@@ -131,7 +139,8 @@ def make_space(scenario: ScenarioConfig, base: LawConfig, tc: TuneConfig, *, n_m
     n_max = int(scenario.delay_steps[1]) if n_max is None else n_max
     table = tuple(alpha_table(scenario, n_max + ALPHA_TABLE_MARGIN).tolist()) if tc.alpha_model == "delay" else ()
     n_nom = int(round(0.5 * (scenario.delay_steps[0] + scenario.delay_steps[1])))
-    return Space(base=base, names=tuple(tc.tuned), alpha_model=tc.alpha_model, table=table, n_nominal=n_nom)
+    return Space(base=base, names=tuple(tc.tuned), alpha_model=tc.alpha_model, table=table, n_nominal=n_nom,
+                 control=scenario.control)
 
 
 def calibrated_space(space: Space, theta, cal: dict) -> tuple:
