@@ -298,3 +298,9 @@ def test_delay_calibration_recovers_alpha_per_delay_and_the_noise_slope():
     tab0, b0 = tune.fit_delay_calibration(k, lam, d, rho, np.zeros(n, bool), base)
     np.testing.assert_array_equal(tab0, base)
     assert b0 == 0.0
+    # a ρ range too narrow to show a slope (a low-noise SITL profile): a |β| beyond BETA_MAX is refused, α(N) alone
+    rho_n = 1e-3 * (1.0 + rng.uniform(0.0, 1.0, n))
+    k_n = alpha[d] * lam * np.exp(40.0 * (rho_n - 1.5e-3)) * np.exp(0.01 * rng.standard_normal(n))   # "β = -40"
+    tab_n, b_n = tune.fit_delay_calibration(k_n, lam, d, rho_n, ok, base)
+    assert b_n == 0.0 and tune.calibration.BETA_MAX == 10.0
+    np.testing.assert_allclose(tab_n[2:7], alpha[2:7], rtol=0.01)

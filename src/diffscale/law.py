@@ -20,6 +20,11 @@ One control tick (:func:`estimator_step`):
    stable again: ``k_down = K``, ``K_cr ≈ w k_up + (1 − w) k_down`` (:func:`critical_gain`; the paper's
    midpoint ``w = 1/2``), ``λ̂ = K_cr / α``, RTF mode.
    No estimate after ``timeout_s`` → failed (RTF on the last pseudo-scale).
+   ``step2 = "fallback"`` (:attr:`LawConfig.step2`, velocity mode's profile): on detection ``K`` returns to
+   ``k_last``, the gain of the last main window without detection; step 2's decrease runs from there until a stable
+   window, then ``K`` rises at ``decrease_rate_per_s`` until ``D > D_thr`` again: ``k_down`` = that gain. The
+   oscillation is left while it is small (in velocity mode a saturated one outlives ``K_cr``) and ``K_cr`` is
+   approached from below.
 
 Sums inside the detector only use samples of the current window, so a gain change is never judged on
 the response to the previous gain.
