@@ -20,6 +20,11 @@ One control tick (:func:`estimator_step`):
    stable again: ``k_down = K``, ``K_cr ≈ w k_up + (1 − w) k_down`` (:func:`critical_gain`; the paper's
    midpoint ``w = 1/2``), ``λ̂ = K_cr / α``, RTF mode.
    No estimate after ``timeout_s`` → failed (RTF on the last pseudo-scale).
+   ``step2 = "fallback"`` (:attr:`LawConfig.step2`, velocity mode's profile): on detection ``K`` returns to
+   ``k_last``, the gain of the last main window without detection; step 2's decrease runs from there until a stable
+   window, then ``K`` rises at ``decrease_rate_per_s`` until ``D > D_thr`` again: ``k_down`` = that gain. The
+   oscillation is left while it is small (in velocity mode a saturated one outlives ``K_cr``) and ``K_cr`` is
+   approached from below.
 
 Sums inside the detector only use samples of the current window, so a gain change is never judged on
 the response to the previous gain.
@@ -35,6 +40,7 @@ from .config import LawConfig
 RISING, FALLING, DONE, FAILED = 0, 1, 2, 3
 THRUST, VELOCITY = 0, 1
 MEAN_ABS, RMS = 0, 1                    # LawStatic.detector (LawConfig.detector "mean_abs" / "rms")
+DECREASE, FALLBACK = 0, 1               # LawStatic.step2 (LawConfig.step2 "decrease" / "fallback")
 RMS_PER_MEAN_ABS = float(np.sqrt(np.pi / 2))   # RMS / mean |n| of Gaussian noise
 
 
@@ -63,6 +69,7 @@ class LawStatic(NamedTuple):
     k_up_weight: float            # K_cr = w k_up + (1 - w) k_down
     fall_boost: float             # step 2 decreases faster while D > D_thr (fall_speedup); 0 = the paper
     detector: int                 # MEAN_ABS (the paper) or RMS (detector_value)
+    step2: int                    # DECREASE (the paper) or FALLBACK (detector_update)
     k_max: float
     timeout_s: float
     u_max: float                  # clamp of the vertical command (N of thrust offset, or m/s)
@@ -94,6 +101,9 @@ class LawState(NamedTuple):
     fl_sum: object       # Σ |Δe| over frames that changed e
     fl_n: object         # number of such frames
     fl_ticks: object     # valid ticks seen (the floor is measured over the first W)
+    # step2 "fallback"
+    k_last: object       # gain of the last main window that ended without detection (K0 / (1 + max_step_ratio) at first)
+    creep: object        # 0: settling at the fall-back gain; 1: rising slowly to the next detection (int)
 
 
 class Measurement(NamedTuple):
@@ -129,6 +139,7 @@ def static_from_config(cfg: LawConfig, *, control: str, dt_s: float, mass_kg: fl
         n_windows_stable=int(cfg.n_windows_stable), max_step_ratio=float(cfg.max_step_ratio),
         k_up_weight=float(cfg.k_up_weight), fall_boost=float(cfg.fall_boost),
         detector=RMS if cfg.detector == "rms" else MEAN_ABS,
+        step2=FALLBACK if cfg.step2 == "fallback" else DECREASE,
         k_max=float(cfg.k_max), timeout_s=float(cfg.timeout_s), u_max=float(u_max),
         a_xy_max=float(9.81 * np.tan(max_tilt_rad)), xy_kp=float(cfg.xy_kp_per_s2),
         xy_kd=float(cfg.xy_kd_per_s), rtf_z_kp=float(cfg.rtf_z_kp_per_s2), rtf_z_kd=float(cfg.rtf_z_kd_per_s),
@@ -180,7 +191,8 @@ def init(params: LawParams, static: LawStatic, xp=np, *, pos0=None) -> LawState:
         ring=xp.zeros(static.window_samples), d=zero, k_up=zero, k_down=zero,
         scale_est=params.k0 / params.alpha + zero, t_s=zero, t_est_s=zero + np.inf, n_adapt=xp.asarray(0),
         z_ref=pos0[2] + zero, z_hold=zero, xy_ref=pos0[:2] + zero,
-        e_prev=zero, fl_sum=zero, fl_n=zero, fl_ticks=xp.asarray(0))
+        e_prev=zero, fl_sum=zero, fl_n=zero, fl_ticks=xp.asarray(0),
+        k_last=params.k0 / (1.0 + static.max_step_ratio) + zero, creep=xp.asarray(0))
 
 
 def detector_input(static: LawStatic, state, meas: Measurement):
@@ -266,12 +278,15 @@ def command(params: LawParams, static: LawStatic, state: LawState, meas: Measure
 class WindowEvents(NamedTuple):
     """What this tick ends or decides in the two-step law's window timing (shared by the hard law and the
     surrogate, which differ only in how D and the gain's branches are weighted)."""
-    detect: object      # rising and D > D_thr: step 1 ends, step 2 starts at this gain (k_up)
+    detect: object      # rising and D > D_thr: step 1 ends, step 2 starts (k_up)
     end_rise: object    # rising, n_windows sub-windows without a detection: adapt K (eq. 29)
     end_fall: object    # falling, n_windows_stable sub-windows done
-    stable: object      # ... and D stayed below D_thr: K_cr found (k_down)
+    stable: object      # K_cr found (k_down): "decrease": a falling window with D < D_thr; "fallback": D > D_thr
+                        # again while rising slowly after the settling
     timeout: object     # active, not stable, out of time
     restart: object     # a window ends: the detector's ring and D restart
+    settled: object     # a falling window with D < D_thr ("decrease": = stable; "fallback": the slow rise starts)
+    creeping: object    # "fallback": falling, past the settling (rising slowly); "decrease": never
 
 
 def window_push(params: LawParams, static: LawStatic, state, sample, xp=np):
@@ -290,9 +305,16 @@ def window_events(params: LawParams, static: LawStatic, state, count, d, t_s) ->
     detect = rising & (d > params.d_thr)
     end_rise = rising & (~detect) & (count >= static.n_windows * W)
     end_fall = falling & (count >= static.n_windows_stable * W)
-    stable = end_fall & (d < params.d_thr)
+    if static.step2 == FALLBACK:
+        creeping = falling & (state.creep > 0)
+        settled = end_fall & (d < params.d_thr) & ~creeping
+        stable = creeping & (d > params.d_thr)
+    else:
+        creeping = falling & False
+        settled = end_fall & (d < params.d_thr)
+        stable = settled
     timeout = (state.phase < DONE) & (~stable) & (t_s >= static.timeout_s)
-    return WindowEvents(detect, end_rise, end_fall, stable, timeout, detect | end_rise | end_fall)
+    return WindowEvents(detect, end_rise, end_fall, stable, timeout, detect | end_rise | end_fall, settled, creeping)
 
 
 def gain_step(params: LawParams, static: LawStatic, k, d, xp=np):
@@ -317,12 +339,20 @@ def detector_update(params: LawParams, static: LawStatic, state: LawState, u_abs
     falling = state.phase == FALLING
     t_s = state.t_s + dt
     ev = window_events(params, static, state, count, d, t_s)
-    # step 1: end-of-window adaptation (eq. 29); step 2: slow decrease, which a stable window ends
+    # step 1: end-of-window adaptation (eq. 29); step 2: slow decrease, which a stable window ends ("fallback": a
+    # stable window ends the settling at the fall-back gain, and the slow rise after it ends at the next detection)
     k_adapted = xp.clip(state.k + gain_step(params, static, state.k, d, xp), 1e-6, static.k_max)
+    fallback = static.step2 == FALLBACK
     k_fall = state.k * xp.exp(-params.decrease_rate_per_s * fall_speedup(static, d_now, params.d_thr, xp) * dt)
+    k_creep = state.k * xp.exp(params.decrease_rate_per_s * dt)
 
     k = xp.where(ev.end_rise, k_adapted, state.k)
-    k = xp.where(falling & ~ev.stable, k_fall, k)
+    if fallback:
+        k = xp.where(ev.detect, state.k_last, k)
+        k = xp.where(falling & ~ev.creeping & ~ev.settled, k_fall, k)
+        k = xp.where(ev.creeping & ~ev.stable, k_creep, k)
+    else:
+        k = xp.where(falling & ~ev.stable, k_fall, k)
     k_up = xp.where(ev.detect, state.k, state.k_up)
     k_down = xp.where(ev.stable, state.k, state.k_down)
     k_cr = critical_gain(static, k_up, k_down)
@@ -338,7 +368,9 @@ def detector_update(params: LawParams, static: LawStatic, state: LawState, u_abs
         d=xp.where(reset, 0.0 * d, d),
         k_up=k_up, k_down=k_down, scale_est=xp.where(active, scale_est, state.scale_est),
         t_s=t_s, t_est_s=xp.where(ev.stable, t_s, state.t_est_s),
-        n_adapt=state.n_adapt + xp.where(ev.end_rise, 1, 0))
+        n_adapt=state.n_adapt + xp.where(ev.end_rise, 1, 0),
+        k_last=xp.where(ev.end_rise, state.k, state.k_last),
+        creep=xp.where(ev.settled & fallback, 1, state.creep))
 
 
 def estimator_step(params: LawParams, static: LawStatic, state: LawState, meas: Measurement,
