@@ -83,6 +83,30 @@ def test_delay_alpha_model_is_the_measured_fixed_gain_boundary():
     assert np.allclose(lp.alpha, 2.0 * tab[[0, 3]])
 
 
+def test_k0_box_ends_at_the_scenario_smallest_critical_gain():
+    """The tuned starting gain can never exceed the smallest fixed-gain K_cr of the scenario (λ_min at its longest
+    delay): a law that starts above it oscillates from the first window (issue 12, 25 fps / 100 ms)."""
+    from diffscale.tune.space import smallest_critical_gain
+    sc = config.ScenarioConfig()
+    tab = tune.alpha_table(sc, sc.delay_steps[1])
+    k_min = smallest_critical_gain(sc)
+    assert k_min == pytest.approx(min(tab[sc.delay_steps[0]:sc.delay_steps[1] + 1]) * sc.scale[0])
+    assert k_min == pytest.approx(tab[sc.delay_steps[1]] * sc.scale[0])     # more delay, lower boundary
+    hot = dataclasses.replace(LAW, k0=3.0 * k_min, alpha=2.0)
+    sp = tune.make_space(sc, hot, dataclasses.replace(TC, alpha_model="delay", tuned=config.TUNABLE))
+    i = sp.names.index("k0")
+    assert math.exp(sp.hi[i]) == pytest.approx(k_min) and k_min < tune.BOUNDS["k0"][1]
+    assert sp.law_config(sp.theta0(hot)).k0 <= k_min * (1 + 1e-9)            # the start is pulled inside
+    # the bound follows the profile: a scale range reaching 3x lower, or a longer delay, lowers it
+    wide = dataclasses.replace(sc, scale=(sc.scale[0] / 3.0, sc.scale[1]))
+    assert smallest_critical_gain(wide) == pytest.approx(k_min / 3.0)
+    late = dataclasses.replace(sc, delay_steps=(sc.delay_steps[0], sc.delay_steps[1] + 4))
+    assert smallest_critical_gain(late) < k_min
+    # a space that does not tune k0 keeps the fixed box
+    sp_p = tune.make_space(sc, hot, dataclasses.replace(TC, alpha_model="delay", tuned=("d_thr", "alpha")))
+    assert sp_p.k0_max == tune.BOUNDS["k0"][1]
+
+
 def test_hard_objective_counts_failures():
     w = tune.ObjectiveWeights()
     m = {"estimated": np.array([1, 1, 0, 1], bool), "crashed": np.array([0, 0, 0, 1], bool),
@@ -298,3 +322,24 @@ def test_delay_calibration_recovers_alpha_per_delay_and_the_noise_slope():
     tab0, b0 = tune.fit_delay_calibration(k, lam, d, rho, np.zeros(n, bool), base)
     np.testing.assert_array_equal(tab0, base)
     assert b0 == 0.0
+
+
+def test_delay_calibration_bounds_the_noise_slope_to_what_the_law_accepts():
+    """A slope beyond the law's range (a steep one, or ρ too narrow to fix it) is held at ±BETA_MAX with the
+    intercepts refitted there, so the calibrated law is a valid LawConfig and the tuning goes on (on the 25 fps /
+    100 ms SITL profile an unbounded fit gave β = −10.7 and stopped the job)."""
+    from diffscale.tune.calibration import BETA_MAX
+    rng = np.random.default_rng(7)
+    n = 600
+    alpha = np.array([20.0, 15.0, 12.0])
+    d = rng.integers(0, 3, n)
+    lam = np.exp(rng.uniform(np.log(0.3), np.log(5.0), n))
+    rho = rng.uniform(0.0, 0.05, n)
+    for beta in (-25.0, 25.0):
+        k = alpha[d] * lam * np.exp(-beta * rho) * np.exp(0.01 * rng.standard_normal(n))
+        tab, b = tune.fit_delay_calibration(k, lam, d, rho, np.ones(n, bool), alpha)
+        assert b == np.sign(beta) * BETA_MAX
+        config.LawConfig(noise_bias_gain=b)                      # accepted by the law
+        # each delay's intercept absorbs the rest of the slope at that delay's mean ρ (no other bias)
+        expect = alpha * np.exp(-(beta - b) * np.array([rho[d == i].mean() for i in range(3)]))
+        np.testing.assert_allclose(tab, expect, rtol=0.005)

@@ -14,11 +14,15 @@ CALIBRATED_NOTE = ("alpha(N) calibrated per delay N (control ticks) after the tu
                    "delays without calibration episodes follow the fixed-gain shape; alpha_factor is the tuned multiplier "
                    "before calibration")
 CAL_MIN_EPISODES = 8      # a delay needs this many estimated calibration episodes for its own α(N)
+BETA_MAX = 10.0           # |β| the law accepts (LawConfig.noise_bias_gain's range)
 
 
 def fit_delay_calibration(k_cr, scale, delay, rho, ok, base_table) -> tuple[np.ndarray, float]:
     """``(α(N) table, β)`` from ``log(K_cr / λ) = log α(N) − β ρ`` (per-delay intercepts, one noise slope),
-    least squares over the estimated episodes ``ok``, refitted once without the residuals beyond 4 MADs.
+    least squares over the estimated episodes ``ok``, refitted once without the residuals beyond 4 MADs. β is
+    bounded to ``±BETA_MAX`` (a noise ratio ρ that hardly varies leaves the slope undetermined: on the 25 fps /
+    100 ms SITL profile it came out −10.7 and the tuning stopped); where the bound is active the intercepts are
+    refitted with β at the bound (the box-constrained least squares).
 
     Delays with fewer than :data:`CAL_MIN_EPISODES` episodes keep ``base_table``'s shape, scaled by the ratio of
     the nearest calibrated delay; with none at all the table is ``base_table`` and β = 0."""
@@ -33,9 +37,14 @@ def fit_delay_calibration(k_cr, scale, delay, rho, ok, base_table) -> tuple[np.n
     def fit(sel):
         X = np.column_stack([(n[sel] == d).astype(float) for d in use] + [-rho[sel]])
         coef, *_ = np.linalg.lstsq(X, y[sel], rcond=None)
+        beta = float(coef[-1])
+        if abs(beta) > BETA_MAX:        # one bounded coefficient: the constrained optimum has it at the bound
+            beta = float(np.clip(beta, -BETA_MAX, BETA_MAX))
+            coef, *_ = np.linalg.lstsq(X[:, :-1], y[sel] + beta * rho[sel], rcond=None)
+            coef = np.append(coef, beta)
         log_a = np.zeros(len(base))
         log_a[use] = coef[:-1]
-        return log_a, float(coef[-1])
+        return log_a, beta
 
     sel = ok & np.isin(n, use)
     log_a, beta = fit(sel)

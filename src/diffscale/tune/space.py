@@ -1,5 +1,6 @@
 """The search space: θ (log units, boxed per parameter) to law parameters (:class:`Space`), the delay model's
-fixed-gain table α_0(N) (:func:`alpha_table`), and the space of a calibrated law (:func:`calibrated_space`)."""
+fixed-gain table α_0(N) (:func:`alpha_table`), the scenario's smallest fixed-gain K_cr that bounds the starting
+gain (:func:`smallest_critical_gain`), and the space of a calibrated law (:func:`calibrated_space`)."""
 from __future__ import annotations
 
 import dataclasses
@@ -63,6 +64,17 @@ def _non_increasing(y: np.ndarray) -> np.ndarray:
     return np.concatenate([np.full(int(w), m) for m, w in blocks])
 
 
+def smallest_critical_gain(scenario: ScenarioConfig) -> float:
+    """``min K_cr = min_N α_0(N) · λ_min`` over the scenario's delay and scale ranges (noise-free fixed gain).
+
+    The upper end of ``k0``'s box (:func:`make_space`): a law that starts above the boundary of the smallest
+    scale oscillates from its first window, before the capped rise has measured anything, and the oscillation
+    saturates (issue 12: at 25 fps / 100 ms the tuned k0 was 2× this, and the SITL flights of λ 0.35 aborted)."""
+    n0, n1 = int(scenario.delay_steps[0]), int(scenario.delay_steps[1])
+    tab = alpha_table(scenario, n1)
+    return float(np.min(tab[n0:n1 + 1]) * float(scenario.scale[0]))
+
+
 @dataclass(frozen=True)
 class Space:
     """Map between the optimizer's vector θ (log units, ``names`` order) and law parameters."""
@@ -72,16 +84,27 @@ class Space:
     table: tuple          # α_0(N), fixed-gain K_cr/λ per delay N (delay model)
     n_nominal: int = 0    # the delay whose α goes into LawConfig.alpha (delay model)
     calibrated: bool = False   # table = calibrated α(N) / alpha_factor (calibrate_stage), not the fixed-gain α_0
+    k0_max: float = BOUNDS["k0"][1]   # upper end of k0's box (make_space: the scenario's smallest_critical_gain)
+
+    def __post_init__(self):
+        if "k0" in self.names and not BOUNDS["k0"][0] < self.k0_max:
+            raise ValueError(f"k0_max = {self.k0_max!r}: the smallest critical gain of the scenario is below k0's "
+                             f"lower bound {BOUNDS['k0'][0]} (scale range or delay out of the law's reach)")
+
+    def _box(self, name: str) -> tuple:
+        if name == "alpha" and self.alpha_model == "delay":
+            return ALPHA_FACTOR_BOUNDS
+        if name == "k0":
+            return BOUNDS["k0"][0], min(BOUNDS["k0"][1], self.k0_max)
+        return BOUNDS[name]
 
     @property
     def lo(self) -> np.ndarray:
-        return np.log([ALPHA_FACTOR_BOUNDS[0] if (n == "alpha" and self.alpha_model == "delay") else BOUNDS[n][0]
-                       for n in self.names])
+        return np.log([self._box(n)[0] for n in self.names])
 
     @property
     def hi(self) -> np.ndarray:
-        return np.log([ALPHA_FACTOR_BOUNDS[1] if (n == "alpha" and self.alpha_model == "delay") else BOUNDS[n][1]
-                       for n in self.names])
+        return np.log([self._box(n)[1] for n in self.names])
 
     @property
     def labels(self) -> tuple:
@@ -131,7 +154,10 @@ def make_space(scenario: ScenarioConfig, base: LawConfig, tc: TuneConfig, *, n_m
     n_max = int(scenario.delay_steps[1]) if n_max is None else n_max
     table = tuple(alpha_table(scenario, n_max + ALPHA_TABLE_MARGIN).tolist()) if tc.alpha_model == "delay" else ()
     n_nom = int(round(0.5 * (scenario.delay_steps[0] + scenario.delay_steps[1])))
-    return Space(base=base, names=tuple(tc.tuned), alpha_model=tc.alpha_model, table=table, n_nominal=n_nom)
+    # the starting gain stays at or below the smallest K_cr the scenario holds (λ_min at the longest delay)
+    k0_max = smallest_critical_gain(scenario) if "k0" in tc.tuned else BOUNDS["k0"][1]
+    return Space(base=base, names=tuple(tc.tuned), alpha_model=tc.alpha_model, table=table, n_nominal=n_nom,
+                 k0_max=k0_max)
 
 
 def calibrated_space(space: Space, theta, cal: dict) -> tuple:
