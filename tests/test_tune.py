@@ -84,6 +84,30 @@ def test_delay_alpha_model_is_the_measured_fixed_gain_boundary():
     assert np.allclose(lp.alpha, 2.0 * tab[[0, 3]])
 
 
+def test_k0_box_ends_at_the_scenario_smallest_critical_gain():
+    """The tuned starting gain can never exceed the smallest fixed-gain K_cr of the scenario (λ_min at its longest
+    delay): a law that starts above it oscillates from the first window (issue 12, 25 fps / 100 ms)."""
+    from diffscale.tune.space import smallest_critical_gain
+    sc = config.ScenarioConfig()
+    tab = tune.alpha_table(sc, sc.delay_steps[1])
+    k_min = smallest_critical_gain(sc)
+    assert k_min == pytest.approx(min(tab[sc.delay_steps[0]:sc.delay_steps[1] + 1]) * sc.scale[0])
+    assert k_min == pytest.approx(tab[sc.delay_steps[1]] * sc.scale[0])     # more delay, lower boundary
+    hot = dataclasses.replace(LAW, k0=3.0 * k_min, alpha=2.0)
+    sp = tune.make_space(sc, hot, dataclasses.replace(TC, alpha_model="delay", tuned=config.TUNABLE))
+    i = sp.names.index("k0")
+    assert math.exp(sp.hi[i]) == pytest.approx(k_min) and k_min < tune.BOUNDS["k0"][1]
+    assert sp.law_config(sp.theta0(hot)).k0 <= k_min * (1 + 1e-9)            # the start is pulled inside
+    # the bound follows the profile: a scale range reaching 3x lower, or a longer delay, lowers it
+    wide = dataclasses.replace(sc, scale=(sc.scale[0] / 3.0, sc.scale[1]))
+    assert smallest_critical_gain(wide) == pytest.approx(k_min / 3.0)
+    late = dataclasses.replace(sc, delay_steps=(sc.delay_steps[0], sc.delay_steps[1] + 4))
+    assert smallest_critical_gain(late) < k_min
+    # a space that does not tune k0 keeps the fixed box
+    sp_p = tune.make_space(sc, hot, dataclasses.replace(TC, alpha_model="delay", tuned=("d_thr", "alpha")))
+    assert sp_p.k0_max == tune.BOUNDS["k0"][1]
+
+
 def test_hard_objective_counts_failures():
     w = tune.ObjectiveWeights()
     m = {"estimated": np.array([1, 1, 0, 1], bool), "crashed": np.array([0, 0, 0, 1], bool),
