@@ -159,8 +159,6 @@ def test_k_up_weight_round_trips_and_older_artifacts_keep_the_midpoint(tmp_path)
 def test_step2_fallback_round_trips_and_older_artifacts_keep_the_decrease(tmp_path):
     """``step2`` is a name: a fallback law freezes and flies with the fall back; every artifact frozen before the key
     existed (the shipped ones) keeps the paper's slow decrease and its checksum; an unknown name is refused."""
-    import dataclasses
-    from deploy.artifact import write_artifact
     from deploy.runtime import law_static
     from diffscale import law as L
     for f in ("estimator_sitl_handset.json", "estimator_sitl.json", "estimator_default.json"):
@@ -168,33 +166,32 @@ def test_step2_fallback_round_trips_and_older_artifacts_keep_the_decrease(tmp_pa
         assert "step2" not in json.loads((ROOT / "deploy" / f).read_text())["law"]
         assert old.law.step2 == "decrease" and law_static(old).step2 == L.DECREASE
         assert old.to_json_obj()["sha256"] == old.sha256, f
-    new = dataclasses.replace(old, law=dataclasses.replace(old.law, step2="fallback"), sha256="", path=None)
-    p = tmp_path / "a.json"
-    write_artifact(dataclasses.replace(new, sha256=new.to_json_obj()["sha256"]), p)
-    back = load_artifact(p)
-    assert back.law.step2 == "fallback" and law_static(back).step2 == L.FALLBACK
-    assert json.loads(p.read_text())["units"]["step2"] == "-"
-    _edit(p, lambda o: o["law"].__setitem__("step2", "bisect"))
-    with pytest.raises(ArtifactError, match="step2"):
-        load_artifact(p)
+    _law_choice_round_trips(tmp_path, old, "step2", "fallback", L.FALLBACK, "bisect")
 
 
 def test_rms_detector_round_trips_and_a_bad_name_is_refused(tmp_path):
     """``detector`` is a name, not a number: an RMS law freezes and flies with the RMS detector; an artifact
     without the key (frozen before it existed) keeps the paper's mean |u|; an unknown name is refused."""
-    import dataclasses
-    from deploy.artifact import write_artifact
     from deploy.runtime import law_static
     from diffscale import law as L
     old = load_artifact(ROOT / "deploy" / "estimator_sitl_handset.json")
     assert "detector" not in json.loads((ROOT / "deploy" / "estimator_sitl_handset.json").read_text())["law"]
     assert old.law.detector == "mean_abs" and law_static(old).detector == L.MEAN_ABS
-    new = dataclasses.replace(old, law=dataclasses.replace(old.law, detector="rms"), sha256="", path=None)
+    _law_choice_round_trips(tmp_path, old, "detector", "rms", L.RMS, "power")
+
+
+def _law_choice_round_trips(tmp_path, old, key: str, value: str, static_value: int, bad: str):
+    """Artifact ``old`` with law choice ``key`` = ``value`` freezes, loads back with it (LawStatic ``static_value``,
+    unit "-"), and the same file with ``key`` = ``bad`` is refused naming the key."""
+    import dataclasses
+    from deploy.artifact import write_artifact
+    from deploy.runtime import law_static
+    new = dataclasses.replace(old, law=dataclasses.replace(old.law, **{key: value}), sha256="", path=None)
     p = tmp_path / "a.json"
     write_artifact(dataclasses.replace(new, sha256=new.to_json_obj()["sha256"]), p)
     back = load_artifact(p)
-    assert back.law.detector == "rms" and law_static(back).detector == L.RMS
-    assert json.loads(p.read_text())["units"]["detector"] == "-"
-    _edit(p, lambda o: o["law"].__setitem__("detector", "power"))
-    with pytest.raises(ArtifactError, match="detector"):
+    assert getattr(back.law, key) == value and getattr(law_static(back), key) == static_value
+    assert json.loads(p.read_text())["units"][key] == "-"
+    _edit(p, lambda o: o["law"].__setitem__(key, bad))
+    with pytest.raises(ArtifactError, match=key):
         load_artifact(p)
