@@ -91,8 +91,9 @@ def fit_delay_calibration(k_cr, scale, delay, rho, ok, base_table) -> tuple[np.n
 
 
 def calibrate_stage(r: Runner, stages: Stages, name: str, theta) -> dict:
-    """Calibrate method ``name``'s α(N) and noise correction (:class:`NoiseBias`) on the calibration episodes (the stream the
-    paper's α regression uses), then re-validate: ``{"table", "beta", "noise_bias", "val"}`` (cached)."""
+    """Calibrate method ``name``'s α(N) and noise correction (:class:`NoiseBias`) on the calibration episodes (the
+    stream the paper's α regression uses), then re-validate: ``{"table", "noise_bias", "val"}`` (cached; checkpoints
+    from before the correction's two later terms hold ``"beta"`` instead, which :func:`calibrated_space` reads)."""
     got = stages.get(f"calibrate_{name}")
     if got is None:
         ep = r.episodes("calibration", r.tc.calibration_episodes)
@@ -105,7 +106,7 @@ def calibrate_stage(r: Runner, stages: Stages, name: str, theta) -> dict:
         else:
             tab, nb = fit_delay_calibration(m["k_cr_est"], m["scale"], m["delay_steps"], m["noise_ratio"],
                                             valid_estimates(m), base)
-        got = {"table": [float(v) for v in tab], "beta": nb.noise_bias_gain, "noise_bias": nb._asdict()}
+        got = {"table": [float(v) for v in tab], "noise_bias": nb._asdict()}
         sp, th = calibrated_space(r.space, theta, got)
         got["val"] = float(r.objective_on(r.hard_eval(th, r.episodes("val", r.tc.val_episodes), space=sp))[0])
         stages.put(f"calibrate_{name}", got)
