@@ -152,14 +152,10 @@ def _tune_rows(preset: str, out: Path, *, quick: bool = False) -> list[dict]:
     scenario = config.load_scenarios(str(ENVELOPE))
     base = config.load_profile_law(str(ENVELOPE)) or config.LawConfig()
     tc = tune.PRESETS[preset]
-    if quick:       # a smoke test of the row (tests/test_tune.py's sizes), not a measurement
+    if quick:       # a smoke test of the row, not a measurement
         scenario = config.ScenarioConfig(duration_s=3.0)
         base = config.LawConfig(alpha=10.0, window_samples=10, n_windows=2, n_windows_stable=2, timeout_s=3.0)
-        tc = tune.TuneConfig(episodes=4, iterations=2, train_duration_s=3.0, eval_duration_s=3.0, val_episodes=8,
-                             test_episodes=16, calibration_episodes=16, eval_chunk=16, baseline_episodes=2,
-                             cma_popsize=4, val_every=2, checkpoint_every=1, remat_ticks=100,
-                             baselines=("paper", "random", "cma"), compare_alpha_models=False,
-                             alpha_model="constant")
+        tc = tune.SMOKE
     res = tune.run(scenario, tc, out, base=base, overwrite=True, progress=False, report=False, log=lambda s: None)
     t = res["timings"]
     nd = len(jax.devices())

@@ -208,10 +208,7 @@ def test_cli_refuses_a_partial_cluster_before_any_work(tmp_path):
 TUNE_DRIVER = """
 import sys
 from diffscale import tune
-tune.PRESETS["cpu"] = tune.TuneConfig(
-    episodes=4, iterations=2, train_duration_s=3.0, eval_duration_s=3.0, val_episodes=8, test_episodes=16,
-    calibration_episodes=16, eval_chunk=16, baseline_episodes=2, cma_popsize=4, val_every=2, checkpoint_every=1,
-    remat_ticks=100, baselines=("paper", "random", "cma"), compare_alpha_models=False, alpha_model="constant")
+tune.PRESETS["cpu"] = tune.SMOKE
 sys.path.insert(0, sys.argv.pop(1))
 import tune_thresholds
 sys.exit(tune_thresholds.main(sys.argv[1:]))

@@ -18,11 +18,9 @@ LAW = config.LawConfig(alpha=10.0, window_samples=10, n_windows=2, n_windows_sta
                        noise_floor_gain=0.8)
 PAPER_LAW = dataclasses.replace(LAW, noise_floor_gain=0.0)
 SC = config.ScenarioConfig(duration_s=3.0)
-TC = tune.TuneConfig(episodes=4, iterations=4, train_duration_s=3.0, eval_duration_s=3.0, val_episodes=4,
-                     test_episodes=8, calibration_episodes=16, eval_chunk=8, baseline_episodes=2, cma_popsize=4,
-                     val_every=2, checkpoint_every=1, remat_ticks=100, compare_episodes=8,
-                     compare_delay_steps=(0, 6), baselines=(), compare_alpha_models=False, temp_start=0.1,
-                     temp_end=0.05, alpha_model="constant", tuned=config.PAPER_TUNABLE)
+TC = dataclasses.replace(tune.SMOKE, iterations=4, val_episodes=4, test_episodes=8, eval_chunk=8, compare_episodes=8,
+                         compare_delay_steps=(0, 6), baselines=(), temp_start=0.1, temp_end=0.05,
+                         tuned=config.PAPER_TUNABLE)
 
 
 @pytest.fixture(scope="module")

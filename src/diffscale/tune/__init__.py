@@ -56,7 +56,7 @@ the shipped method, ``tuned_params.json``) and :mod:`.job` (:func:`run`).
 from .calibration import (CAL_MIN_EPISODES, CALIBRATED_NOTE, NOISE_BIAS_MAX, RHO_SPREAD_MIN, NoiseBias, calibrate_stage,
                           fit_delay_calibration)
 from .checkpoints import Stages
-from .config import PRESETS, SEED_MAX, TuneConfig, seeds
+from .config import PRESETS, SEED_MAX, SMOKE, TuneConfig, seeds
 from .evaluation import alpha_model_stage, test_law_stage, test_stage
 from .job import PhaseClock, run
 from .methods import cma_stage, gradient_stage, lr_schedule, paper_stage, random_stage
@@ -66,7 +66,7 @@ from .runner import Runner, _grad_fn, fixed_law_params
 from .space import (ALPHA_FACTOR_BOUNDS, ALPHA_TABLE_MARGIN, BOUNDS, THETA_START_IF_ZERO, Space, alpha_table,
                     calibrated_space, make_space)
 
-__all__ = ["ALPHA_FACTOR_BOUNDS", "ALPHA_TABLE_MARGIN", "BOUNDS", "CALIBRATED_NOTE", "CAL_MIN_EPISODES", "PRESETS",
+__all__ = ["ALPHA_FACTOR_BOUNDS", "ALPHA_TABLE_MARGIN", "BOUNDS", "CALIBRATED_NOTE", "CAL_MIN_EPISODES", "PRESETS", "SMOKE",
            "SEED_MAX", "SHIP_RULES", "THETA_START_IF_ZERO", "ObjectiveWeights", "PhaseClock", "Runner", "Space",
            "Stages", "TuneConfig", "alpha_model_stage", "alpha_table", "band_summary", "calibrate_stage",
            "NOISE_BIAS_MAX", "NoiseBias", "RHO_SPREAD_MIN", "calibrated_space", "cma_stage", "fit_delay_calibration", "fixed_law_params", "gradient_stage",

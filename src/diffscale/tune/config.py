@@ -89,6 +89,13 @@ PRESETS = {
                       remat_ticks=300),
 }
 
+# seconds, every phase but the baselines' comparison table: checks that a job runs end to end (benchmark --quick, the
+# multi-process test), never a measurement
+SMOKE = TuneConfig(episodes=4, iterations=2, train_duration_s=3.0, eval_duration_s=3.0, val_episodes=8, test_episodes=16,
+                   calibration_episodes=16, eval_chunk=16, baseline_episodes=2, cma_popsize=4, val_every=2,
+                   checkpoint_every=1, remat_ticks=100, baselines=("paper", "random", "cma"),
+                   compare_alpha_models=False, alpha_model="constant")
+
 
 def seeds(seed: int) -> dict:
     """Disjoint episode streams of one run."""
