@@ -66,11 +66,13 @@ def parse_args(argv):
     p.add_argument("--ship", choices=("best_validation", "gradient"),
                    help="which tuned law tuned_params.json carries: the lowest validation objective among "
                         "gradient, random search and CMA-ES (default: best_validation), or always the gradient")
-    p.add_argument("--detector", choices=("paper", "floor", "rms"), default="paper",
+    p.add_argument("--detector", choices=("paper", "floor", "rms", "covariance"), default="paper",
                    help="paper: the thesis' detector, mean |u| (noise_floor_gain 0; on the envelope it ties the floor "
                         "detector once calibrated, docs/detector); floor: mean |u| less the VO noise floor "
                         "measured at K0 (noise_floor_gain tuned); rms: RMS of u less the measured noise power "
-                        "(law.detector 'rms', noise_floor_gain tuned)")
+                        "(law.detector 'rms', noise_floor_gain tuned); covariance: the command's delayed covariance "
+                        "at half the critical period π m / (α T_s) (law.detector 'covariance', de Croon 2016; "
+                        "no noise floor)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.add_argument("--jax-cache", default=os.environ.get("DIFFSCALE_JAX_CACHE", "~/.cache/diffscale/jax"),
                    help="persistent XLA compilation cache ('' disables)")
@@ -111,10 +113,11 @@ def main(argv=None) -> int:
                                    ("alpha_model", a.alpha_model), ("surrogate_mode", a.mode),
                                    ("ship", a.ship)) if v is not None}
         over["seed"] = a.seed
-        over["tuned"] = config.PAPER_TUNABLE if a.detector == "paper" else config.TUNABLE
-        if a.detector == "paper" and base.noise_floor_gain != 0:
+        no_floor = a.detector in ("paper", "covariance")     # the covariance needs no noise floor
+        over["tuned"] = config.PAPER_TUNABLE if no_floor else config.TUNABLE
+        if no_floor and base.noise_floor_gain != 0:
             base = dataclasses.replace(base, noise_floor_gain=0.0)
-        base = dataclasses.replace(base, detector="rms" if a.detector == "rms" else "mean_abs")
+        base = dataclasses.replace(base, detector=a.detector if a.detector in ("rms", "covariance") else "mean_abs")
         if a.no_compare_alpha:
             over["compare_alpha_models"] = False
         tc = dataclasses.replace(tune.PRESETS[a.preset], **over)

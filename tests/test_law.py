@@ -113,13 +113,62 @@ def test_rms_detector_removes_the_noise_power_the_mean_abs_detector_cannot():
         p, st, s = make(mass=m, detector=det, window_samples=W, noise_floor_gain=1.0)
         # the floor as the law measures it at K = 1: ν̂ = E|n| of the command noise (fl_sum / fl_n / √2)
         s = s._replace(k=1.0, fl_sum=np.sqrt(2) * sigma * np.sqrt(2 / np.pi) * 1000.0, fl_n=1000.0)
-        d = L.detector_value(p, st, s, np.sum(L.detector_sample(st, u, np)), np)
+        d = L.detector_value(p, st, s, np.sum(L.detector_sample(p, st, s, u, np)), np)
         if det == "rms":
             assert d * m == pytest.approx(expect, rel=0.05)
         else:
             assert d * m < 0.6 * expect            # the paper's floor subtraction loses most of the sine
     with pytest.raises(Exception, match="law.detector = 'power'"):
         LawConfig(detector="power")
+
+
+def _detector_after(u, **kw):
+    """The hard law's D after one sub-window of commands ``u`` (K = k0 = 1 held: no detection, no window end),
+    stepped through ``estimator_step`` so that the covariance detector's delay line runs as in flight."""
+    W = len(u)
+    p, st, s = make(mass=1.0, k0=1.0, d_thr=1e9, window_samples=W, n_windows=2, **kw)
+    for v in u:
+        s, _ = L.estimator_step(p, st, s, _meas(vz=-v), np)        # u = K (−v_z) = v at K = 1
+    return float(s.d), p, st
+
+
+def test_covariance_detector_reads_the_critical_oscillation_and_not_broadband_noise():
+    """``covariance``: −u(t)·u(t − L) at the critical half period L. White noise alone reads far below its RMS
+    (only the sampling spread of the products is left); a sine at the critical period reads its RMS A/√2 with or
+    without the noise; the RMS detector (no floor) reads the noise power as well."""
+    rng = np.random.default_rng(3)
+    W, A, sigma, alpha = 2000, 1.0, 1.0, 8.0
+    lag = int(L.covariance_lag(L.LawParams(1.0, 0.1, alpha, 1.0, 0.1), make(mass=1.0)[1], np))
+    assert lag == round(np.pi / (alpha * DT)) == 39
+    noise = sigma * rng.standard_normal(W)
+    sine = A * np.sin(np.pi * np.arange(W) / lag)                  # period 2 L
+    d_noise, *_ = _detector_after(noise, detector="covariance", alpha=alpha)
+    d_rms, *_ = _detector_after(noise, detector="rms", alpha=alpha)
+    d_sine, *_ = _detector_after(sine + noise, detector="covariance", alpha=alpha)
+    assert d_rms == pytest.approx(sigma, rel=0.05)
+    assert d_noise < 0.25 * sigma
+    assert d_sine == pytest.approx(A / np.sqrt(2), rel=0.1)
+
+
+def test_covariance_lag_is_the_theory_critical_half_period():
+    """For a pure delay of N ticks the critical pole sits at angle π/(2N + 1) (its half period 2N + 1 ticks):
+    the lag from the fixed-gain α = K_cr/λ of the theory is that, in thrust and velocity mode (m = 1)."""
+    from diffscale import theory
+    for n in (1, 2, 5, 8):
+        p, st, _ = make(mass=0.42, detector="covariance")
+        a = theory.critical_gain(1.0, mass_kg=0.42, ts_s=DT, delay_steps=n)
+        assert int(L.covariance_lag(p._replace(alpha=a), st, np)) == 2 * n + 1
+    p, st, _ = make(control="velocity", detector="covariance")
+    assert int(L.covariance_lag(p._replace(alpha=1e-3), st, np)) == L.HIST_TICKS      # clipped to the history
+
+
+def test_covariance_detector_ignores_the_previous_windows_commands():
+    """Products reach back L ticks only inside the current main window: at a window's start the delay line holds
+    the previous gain's commands, which never enter D."""
+    p, st, s = make(mass=1.0, k0=1.0, detector="covariance", alpha=0.5, window_samples=200, n_windows=1)
+    s = s._replace(hist=np.full(L.HIST_TICKS, 5.0))       # a large oscillation before the window
+    s2, _ = L.estimator_step(p, st, s, _meas(vz=-1.0), np)
+    assert L.detector_sample(p, st, s, 1.0, np) == 0.0 and s2.hist[0] == 1.0 and s2.hist[1] == 5.0
 
 
 def test_lost_vo_commands_hover_not_the_held_sample():

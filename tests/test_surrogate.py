@@ -39,11 +39,11 @@ def _run(impl, v, temp=None, static=STATIC, lp=LP):
     (0.5, 0.0, 0.0, L.MEAN_ABS, L.DECREASE), (0.0, 0.0, 0.0, L.MEAN_ABS, L.DECREASE),
     (0.5, 1.5, 0.0, L.MEAN_ABS, L.DECREASE), (0.0, 0.0, 2.0, L.MEAN_ABS, L.DECREASE),
     (0.0, 1.0, 0.0, L.RMS, L.DECREASE), (0.0, 0.0, 0.0, L.MEAN_ABS, L.FALLBACK),
-    (0.5, 1.0, 2.0, L.MEAN_ABS, L.FALLBACK)])
+    (0.5, 1.0, 2.0, L.MEAN_ABS, L.FALLBACK), (0.0, 0.0, 0.0, L.COVARIANCE, L.DECREASE)])
 def test_limit_reproduces_hard_law_open_loop(name, mode, temp, rtol, k_up_weight, kappa, boost, det, step2):
     """Also with the noise-floor detector (κ > 0), measured the same way in both laws, with the faster
-    decrease while D is above the threshold (fall_boost > 0), with the RMS detector and with step 2's fall
-    back to the last gain without detection and the slow rise to the next detection (step2 "fallback")."""
+    decrease while D is above the threshold (fall_boost > 0), with the RMS and covariance detectors and with step
+    2's fall back to the last gain without detection and the slow rise to the next detection (step2 "fallback")."""
     v = _sequences()[name]
     static = STATIC._replace(k_up_weight=k_up_weight, fall_boost=boost, detector=det, step2=step2)
     lp = LP._replace(noise_floor_gain=jnp.float32(kappa))

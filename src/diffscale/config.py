@@ -474,8 +474,9 @@ class LawConfig:
             raise ConfigError(f"{w}.k0 = {self.k0!r}: must not exceed k_max ({self.k_max})")
 
 
-#: ``LawConfig.detector``: the paper's mean |u| (eq. 25), or the RMS of u with the VO noise power removed
-DETECTORS = ("mean_abs", "rms")
+#: ``LawConfig.detector``: the paper's mean |u| (eq. 25), the RMS of u with the VO noise power removed, or the
+#: delayed covariance of u at half the critical period (de Croon 2016; :func:`diffscale.law.detector_value`)
+DETECTORS = ("mean_abs", "rms", "covariance")
 #: ``LawConfig.step2``: the paper's slow decrease from the detected gain, or the fall back to the last gain without
 #: detection and a slow rise to the next detection (velocity mode: the loop's oscillation must stay small, see
 #: docs/sitl/velocity_mode.md)

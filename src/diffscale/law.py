@@ -39,7 +39,9 @@ from .config import LawConfig
 
 RISING, FALLING, DONE, FAILED = 0, 1, 2, 3
 THRUST, VELOCITY = 0, 1
-MEAN_ABS, RMS = 0, 1                    # LawStatic.detector (LawConfig.detector "mean_abs" / "rms")
+MEAN_ABS, RMS, COVARIANCE = 0, 1, 2     # LawStatic.detector (LawConfig.detector "mean_abs" / "rms" / "covariance")
+DETECTOR_CODES = {"mean_abs": MEAN_ABS, "rms": RMS, "covariance": COVARIANCE}
+HIST_TICKS = 64                         # the covariance detector's command history: its longest lag, ticks
 DECREASE, FALLBACK = 0, 1               # LawStatic.step2 (LawConfig.step2 "decrease" / "fallback")
 RMS_PER_MEAN_ABS = float(np.sqrt(np.pi / 2))   # RMS / mean |n| of Gaussian noise
 
@@ -68,7 +70,7 @@ class LawStatic(NamedTuple):
     max_step_ratio: float
     k_up_weight: float            # K_cr = w k_up + (1 - w) k_down
     fall_boost: float             # step 2 decreases faster while D > D_thr (fall_speedup); 0 = the paper
-    detector: int                 # MEAN_ABS (the paper) or RMS (detector_value)
+    detector: int                 # MEAN_ABS (the paper), RMS or COVARIANCE (detector_value)
     step2: int                    # DECREASE (the paper) or FALLBACK (detector_update)
     k_max: float
     timeout_s: float
@@ -104,6 +106,8 @@ class LawState(NamedTuple):
     # step2 "fallback"
     k_last: object       # gain of the last main window that ended without detection (K0 / (1 + max_step_ratio) at first)
     creep: object        # 0: settling at the fall-back gain; 1: rising slowly to the next detection (int)
+    # detector "covariance"
+    hist: object         # [HIST_TICKS] the command u of the last valid ticks, newest first
 
 
 class Measurement(NamedTuple):
@@ -138,7 +142,7 @@ def static_from_config(cfg: LawConfig, *, control: str, dt_s: float, mass_kg: fl
         window_samples=int(cfg.window_samples), n_windows=int(cfg.n_windows),
         n_windows_stable=int(cfg.n_windows_stable), max_step_ratio=float(cfg.max_step_ratio),
         k_up_weight=float(cfg.k_up_weight), fall_boost=float(cfg.fall_boost),
-        detector=RMS if cfg.detector == "rms" else MEAN_ABS,
+        detector=DETECTOR_CODES[cfg.detector],
         step2=FALLBACK if cfg.step2 == "fallback" else DECREASE,
         k_max=float(cfg.k_max), timeout_s=float(cfg.timeout_s), u_max=float(u_max),
         a_xy_max=float(9.81 * np.tan(max_tilt_rad)), xy_kp=float(cfg.xy_kp_per_s2),
@@ -192,7 +196,8 @@ def init(params: LawParams, static: LawStatic, xp=np, *, pos0=None) -> LawState:
         scale_est=params.k0 / params.alpha + zero, t_s=zero, t_est_s=zero + np.inf, n_adapt=xp.asarray(0),
         z_ref=pos0[2] + zero, z_hold=zero, xy_ref=pos0[:2] + zero,
         e_prev=zero, fl_sum=zero, fl_n=zero, fl_ticks=xp.asarray(0),
-        k_last=params.k0 / (1.0 + static.max_step_ratio) + zero, creep=xp.asarray(0))
+        k_last=params.k0 / (1.0 + static.max_step_ratio) + zero, creep=xp.asarray(0),
+        hist=xp.zeros(HIST_TICKS) + zero)
 
 
 def detector_input(static: LawStatic, state, meas: Measurement):
@@ -214,25 +219,55 @@ def floor_update(static: LawStatic, state, e, xp=np):
         fl_n=state.fl_n + xp.where(add, 1.0, 0.0), fl_ticks=state.fl_ticks + xp.where(calibrating, 1, 0))
 
 
-def detector_sample(static: LawStatic, u, xp=np, abs_fn=None):
-    """What one tick adds to the detector's window: ``|u|`` (the paper) or ``u²`` (``rms``); ``abs_fn`` replaces
-    ``|u|`` (the surrogate's smooth absolute value; ``u²`` is smooth already)."""
+def covariance_lag(params: LawParams, static: LawStatic, xp=np):
+    """The covariance detector's lag, ticks: half the period of the loop's critical oscillation, ``π m / (α T_s)``
+    (``m`` = 1 in velocity mode), clipped to 1 … :data:`HIST_TICKS`. At the boundary the loop gain is 1 at the
+    critical frequency: ``K_cr / (λ m) · |H(jω_c)| = ω_c`` (thrust mode: ``u = K e`` on ``m v̇ = u``; ``H`` the
+    delays and lags, ``|H| ≤ 1``), so ``ω_c ≈ α / m`` (exact for a pure delay of N ticks: ``2N + 1`` ticks, the
+    theory's pole angle). Within ±25 % of the true half period the oscillation's covariance keeps ≥ 70 % of its
+    magnitude."""
+    m = static.mass_kg if static.control == THRUST else 1.0
+    lag = xp.round(np.pi * m / (xp.maximum(params.alpha, 1e-6) * static.dt_s))
+    return xp.clip(lag, 1, HIST_TICKS).astype(int)
+
+
+def detector_sample(params: LawParams, static: LawStatic, state, u, xp=np, abs_fn=None):
+    """What one tick adds to the detector's window: ``|u|`` (the paper), ``u²`` (``rms``) or ``−u(t) u(t − L)``
+    (``covariance``, L = :func:`covariance_lag`; 0 while ``u(t − L)`` is not in the current main window, so a gain
+    change is never judged on the previous gain's response); ``abs_fn`` replaces ``|u|`` (the surrogate's smooth
+    absolute value; the others are smooth already)."""
     if static.detector == RMS:
         return u * u
+    if static.detector == COVARIANCE:
+        lag = covariance_lag(params, static, xp)
+        return xp.where(state.count >= lag, -u * state.hist[lag - 1], 0.0 * u)
     return xp.abs(u) if abs_fn is None else abs_fn(u)
 
 
+def push_history(state, u, xp=np):
+    """``hist`` with this tick's command in front (the covariance detector's delay line)."""
+    return xp.concatenate([xp.reshape(u, (1,)) + 0.0 * state.hist[:1], state.hist[:-1]])
+
+
 def detector_value(params: LawParams, static: LawStatic, state, window_sum, xp=np):
-    """``D`` of the current sub-window from the sum of its samples (:func:`detector_sample`).
+    """``D`` of the current sub-window from the sum of its samples (:func:`detector_sample`); ``state`` is the
+    state before this tick's sample.
 
     ``mean_abs`` (eq. 25, with the floor of :func:`noise_floor` subtracted): ``Σ|u| / (m W) − floor``.
     ``rms``: ``√(Σu² / W − (m floor √(π/2))²) / m``. Noise and oscillation add in power, not in mean
     |u|: with noise of RMS σ on the command, ``E|s + n|`` grows only as ``s² / 2σ`` for a small oscillation
     ``s`` (the detection comes late and noise decides when), while ``E(s + n)² = s² + σ²``, so removing the
     measured noise power leaves the oscillation's RMS (``√(π/2)`` turns the floor's mean |n| into the RMS
-    of Gaussian noise)."""
+    of Gaussian noise).
+    ``covariance``: ``√(max(−Σ u(t) u(t − L) / n, 0)) / m`` over the ``n`` products of the sub-window (de Croon
+    2016's delayed covariance, Paparazzi's ``cov_method`` 1, at the critical half period L): an oscillation
+    ``A sin ωt`` at ``ω L = π`` gives ``A / √2`` (its RMS, as ``rms``), while VO noise that is uncorrelated over
+    L ticks gives 0 on average, so broadband noise moves D only by its sampling spread, not by its power."""
     W = static.window_samples
     m = static.mass_kg if static.control == THRUST else 1.0
+    if static.detector == COVARIANCE:
+        n = xp.clip(state.count + 1 - covariance_lag(params, static, xp), 1, W)
+        return xp.sqrt(xp.maximum(window_sum / n, 1e-12)) / m
     floor = noise_floor(params, static, state, xp)
     if static.detector == RMS:
         sigma_u = m * floor * RMS_PER_MEAN_ABS
@@ -330,7 +365,7 @@ def next_phase(phase, ev: WindowEvents, xp=np):
 
 
 def detector_update(params: LawParams, static: LawStatic, state: LawState, u_abs, xp=np) -> LawState:
-    """Feed this tick's sample ``u_abs`` (:func:`detector_sample`: ``|u|``, or ``u²`` for ``rms``) into the
+    """Feed this tick's sample ``u_abs`` (:func:`detector_sample`: ``|u|``, ``u²`` for ``rms``) into the
     detector and the two-step adaptive law (eqs. 25–30)."""
     dt = static.dt_s
     active = state.phase < DONE
@@ -379,15 +414,17 @@ def estimator_step(params: LawParams, static: LawStatic, state: LawState, meas: 
 
     ``update(params, static, state, u_z, xp) -> state`` replaces the hard detector/law update (the
     differentiable surrogate passes its smooth one); the state may be any NamedTuple with this
-    module's fields. Default: :func:`detector_update` on ``|u_z|``.
+    module's fields. Default: :func:`detector_update` on ``|u_z|``. The command history (``hist``, the
+    covariance detector's delay line) advances on valid ticks, after the update.
     """
     u_z, a_xy = command(params, static, state, meas, xp)
     was_active = state.phase < DONE
     measured = floor_update(static, state, detector_input(static, state, meas), xp)
     if update is None:
-        new = detector_update(params, static, measured, detector_sample(static, u_z, xp), xp)
+        new = detector_update(params, static, measured, detector_sample(params, static, measured, u_z, xp), xp)
     else:
         new = update(params, static, measured, u_z, xp)
+    new = new._replace(hist=push_history(state, u_z, xp))
     # VO not tracking: the detector skips the tick (only the clock runs on)
     skipped = state._replace(t_s=new.t_s, phase=xp.where(new.phase == FAILED, FAILED, state.phase),
                              scale_est=new.scale_est)

@@ -79,6 +79,7 @@ class SurrogateState(NamedTuple):
     creep: object        # skeleton: 0 settling, 1 rising slowly to the next detection
     w_creep: object      # soft weight of the slow rise (step2 "fallback"; 0 otherwise)
     w_creep0: object     # w_creep at the start of the current window
+    hist: object         # detector "covariance" (law.LawState): the command's delay line
 
     @property
     def k_up(self):
@@ -152,7 +153,7 @@ class SurrogateLaw:
             w_rise=one, w_fall=zero, w_done=zero, w_rise0=one, kup_num=zero, kup_den=zero,
             kdn_num=zero, kdn_den=zero, t_num=zero, temp=zero + self.temperature,
             e_prev=h.e_prev, fl_sum=h.fl_sum, fl_n=h.fl_n, fl_ticks=h.fl_ticks,
-            k_last=h.k_last, creep=h.creep, w_creep=zero, w_creep0=zero)
+            k_last=h.k_last, creep=h.creep, w_creep=zero, w_creep0=zero, hist=h.hist)
 
     def detector_update(self, params: LawParams, static: LawStatic, s: SurrogateState, u_abs,
                         xp) -> SurrogateState:
@@ -242,7 +243,7 @@ class SurrogateLaw:
         def update(params, static, state, u_z, xp):
             m = static.mass_kg if static.control == THRUST else 1.0
             eps = state.temp * ABS_FRAC * m * params.d_thr
-            sample = L.detector_sample(static, u_z, xp, abs_fn=lambda u: self.soft_abs(u, eps, xp))
+            sample = L.detector_sample(params, static, state, u_z, xp, abs_fn=lambda u: self.soft_abs(u, eps, xp))
             return self.detector_update(params, static, state, sample, xp)
         return L.estimator_step(params, static, state, meas, xp, update=update)
 

@@ -170,7 +170,7 @@ def test_step2_fallback_round_trips_and_older_artifacts_keep_the_decrease(tmp_pa
 
 
 def test_rms_detector_round_trips_and_a_bad_name_is_refused(tmp_path):
-    """``detector`` is a name, not a number: an RMS law freezes and flies with the RMS detector; an artifact
+    """``detector`` is a name, not a number: an RMS (covariance) law freezes and flies with its detector; an artifact
     without the key (frozen before it existed) keeps the paper's mean |u|; an unknown name is refused."""
     from deploy.runtime import law_static
     from diffscale import law as L
@@ -178,6 +178,7 @@ def test_rms_detector_round_trips_and_a_bad_name_is_refused(tmp_path):
     assert "detector" not in json.loads((ROOT / "deploy" / "estimator_sitl_handset.json").read_text())["law"]
     assert old.law.detector == "mean_abs" and law_static(old).detector == L.MEAN_ABS
     _law_choice_round_trips(tmp_path, old, "detector", "rms", L.RMS, "power")
+    _law_choice_round_trips(tmp_path, old, "detector", "covariance", L.COVARIANCE, "power")
 
 
 def _law_choice_round_trips(tmp_path, old, key: str, value: str, static_value: int, bad: str):
