@@ -90,6 +90,11 @@ class AttitudePrior:
         R_p = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
         return R_p, np.radians(self.sigma_deg) / np.sqrt(len(self._window) + 1)
 
+    def rotate_map(self, G: np.ndarray):
+        """The map was turned by the world rotation ``G`` (``R <- R G^T``): so are the window's rotations."""
+        self._window = deque(((R_j @ G.T, A_j) for R_j, A_j in self._window), maxlen=self._window.maxlen)
+        self._last_r = None
+
     def observe(self, R_vis: np.ndarray, R_att: np.ndarray):
         """Record a tracked frame: its vision-only (PnP) rotation and its attitude rotation."""
         self._residual(rotvec(R_vis @ R_att.T))
@@ -111,3 +116,48 @@ class AttitudePrior:
             self._diffs.extend((r - self._last_r).tolist())
             self._measured = None
         self._last_r = r
+
+
+
+class FrameAlignment:
+    """The rotation between a new map's frame and the attitudes' frame, measured once and removed.
+
+    A map's frame is its first keyframe's camera, and the attitude prior is expressed in it through
+    that one frame's attitude (``R_a = R_att,ref^T R_att``), so the prior of every later frame is
+    off by the reference attitude's own noise (1 deg RMS for a 1-deg attitude): a constant
+    rotation of the whole map against the attitudes, ``E = R^T R_a`` (world coordinates: the same
+    for every pose, whatever the camera does). Images cannot see it; the per-frame fusion
+    (:func:`vo.pose.fuse_attitude`) fights it for the life of the map, a bias of ~3 sigma of its
+    windowed prior on every frame. The mean of ``E_k`` over the last ``frames`` tracked frames
+    (chordal mean, noise ``sigma / sqrt(frames)``) estimates it; the map is turned by its inverse
+    as a rigid body once (:meth:`vo.odometry.MonocularVO._align_map`), which changes no
+    reprojection error. Only once per map: re-aligning at every keyframe (30-frame mean) chases
+    the tracker's own rotation drift and made the scale drift 4x worse on hand-held footage
+    (docs/history.md, issue 14, session 9).
+    """
+
+    def __init__(self, frames: int = 10):
+        self._E = deque(maxlen=max(int(frames), 1))
+        self.done = False
+
+    def reset(self):
+        """A new map: measure again."""
+        self._E.clear()
+        self.done = False
+
+    def observe(self, R: np.ndarray, R_att: np.ndarray):
+        """Record a tracked frame: its pose rotation and its attitude (both world-to-camera of the map)."""
+        if not self.done:
+            self._E.append(np.asarray(R, float).T @ np.asarray(R_att, float))
+
+    def correction(self):
+        """World rotation ``G`` that turns the map onto the attitudes (``R <- R G^T``, ``X <- G X``);
+        None until ``frames`` frames are recorded, and after it was applied."""
+        if self.done or len(self._E) < self._E.maxlen:
+            return None
+        U, _, Vt = np.linalg.svd(np.sum(self._E, axis=0))
+        return (U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt).T
+
+    def applied(self):
+        self.done = True
+        self._E.clear()

@@ -88,6 +88,11 @@ class VOConfig:
         attitude_window_frames: the prior of a frame averages the attitudes of this many recent
             tracked frames (carried to it by the tracked relative rotation), so its 1-sigma is
             ``attitude_sigma / sqrt(n)`` (1 = this frame's attitude only).
+        attitude_align_frames: once per map, at the first keyframe after this many tracked frames,
+            the map is turned as a rigid body by the mean rotation between its poses and their
+            attitudes over those frames (the reference keyframe's attitude noise, which otherwise
+            biases the prior for the life of the map; :class:`vo.attitude.FrameAlignment`); 0 = off.
+            Not used with an exact attitude.
     Velocity (see :mod:`vo.velocity`)
         velocity_process_accel: white-acceleration spectral density of the constant-velocity
             Kalman filter (VO units / s^2, 1-sigma per sqrt(Hz)).
@@ -130,6 +135,7 @@ class VOConfig:
     attitude_exact_below_deg: float = 0.05
     attitude_window_frames: int = 8
     init_attitude_check_max_s: float = 1.0
+    attitude_align_frames: int = 10
     lost_reinit: bool = True
     velocity_process_accel: float = 10.0
     velocity_meas_sigma: float = 0.002
@@ -148,7 +154,7 @@ class VOConfig:
                 raise ValueError(f"VOConfig.{key}={v!r}: expected a positive number")
         nonneg = ["klt_fb_max_px", "init_patience_s", "init_min_parallax_deg", "init_min_parallax_px", "ba_window_keyframes", "klt_levels", "reacquire_keyframes",
                   "klt_rescue_levels", "reloc_timeout_s", "attitude_exact_below_deg",
-                  "init_attitude_check_max_s"]
+                  "init_attitude_check_max_s", "attitude_align_frames"]
         for key in nonneg:
             v = getattr(self, key)
             if not isinstance(v, (int, float)) or not np.isfinite(v) or v < 0:

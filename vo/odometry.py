@@ -15,7 +15,9 @@ Pipeline per frame (:meth:`MonocularVO.process`):
 4. tracking: PnP (Levenberg-Marquardt from the prediction, PnP-RANSAC fallback) against the map
    (:mod:`vo.pose`); with attitude given, the pose is fused with it (:mod:`vo.attitude`): an
    attitude measured to be exact (a simulator's) gives the rotation and only the translation is
-   solved, a real one is a rotation prior of ``attitude_sigma_deg`` averaged over recent frames.
+   solved, a real one is a rotation prior of ``attitude_sigma_deg`` averaged over recent frames;
+   once per map the map is turned as a rigid body onto the attitudes' frame (the reference
+   keyframe's attitude error, :class:`vo.attitude.FrameAlignment`);
    Over a distant plane, or a camera orbiting an object, PnP alone splits the image motion
    between rotation and translation with a bias that scales the translation (5-15 % vertical
    scale error in hover, tens of percent of scale drift on hand-held footage);
@@ -55,7 +57,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from vo.attitude import AttitudePrior
+from vo.attitude import AttitudePrior, FrameAlignment
 from vo.camera import PinholeCamera
 from vo.config import VOConfig
 from vo.frontend import build_pyramid, detect_corners, normalize_exposure, to_gray, track_klt
@@ -169,6 +171,7 @@ class MonocularVO:
         self._rot_pred = RotationPredictor()
         self._att = AttitudePrior(self.cfg.attitude_window_frames, self.cfg.attitude_sigma_deg,
                                   self.cfg.attitude_exact_below_deg)
+        self._align = FrameAlignment(max(self.cfg.attitude_align_frames, 1))
         self._prev_R_att = None
         self._body_rate = None
         self._first_attitude_s = None
@@ -196,6 +199,7 @@ class MonocularVO:
         self._lost_since_s = None
         self._kf_live_tracks = 0
         self._att.reset()
+        self._align.reset()
         self._kfdb.clear()
 
     def rescale_map(self, factor: float):
@@ -513,6 +517,8 @@ class MonocularVO:
             self._rot_pred.score(R, R_cv, R_att_pred)
         if R_a is not None:
             R, t, inl = fuse_attitude(self.K, X, px, R, t, inl, R_a, self._att, c.pnp_reproj_px)
+            if c.attitude_align_frames > 0 and not self._att.is_exact():
+                self._align.observe(R, R_a)   # the map frame's offset against the attitudes
         err = self._reproj_err(R, t, X[inl], px[inl])
         rms = float(np.sqrt(np.mean(err ** 2)))
         keep = np.ones(len(self._trk_px), bool)
@@ -525,8 +531,34 @@ class MonocularVO:
         if self._need_keyframe(R, t):
             self._insert_keyframe(gray, pyr, t_s, R, t)
             events.append("keyframe")
+            if R_a is not None and c.attitude_align_frames > 0 and not self._att.is_exact():
+                self._align_map()
         self._vel.update(self._R_out_c0 @ (-self._pose[0].T @ self._pose[1]), t_s)
         return rms
+
+    def _align_map(self):
+        """Turn the map, its keyframes and the current poses as a rigid body about the current camera
+        centre onto the attitudes' frame, once per map (:class:`vo.attitude.FrameAlignment`): no
+        reprojection error changes, the reported position stays where it is."""
+        G = self._align.correction()
+        if G is None:
+            return
+        R, t = self._pose
+        C = -R.T @ t
+        g = C - G @ C
+
+        def move(pose):
+            if pose is None:
+                return None
+            R2 = pose[0] @ G.T
+            return R2, pose[1] - R2 @ g
+
+        self.map_X = self.map_X @ G.T + g
+        for kf in self.kfs:
+            kf.R_cw, kf.t_cw = move((kf.R_cw, kf.t_cw))
+        self._pose, self._pose_prev = move(self._pose), move(self._pose_prev)
+        self._att.rotate_map(G)
+        self._align.applied()
 
     def _rolling_shutter(self, X, px):
         """Map points and pixels of this frame as a global-shutter camera at the stamp would see them

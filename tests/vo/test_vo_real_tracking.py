@@ -116,9 +116,10 @@ def test_handheld_with_attitude_prior_one_map_and_ate(teddy, teddy_with_attitude
     assert np.median(ates) <= 0.03, ates
 
 
-@pytest.mark.xfail(strict=True, reason="issue 14 goal |drift| <= 5 % not reached on fr3_teddy with a 1-deg-noise attitude: "
-                                       "median |drift| 5.1 % over these 6 noise draws (+9.0 +2.6 +1.7 -7.7 +2.0 -27.8 %), "
-                                       "5.1 % over 12 (was 5.3 %); EuRoC MH_01: median 5.9 % over 6 (was 8 %)")
+@pytest.mark.xfail(strict=True, reason="issue 14 goal |drift| <= 5 % not reached on fr3_teddy with a 1-deg-noise attitude "
+                                       "over these 6 noise draws: median 5.3 % (+13.1 +19.2 +3.3 +7.3 +1.5 -2.0 %; before the "
+                                       "map-frame alignment 5.1 %); over 12 draws 3.1 % (was 5.1 %), over seeds 12-23 4.6 % "
+                                       "(was 9.1 %), see test_vo_frame_alignment.py")
 def test_handheld_with_attitude_prior_scale_drift(teddy, teddy_with_attitude):
     """Goal: |scale drift| <= 5 % with the attitude prior, in the median of the noise draws."""
     _, _, _, gp, _ = teddy
@@ -203,17 +204,16 @@ def test_vehicle_with_attitude_prior_one_map_and_ate(kitti_with_attitude):
     assert np.median(ates) <= 0.03, ates
 
 
-@pytest.mark.xfail(strict=True, reason="issue 14 goal (one map over >= 90 % of the frames) missed in 1 of 6 draws on "
-                                       "KITTI 07 with a 1-deg-noise attitude: seed 4 is lost at frame 76 and not "
-                                       "relocalized before the end (77 %); the other five 91-100 %")
 def test_vehicle_with_attitude_prior_one_map_covers_90_percent(kitti_with_attitude):
+    """Issue 14 goal: one map over >= 90 % of the frames in every draw. (Missed in 1 of these 6 before
+    the map-frame alignment, vo.attitude.FrameAlignment; over 12 draws still missed in 1: 63 %.)"""
     _, runs = kitti_with_attitude
     assert all(_main_map(ok, mid).mean() >= 0.90 for ok, mid, _, _ in runs)
 
 
 @pytest.mark.xfail(strict=True, reason="issue 14 goal |drift| <= 5 % not reached on KITTI 07 (100 frames) with a "
-                                       "1-deg-noise attitude: median |drift| 16 % over 6 draws (-16.2 -12.8 -18.1 -10.2 -16.1 "
-                                       "-17.3 %); without attitude +5.8 %, and -15..+6 % from other start frames: the scale "
+                                       "1-deg-noise attitude: median |drift| 15 % over 6 draws (-15.2 -15.0 -25.2 -21.6 -3.4 "
+                                       "-12.0 %; 16 % before the map-frame alignment); without attitude +5.8 %, and -15..+6 % from other start frames: the scale "
                                        "of this VO on forward motion is not stable to small perturbations")
 def test_vehicle_with_attitude_prior_scale_drift(kitti_with_attitude):
     """Goal: |scale drift| <= 5 % with the attitude prior, in the median of the noise draws."""
