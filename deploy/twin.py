@@ -31,7 +31,8 @@ import numpy as np
 if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from diffscale.twin import CLAMPED, PROBE, clamped, growth_rate, kick_velocity, zero_crossing   # noqa: E402
+from diffscale.twin import (CLAMPED, GROWTH_BAND_HZ, PROBE, clamped, envelope_growth, growth_rate,  # noqa: E402
+                            kick_velocity, zero_crossing)
 
 log = logging.getLogger("deploy.twin")
 GAIN_GRID = tuple(float(x) for x in np.exp(np.linspace(np.log(0.8), np.log(1.25), 7)))
@@ -139,16 +140,48 @@ def _fly_probe(job: dict) -> dict:
     cols = read_log(logdir / "flight_log.csv")
     t, vz = np.asarray(cols["t_s"], float), np.asarray(cols["true_vz_mps"], float)
     uz = np.asarray(cols["cmd_u_z"], float)
-    growth = []
+    growth, scale_v, env = [], [], []
     for s0, kick, end, k in probe.segments:
         t_kick = flight.t_offboard + kick * art.dt_s
+        env.append(envelope_growth(t, vz, t_kick))
         try:
-            g = growth_rate(t, vz, t_kick)
+            g = growth_rate(t, vz, t_kick, freq_hz=GROWTH_BAND_HZ[job['control']])
             growth.append(CLAMPED if clamped(t, uz, t_kick, u_max) else g)
         except ValueError:
             growth.append(float("nan"))
-    return dict(job, growth=growth, scale_map=summ.get("scale_true"), ended_by=summ.get("ended_by"),
-                t_offboard=flight.t_offboard)
+        scale_v.append(vertical_scale(cols, t_kick, t_kick + PROBE.test_s))
+    return dict(job, growth=growth, growth_envelope=env, scale_map=summ.get("scale_true"), scale_vertical=scale_v,
+                ended_by=summ.get("ended_by"), t_offboard=flight.t_offboard)
+
+
+def vertical_scale(cols: dict, t0_s: float, t1_s: float) -> float:
+    """The VO's vertical scale during ``[t0_s, t1_s)`` (m per VO unit): the least-squares slope of the true
+    height at each new frame's capture time on the frame's VO height (NaN with < 20 frames or no motion).
+
+    A diagnostic beside ``λ_map`` (the 3-axis fit over the whole flight, dominated by the initialization's
+    sideways sway): at far walls the VO's map reads sub-millimetre vertical motion with a scale that is not
+    λ_map and changes during the flight (docs/sitl/velocity_mode.md, 2026-12-15 twin section)."""
+    f = lambda k: np.array([float(x) if x not in ("", None) else np.nan for x in cols[k]])   # noqa: E731
+    t, new, tc = f("t_s"), f("frame_new"), f("frame_t_s")
+    vo, zt = f("vo_z"), f("true_z_m")
+    m = (np.nan_to_num(new) > 0.5) & (t >= t0_s) & (t < t1_s) & np.isfinite(vo) & np.isfinite(tc)
+    if m.sum() < 20:
+        return float("nan")
+    x = vo[m] - vo[m].mean()
+    y = np.interp(tc[m], t, zt)
+    den = float(np.sum(x * x))
+    return float(np.sum(x * (y - y.mean())) / den) if den > 0 else float("nan")
+
+
+def _bracket_scale(gains, growth, scales) -> float:
+    """The geometric mean of :func:`vertical_scale` over the two probes around the first sign change (NaN if none)."""
+    k, g, sv = (np.asarray(a, float) for a in (gains, growth, scales))
+    o = np.argsort(k)
+    k, g, sv = k[o], g[o], sv[o]
+    for i in range(len(k) - 1):
+        if np.isfinite(g[i]) and not np.isnan(g[i + 1]) and g[i] <= 0 < g[i + 1]:
+            return float(np.sqrt(sv[i] * sv[i + 1]))
+    return float("nan")
 
 
 def study_scenario(args):
@@ -227,26 +260,36 @@ def main(argv=None) -> int:
         k_cr = zero_crossing(r["gains"], r["growth"])
         lam = r["scale_map"] or float("nan")
         ratio = k_cr / lam
+        lam_v = _bracket_scale(r["gains"], r["growth"], r["scale_vertical"])
         rows.append(dict(scale_requested=r["scale"], scale_map=lam, distance_m=r["distance_m"], k_cr_sitl=k_cr,
                          alpha_sitl=ratio, alpha_study=float(a_study), rel_diff=float(a_study / ratio - 1.0),
-                         gains=r["gains"], growth=r["growth"], ended_by=r["ended_by"]))
+                         scale_vertical=lam_v, alpha_sitl_vertical=k_cr / lam_v,
+                         rel_diff_vertical=float(a_study * lam_v / k_cr - 1.0),
+                         gains=r["gains"], growth=r["growth"], growth_envelope=r["growth_envelope"],
+                         scale_vertical_per_probe=r["scale_vertical"],
+                         ended_by=r["ended_by"]))
     diffs = np.array([abs(r["rel_diff"]) for r in rows])
-    summary = dict(max_abs_rel_diff=float(np.nanmax(diffs)) if np.isfinite(diffs).any() else None,
-                   median_abs_rel_diff=float(np.nanmedian(diffs)) if np.isfinite(diffs).any() else None,
-                   n_bracketed=int(np.isfinite(diffs).sum()), n_points=len(rows))
+    dv = np.array([abs(r["rel_diff_vertical"]) for r in rows])
+    fin = lambda a, fn: float(fn(a)) if np.isfinite(a).any() else None      # noqa: E731
+    summary = dict(max_abs_rel_diff=fin(diffs, np.nanmax), median_abs_rel_diff=fin(diffs, np.nanmedian),
+                   n_bracketed=int(np.isfinite(diffs).sum()), n_points=len(rows),
+                   max_abs_rel_diff_vertical=fin(dv, np.nanmax), median_abs_rel_diff_vertical=fin(dv, np.nanmedian))
     doc = dict(rows=rows, summary=summary, study_scenario=sc.to_dict(), delay_steps_study=n_delay,
                args=vars(args), probe=PROBE._asdict(), gain_grid=GAIN_GRID, git_rev=git_rev(),
                created=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), wall_s=time.time() - t0)
     atomic_write_json(out / "twin.json", _json_safe(doc))
-    md = ["| λ (map) | wall m | SITL K_cr/λ | study K_cr/λ | study − SITL |", "|---|---|---|---|---|"]
+    md = ["| λ (map) | wall m | SITL K_cr/λ | study K_cr/λ | study − SITL | VO vertical scale / λ_map | "
+          "SITL K_cr/λ_vertical | study − SITL (vertical) |", "|---|---|---|---|---|---|---|---|"]
     for r in rows:
         md.append(f"| {r['scale_map']:.3f} | {r['distance_m']:g} | {r['alpha_sitl']:.2f} | {r['alpha_study']:.2f} | "
-                  f"{100 * r['rel_diff']:+.1f} % |")
+                  f"{100 * r['rel_diff']:+.1f} % | {r['scale_vertical'] / r['scale_map']:.3f} | "
+                  f"{r['alpha_sitl_vertical']:.2f} | {100 * r['rel_diff_vertical']:+.1f} % |")
     atomic_write_text(out / "twin.md", "\n".join(md) + "\n")
     _plot(rows, out / "twin.png")
     print("\n".join(md))
     print(f"max |study/SITL - 1| = {summary['max_abs_rel_diff']}, median {summary['median_abs_rel_diff']} "
-          f"({summary['n_bracketed']}/{summary['n_points']} bracketed)")
+          f"({summary['n_bracketed']}/{summary['n_points']} bracketed); per the VO's vertical scale during the "
+          f"probes: max {summary['max_abs_rel_diff_vertical']}, median {summary['median_abs_rel_diff_vertical']}")
     return 0
 
 

@@ -68,3 +68,17 @@ def test_probe_recovers_theory_and_filter_lowers_it():
     np.testing.assert_allclose(got, want, rtol=0.02)
     filt = twin.critical_gain_ratio(dataclasses.replace(sc, vo_velocity="filter"), 1.5, delays, 4.0, vehicle=veh)
     assert np.all(filt < 0.97 * got), (filt, got)
+
+
+def test_velocity_mode_boundary_is_where_the_oscillation_starts_to_grow():
+    """Velocity mode (30 fps, 50 ms): the position loop oscillates at ~1.6 Hz at its boundary. The probe's
+    K_cr must be where the kicked oscillation's envelope turns from decaying to growing (a 2 Hz floor of the
+    fit's band read a decaying off-mode at every gain: K_cr came out 1.6x too high, where the kick reached
+    the clamp)."""
+    sc = ScenarioConfig(control="velocity", vo_rate_hz=30.0, delay_steps=(5, 5), vo_velocity="filter")
+    k_cr = float(twin.critical_gain_ratio(sc, 1.0, 5, 4.0))
+    env = twin.probe_growth(sc, np.array([0.85, 1.18]) * k_cr, 1.0, 5, 4.0, envelope=True)
+    assert env[0] < 0 < env[1], (k_cr, env)
+    # the fitted growth and the envelope agree in sign away from the boundary
+    g = twin.probe_growth(sc, np.array([0.85, 1.18]) * k_cr, 1.0, 5, 4.0)
+    assert g[0] < 0 < g[1], (k_cr, g)

@@ -34,6 +34,12 @@ PROBE = Probe()
 #: growth value of a probe whose command reached the clamp after the kick: a stable loop's kick response
 #: decays, so a clamp-limited oscillation (whose measured growth would read ~0) is an unstable gain
 CLAMPED = float("inf")
+#: the frequency band (Hz) of the boundary oscillation that :func:`growth_rate` reads, per control mode. Thrust
+#: mode's loop oscillates above 2 Hz at its K_cr; velocity mode's position loop (eq. 37: an integrator, the
+#: autopilot's velocity lag, the delay) at ~1.6 Hz (30 fps / 50 ms, lag 0.1 s): under a 2 Hz floor the fit
+#: read a decaying in-band mode at every gain and the boundary became where the kick reached the clamp, 1.6x
+#: the true K_cr in the study and 1.3-1.5x in the SITL (docs/sitl/velocity_mode.md, 2026-12-15 twin section)
+GROWTH_BAND_HZ = {"thrust": (2.0, 45.0), "velocity": (0.5, 45.0)}
 
 
 def clamped(t_s, u, t_kick_s: float, u_max: float, probe: Probe = PROBE):
@@ -79,6 +85,20 @@ def growth_rate(t_s: np.ndarray, vz: np.ndarray, t_kick_s: float, probe: Probe =
     return float(np.log(np.abs(roots[i])) / dt)
 
 
+def envelope_growth(t_s: np.ndarray, vz: np.ndarray, t_kick_s: float, probe: Probe = PROBE) -> float:
+    """A model-free check of :func:`growth_rate`: ``ln(rms_late / rms_early) / Δt`` of the vertical velocity over
+    the first and the last third of the fit window (1/s; positive = the oscillation grew). Cruder (noise,
+    several modes), but it cannot read a growing oscillation as a decaying one because its mode is off-band."""
+    t = np.asarray(t_s, float) - t_kick_s
+    vz = np.asarray(vz, float)
+    a, b = probe.fit_start_s, probe.test_s
+    third = (b - a) / 3.0
+    early = (t >= a) & (t < a + third) & np.isfinite(vz)
+    late = (t >= b - third) & (t < b) & np.isfinite(vz)
+    rms = lambda m: float(np.sqrt(np.mean((vz[m] - vz[m].mean()) ** 2)))          # noqa: E731
+    return float(np.log(rms(late) / rms(early)) / (2.0 * third))
+
+
 def kick_velocity(control: str, gain, scale, u_max: float, probe: Probe = PROBE):
     """Metric vertical velocity of a probe's kick: thrust mode ``|u| = K v / λ = kick_fraction · u_max``;
     velocity mode (position feedback) a tenth of ``kick_fraction · u_max`` m/s."""
@@ -114,8 +134,9 @@ def probe_scenario(scenario: ScenarioConfig, *, noise: bool) -> ScenarioConfig:
 
 
 def probe_growth(scenario: ScenarioConfig, gains, scales, delays, distances, *, noise: bool = False, seed: int = 0,
-                 vehicle: VehicleConfig | None = None) -> np.ndarray:
-    """Growth rates (1/s) of probes at fixed gains, batched in one MJX run (arrays broadcast together)."""
+                 vehicle: VehicleConfig | None = None, envelope: bool = False) -> np.ndarray:
+    """Growth rates (1/s) of probes at fixed gains, batched in one MJX run (arrays broadcast together);
+    ``envelope=True``: :func:`envelope_growth` instead (no clamp test), the check of the first."""
     import jax.numpy as jnp
 
     from . import law as L
@@ -145,7 +166,9 @@ def probe_growth(scenario: ScenarioConfig, gains, scales, delays, distances, *, 
     vz = np.asarray(tr["vz_mps"], float)                                # [n, ticks]
     t = np.arange(vz.shape[1]) * sc.ctrl_dt_s
     uz = np.asarray(tr["u_z"], float)
-    g = np.array([growth_rate(t, v, 0.0) for v in vz])
+    if envelope:
+        return np.array([envelope_growth(t, v, 0.0) for v in vz]).reshape(shape)
+    g = np.array([growth_rate(t, v, 0.0, freq_hz=GROWTH_BAND_HZ[sc.control]) for v in vz])
     g = np.where(clamped(t, uz, 0.0, env.ls.u_max), CLAMPED, g)
     return g.reshape(shape)
 

@@ -38,6 +38,23 @@ def test_sitl_boundary_matches_study(tmp_path):
     assert doc["git_rev"] and doc["study_scenario"]["vo_velocity"] == "filter"
 
 
+def test_sitl_velocity_boundary_matches_study(tmp_path):
+    """Velocity mode, realism off, a near wall (2.6 m): the fitted growth agrees in sign with the envelope of
+    the kicked oscillation at every probe that clearly grows or decays (a growth fit blind to the loop's 1.6 Hz
+    mode read -10/s while the oscillation grew 10x), and the boundary in units of the VO's vertical scale
+    during the probes is the study's within the issue's 3 %. Against λ_map (the whole flight's 3-axis scale)
+    it was +6..+8 % at 2.4 m (docs/sitl/velocity_mode.md)."""
+    rc = main(["--control", "velocity", "--scales", "2.2", "--distances", "2.6", "--sim-camera-fps", "30",
+               "--sim-camera-latency-ms", "50", "--sim-realism", "off", "--artifact",
+               "deploy/estimator_sitl_velocity.json", "--jobs", "1", "--seed", "5151", "--out", str(tmp_path)])
+    assert rc == 0
+    r = json.loads((tmp_path / "twin.json").read_text())["rows"][0]
+    for g, e in zip(r["growth"], r["growth_envelope"]):
+        if abs(e) > 0.3:
+            assert g == "clamped" and e > 0 or g * e > 0, r
+    assert abs(r["rel_diff_vertical"]) <= 0.03, r
+
+
 def test_bad_input_is_refused(tmp_path, capsys):
     assert main(["--scales", "0,1", "--out", str(tmp_path)]) == 2
     assert "--scales" in capsys.readouterr().err
