@@ -286,6 +286,25 @@ def test_cma_then_gradient_spends_the_same_budget_and_refines_cma_pick(tmp_path)
     assert params.read_tuned(tmp_path / "t" / "params_cma_gradient.json").method == "cma_gradient"
 
 
+def test_covariance_row_runs_cma_es_with_the_covariance_detector_on_the_same_episodes(tmp_path):
+    """``cma_covariance``: the comparison gets a CMA-ES row with the covariance detector, on its own environments
+    (the detector is LawStatic structure) but the same seeds and budget as the others; its tuned document flies that
+    detector, the others keep the run's; an unknown baseline is refused by name."""
+    tc = dataclasses.replace(TC, baselines=("paper", "cma", "cma_covariance"))
+    res = tune.run(SC, tc, tmp_path / "t", base=PAPER_LAW, progress=False, log=lambda s: None, report=False)
+    cc, cm = res["res"]["cma_covariance"], res["res"]["cma"]
+    assert cc["budget_episodes"] == cm["budget_episodes"]
+    summ = json.loads((tmp_path / "t" / "summary.json").read_text())["methods"]
+    assert {"cma", "cma_covariance", "gradient"} <= set(summ)
+    assert summ["cma_covariance"]["episodes"] == summ["cma"]["episodes"] == tc.test_episodes
+    assert params.read_tuned(tmp_path / "t" / "params_cma_covariance.json").law.detector == "covariance"
+    assert params.read_tuned(tmp_path / "t" / "params_cma.json").law.detector == "mean_abs"
+    # the two rows differ in the detector only: not the same test numbers
+    assert res["tests"]["cma_covariance"]["k_cr_est"].tolist() != res["tests"]["cma"]["k_cr_est"].tolist()
+    with pytest.raises(ValueError, match="'covar' is not one of"):
+        tune.TuneConfig(baselines=("paper", "covar"))
+
+
 def test_shipped_method_is_the_best_validated_one():
     from diffscale.tune import TuneConfig, select_method
     res = {"gradient": {"val": 0.124}, "random": {"val": 0.0125}, "cma": {"val": 0.0136}}

@@ -22,7 +22,10 @@ PARAM_UNITS = {"d_thr": "m/s²", "p_gain": "–", "alpha": "N·s/m", "alpha_fact
 METHOD_LABEL = {"paper": "paper defaults (D_thr 1.5, α regression)",
                 "paper_delay": "paper defaults + α(N) (alpha_factor by regression)", "random": "random search",
                 "cma": "CMA-ES", "gradient": "gradient (surrogate, optax)",
-                "cma_gradient": "CMA-ES → gradient (half the budget each)"}
+                "cma_gradient": "CMA-ES → gradient (half the budget each)",
+                "cma_covariance": "CMA-ES, covariance detector (de Croon 2016, at the critical half period)"}
+#: the comparison table's rows, the gradient last (its paired column compares every other row with it)
+TABLE_ORDER = ("paper", "paper_delay", "random", "cma", "cma_gradient", "cma_covariance", "gradient")
 
 
 def _png(fig, alt: str, caption: str = "") -> str:
@@ -163,7 +166,7 @@ def baseline_table(summaries: dict) -> str:
             "<th>gradient − this (paired, 95 % CI)</th><th>mean |err|</th>"
             "<th>p90 |err|</th><th>failure</th><th>median t_est (s)</th><th>J (test)</th><th>J (val)</th>"
             "<th>parameters</th></tr>"]
-    for k in ("paper", "paper_delay", "random", "cma", "cma_gradient", "gradient"):
+    for k in TABLE_ORDER:
         if k not in summaries:
             continue
         s = summaries[k]
@@ -191,7 +194,7 @@ def markdown_table(summaries: dict) -> str:
     lines = ["| method | training episodes | median abs err (95 % CI) | p90 abs err | failure | median t_est (s) "
              "| J (test) | gradient − this, median (95 % CI) |",
              "|---|---|---|---|---|---|---|---|"]
-    for k in ("paper", "paper_delay", "random", "cma", "cma_gradient", "gradient"):
+    for k in TABLE_ORDER:
         if k in summaries:
             s = summaries[k]
             lines.append(f"| {METHOD_LABEL[k]} | {s['budget_episodes']} | {_fmt(s['median_abs_scale_error'], True)} "

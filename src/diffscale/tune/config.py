@@ -42,7 +42,8 @@ class TuneConfig:
     cma_popsize: int = 8
     baseline_episodes: int = 12        # episodes per candidate for random search / CMA-ES
     rs_box: float = 1.4                # random search: θ0 ± rs_box (log units, ×/÷ 4)
-    baselines: tuple = ("paper", "random", "cma", "cma_gradient")   # cma_gradient: CMA-ES then the gradient
+    # cma_gradient: CMA-ES then the gradient; cma_covariance: CMA-ES with the covariance detector (its own environments)
+    baselines: tuple = ("paper", "random", "cma", "cma_gradient", "cma_covariance")
     compare_alpha_models: bool = True  # α(N) vs constant α on a wide-delay distribution
     calibrate: bool = True             # per-delay α(N) and noise_bias_gain calibrated after each search
     compare_delay_steps: tuple = (0, 12)
@@ -57,6 +58,9 @@ class TuneConfig:
             raise ValueError(f"alpha_model = {self.alpha_model!r}: expected 'constant' or 'delay'")
         if self.surrogate_mode not in ("soft", "st"):
             raise ValueError(f"surrogate_mode = {self.surrogate_mode!r}: expected 'soft' or 'st'")
+        bad = [k for k in self.baselines if k not in BASELINES]
+        if bad:
+            raise ValueError(f"baselines = {self.baselines!r}: {bad[0]!r} is not one of {BASELINES}")
         if self.ship not in ("best_validation", "gradient"):
             raise ValueError(f"ship = {self.ship!r}: expected 'best_validation' or 'gradient'")
         for k in ("episodes", "iterations", "val_episodes", "test_episodes", "calibration_episodes",
@@ -78,6 +82,8 @@ class TuneConfig:
         d["compare_delay_steps"] = list(self.compare_delay_steps)
         return d
 
+
+BASELINES = ("paper", "random", "cma", "cma_gradient", "cma_covariance")
 
 PRESETS = {
     # fits <= 15 min on a 2-core CPU (measured; see README)

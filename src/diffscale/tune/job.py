@@ -99,14 +99,22 @@ def _run(scenario: ScenarioConfig, tc: TuneConfig, rf: "outputs.RunFolder", base
         log(f"      CMA-ES on {budget // 2} episodes, then the gradient from its law on the rest")
         with phase("cma_gradient"):
             res["cma_gradient"] = cma_gradient_stage(r, stages, theta0, budget, progress=progress, log=log)
-    spaces = {k: r.space for k in res}
+    runners = {}                # methods that run another detector than the job's: their own Runner
+    if "cma_covariance" in tc.baselines and r.base.detector != "covariance":
+        log(f"      CMA-ES with the covariance detector, {budget} episodes")
+        rc = runners["cma_covariance"] = r.with_detector("covariance")
+        th0 = rc.space.theta0(r.space.law_config(theta0), r.space.natural(theta0).get("alpha_factor", 1.0))
+        with phase("cma_covariance"):
+            res["cma_covariance"] = cma_stage(rc, stages, th0, budget, key="cma_covariance")
+    spaces = {k: runners.get(k, r).space for k in res}
     if tc.calibrate:
         log(f"      calibration of alpha(N) and noise_bias_gain on {tc.calibration_episodes} episodes per method")
         for name in TUNED_METHODS:
             if name in res:
+                rn = runners.get(name, r)
                 with phase("calibration"):
-                    cal = calibrate_stage(r, stages, name, res[name]["theta"])
-                spaces[name], res[name]["theta"] = calibrated_space(r.space, res[name]["theta"], cal)
+                    cal = calibrate_stage(rn, stages, name, res[name]["theta"])
+                spaces[name], res[name]["theta"] = calibrated_space(rn.space, res[name]["theta"], cal)
                 res[name]["val_uncalibrated"], res[name]["val"] = res[name]["val"], cal["val"]
                 res[name]["calibration"] = cal
     log(f"[5/6] hard-law test on {tc.test_episodes} held-out episodes")
@@ -121,7 +129,7 @@ def _run(scenario: ScenarioConfig, tc: TuneConfig, rf: "outputs.RunFolder", base
     for name in TUNED_METHODS:
         if name in res:
             with phase("test"):
-                tests[name] = test_stage(r, stages, name, res[name]["theta"], spaces[name])
+                tests[name] = test_stage(runners.get(name, r), stages, name, res[name]["theta"], spaces[name])
     t_sum = time.perf_counter()
     summaries = {k: method_summary(r, m) for k, m in tests.items()}
     errs = {k: abs_errors_with_failures(m) for k, m in tests.items()}

@@ -64,14 +64,15 @@ SHIP_RULES = ("best_validation", "gradient")
 
 
 #: the tuned methods, the gradient first (the others are its baselines at the same budget)
-TUNED_METHODS = ("gradient", "random", "cma", "cma_gradient")
+TUNED_METHODS = ("gradient", "random", "cma", "cma_gradient", "cma_covariance")
 
 
 def select_method(res: dict, rule: str = "best_validation") -> tuple:
     """Which tuned law ``tuned_params.json`` ships: ``(method, {method: validation objective})``.
 
-    ``best_validation``: the lowest validation objective among the gradient, the random search, CMA-ES and CMA-ES → gradient
-    (same budget, same validation episodes; ties go to the gradient); the test episodes play no part.
+    ``best_validation``: the lowest validation objective among the gradient, the random search, CMA-ES, CMA-ES → gradient
+    and CMA-ES with the covariance detector (same budget, same validation episodes; ties go to the gradient); the test
+    episodes play no part.
     The gradient cannot see failures (the hard completion flag has no gradient), and on a profile where
     late estimates are failures it can drift into a law that times out (SITL profile with k_up_weight 0:
     12.6 % test failures while the random search found none). ``gradient``: always the gradient.

@@ -45,6 +45,13 @@ class Runner:
         law = dataclasses.replace(self.base, detector="mean_abs", timeout_s=self.eval_env.law_cfg.timeout_s)
         return rollout.materialize(rollout.make_env(self.sc, law, duration_s=self.tc.eval_duration_s))
 
+    def with_detector(self, detector: str) -> "Runner":
+        """The same run (scenario, seeds, episodes, budget) with another detector, which is environment structure
+        (LawStatic), so it gets its own environments; the noise floor κ is neither used nor tuned there."""
+        base = dataclasses.replace(self.base, detector=detector, noise_floor_gain=0.0)
+        tc = dataclasses.replace(self.tc, tuned=tuple(n for n in self.tc.tuned if n != "noise_floor_gain"))
+        return Runner(self.sc, base, tc)
+
     def episodes(self, stream: str, n: int, start: int = 0, scenario=None):
         from .. import scenarios
         sc = scenario or self.sc
