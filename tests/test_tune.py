@@ -305,6 +305,19 @@ def test_covariance_row_runs_cma_es_with_the_covariance_detector_on_the_same_epi
         tune.TuneConfig(baselines=("paper", "covar"))
 
 
+def test_cma_candidates_stay_in_the_search_box():
+    """CMA-ES's mean can leave the box (the samples are mapped into it, the mean is not): the candidate that is
+    validated and may ship is clipped to it, the best sample is kept as it is."""
+    from diffscale.tune.methods import cma_candidates
+    sp = tune.make_space(SC, PAPER_LAW, TC)
+    best = 0.5 * (sp.lo + sp.hi)
+    out = sp.hi + 0.3
+    got = cma_candidates(best, out, sp)
+    np.testing.assert_array_equal(got[0], best)
+    np.testing.assert_array_equal(got[1], sp.hi)
+    assert np.all(got[1] <= sp.hi) and np.all(got[1] >= sp.lo)
+
+
 def test_shipped_method_is_the_best_validated_one():
     from diffscale.tune import TuneConfig, select_method
     res = {"gradient": {"val": 0.124}, "random": {"val": 0.0125}, "cma": {"val": 0.0136}}

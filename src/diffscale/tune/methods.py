@@ -208,11 +208,18 @@ def cma_stage(r: Runner, stages: Stages, theta0, budget: int, key: str = "cma") 
                             "mean": np.asarray(es.mean, float).tolist()})
         ck["gen"] += 1
         stages.put(f"{key}_ckpt", ck)
-    cands = [ck["best"][1], np.asarray(es.mean, float)]
-    theta, val, vals = _select_by_val(r, cands)
+    theta, val, vals = _select_by_val(r, cma_candidates(ck["best"][1], es.mean, r.space))
     res = {"theta": theta, "val": val, "val_candidates": vals, "trace": ck["trace"], "budget_episodes": gens * per * pop}
     stages.put(key, res)
     return res
+
+
+def cma_candidates(best, mean, space) -> list:
+    """CMA-ES's candidates for validation: the best sample and the distribution's mean, clipped to the search box.
+    The samples lie in the box (``cma``'s bound transform maps them into it), the mean does not have to: unclipped,
+    a mean beyond k0's bound (the scenario's smallest K_cr) was validated and shipped, a law whose start the box
+    exists to forbid."""
+    return [np.asarray(best, float), np.clip(np.asarray(mean, float), space.lo, space.hi)]
 
 
 #: the combined method's offset into the training stream (its gradient half sees episodes no other method saw)
