@@ -189,6 +189,9 @@ def build_parser() -> argparse.ArgumentParser:
     for eff in EFFECTS:
         ap.add_argument(f"--sim-no-{eff.replace('_', '-')}", dest=f"sim_no_{eff}", action="store_true",
                         help=f"SITL: switch the {eff.replace('_', ' ')} effect off")
+    ap.add_argument("--vo-rs-velocity-window-s", type=cli.number(0, 2), default=None,
+                    help="VO: window of the least-squares velocity of the rolling-shutter translation term, s (0: the "
+                         "VO's constant-velocity filter velocity; default: vo.config.VOConfig's)")
     ap.add_argument("--seed", type=cli.seed, default=0, help="SITL: seed of the vehicle, camera and VO noise")
     ap.add_argument("--log", default=None, help="this flight's log folder, new or empty (flight_log.csv, events.jsonl, "
                                                "summary.json); default: a new dated folder under runs/flight")
@@ -340,7 +343,10 @@ def _fly(args, argv, flog, meta, realism, calib, closers) -> int:
                 except (ConnectionError, ValueError) as e:
                     return _refuse(flog, meta, str(e))
                 closers.append(frames.close)
-    vo = VOAdapter(cam_model, sim_scale=sim_scale, truth_center=truth) if cam_model is not None else None
+    vo_cfg = ({} if args.vo_rs_velocity_window_s is None
+              else {"rs_velocity_window_s": float(args.vo_rs_velocity_window_s)})
+    vo = (VOAdapter(cam_model, vo_cfg, sim_scale=sim_scale, truth_center=truth)
+          if cam_model is not None else None)
     cfg = FlightConfig(duration_s=args.duration_s, rtf_hover_s=args.rtf_hover_s, waypoints=args.waypoints,
                        waypoint_hold_s=args.waypoint_hold_s, send_vision=args.send_vision,
                        set_params=args.set_params)

@@ -8,6 +8,7 @@ import numpy as np
 # Forward-looking camera on a FLU body (x forward, y left, z up); camera optical frame is
 # x right, y down, z forward. Columns are the camera axes expressed in the body frame.
 R_BODY_CAM_FORWARD = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+RS_VELOCITY_WINDOW_MAX_S = 2.0        # VOConfig.rs_velocity_window_s upper bound, s
 
 
 @dataclass
@@ -92,6 +93,10 @@ class VOConfig:
         velocity_process_accel: white-acceleration spectral density of the constant-velocity
             Kalman filter (VO units / s^2, 1-sigma per sqrt(Hz)).
         velocity_meas_sigma: position measurement noise (VO units, 1-sigma).
+    Rolling shutter (see :mod:`vo.rolling_shutter`; only with ``camera.readout_s > 0``)
+        rs_velocity_window_s: the camera velocity of the translation term is the least-squares slope of
+            the VO positions of the last this many seconds (:func:`vo.rolling_shutter.window_velocity`);
+            0 = the constant-velocity filter's velocity (differenced position noise at slow cameras).
     Output
         R_body_cam: 3x3 camera-to-body rotation (default forward-looking camera on FLU body).
     """
@@ -133,6 +138,7 @@ class VOConfig:
     lost_reinit: bool = True
     velocity_process_accel: float = 10.0
     velocity_meas_sigma: float = 0.002
+    rs_velocity_window_s: float = 0.0
     R_body_cam: list = field(default_factory=lambda: R_BODY_CAM_FORWARD.tolist())
 
     def __post_init__(self):
@@ -153,6 +159,11 @@ class VOConfig:
             v = getattr(self, key)
             if not isinstance(v, (int, float)) or not np.isfinite(v) or v < 0:
                 raise ValueError(f"VOConfig.{key}={v!r}: expected a non-negative number")
+        v = self.rs_velocity_window_s
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v) or not 0 <= v <= RS_VELOCITY_WINDOW_MAX_S:
+            raise ValueError(f"VOConfig.rs_velocity_window_s={v!r}: expected seconds in [0, {RS_VELOCITY_WINDOW_MAX_S:g}] "
+                             "(0 = the constant-velocity filter's velocity; a longer window averages away the motion "
+                             "the rolling-shutter term corrects)")
         for key in ("homography_ratio", "kf_min_tracked_ratio", "kf_min_live_tracks_ratio"):
             v = getattr(self, key)
             if not 0 < v < 1:

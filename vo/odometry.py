@@ -67,6 +67,7 @@ from vo.refine import bundle_adjust
 from vo.reacquire import reacquire
 from vo.relocalize import KeyframeDatabase
 from vo.rolling_shutter import compensate as rs_compensate
+from vo.rolling_shutter import window_velocity
 from vo.velocity import ConstantVelocityFilter
 
 log = logging.getLogger(__name__)
@@ -135,6 +136,7 @@ class _Keyframe:
 
 NAN3 = np.full(3, np.nan)
 _MAX_BACKFILL_FRAMES = 300         # initialization frames remembered for VOEstimate.backfill
+_MAX_POSITION_HISTORY = 1024       # tracked positions kept for the rolling-shutter window velocity
 
 
 class MonocularVO:
@@ -190,7 +192,7 @@ class MonocularVO:
         self._pose = None
         self._pose_prev = None
         self._init_baseline = float("nan")
-        self._vel.reset()
+        self._vel_reset()
         self._prev_pyr = None
         self._median_depth = 1.0
         self._lost_since_s = None
@@ -216,6 +218,7 @@ class MonocularVO:
         if self._pose_prev is not None:
             self._pose_prev = (self._pose_prev[0], self._pose_prev[1] * factor)
         self._vel.scale(factor)
+        self._pos_hist = [(t, p * factor) for t, p in self._pos_hist]
         self._init_baseline *= factor
         self._median_depth *= factor
 
@@ -359,8 +362,8 @@ class MonocularVO:
         self._R_out_c0 = (self._ref["R_att"] @ self.R_body_cam) if self._ref["R_att"] is not None else np.eye(3)
         self.state = TrackingState.TRACKING
         self._pyr[1] = pyr
-        self._vel.reset()
-        self._vel.update(self._R_out_c0 @ (-res.R.T @ t), t_s)
+        self._vel_reset()
+        self._vel_update(self._R_out_c0 @ (-res.R.T @ t), t_s)
         self._add_candidates(gray, 1)
         self._kf_live_tracks = len(self._trk_px)
         self._kfdb.add(self.kfs[0], self._pyr[0])
@@ -525,17 +528,41 @@ class MonocularVO:
         if self._need_keyframe(R, t):
             self._insert_keyframe(gray, pyr, t_s, R, t)
             events.append("keyframe")
-        self._vel.update(self._R_out_c0 @ (-self._pose[0].T @ self._pose[1]), t_s)
+        self._vel_update(self._R_out_c0 @ (-self._pose[0].T @ self._pose[1]), t_s)
         return rms
+
+    def _vel_reset(self):
+        self._vel.reset()
+        self._pos_hist = []
+
+    def _vel_update(self, C_out, t_s):
+        """One tracked camera centre (output frame, VO units) into the velocity filter and the history."""
+        self._vel.update(C_out, t_s)
+        self._pos_hist.append((float(t_s), np.asarray(C_out, float).copy()))
+        if len(self._pos_hist) > _MAX_POSITION_HISTORY:
+            del self._pos_hist[:len(self._pos_hist) - _MAX_POSITION_HISTORY]
+
+    def _rs_velocity_out(self):
+        """The camera velocity of the rolling-shutter translation term, output frame (None: no term):
+        the filter's (``rs_velocity_window_s`` 0) or the least-squares slope of the positions of the last
+        ``rs_velocity_window_s`` seconds (:func:`vo.rolling_shutter.window_velocity`)."""
+        w = self.cfg.rs_velocity_window_s
+        if w <= 0:
+            return self._vel.x[:, 1].copy() if self._vel.initialized else None
+        if len(self._pos_hist) < 2:
+            return None
+        recent = [h for h in self._pos_hist if h[0] >= self._pos_hist[-1][0] - w - 1e-9]
+        return window_velocity([h[0] for h in recent], np.array([h[1] for h in recent]), w)
 
     def _rolling_shutter(self, X, px):
         """Map points and pixels of this frame as a global-shutter camera at the stamp would see them
-        (``camera.readout_s > 0``: the gyro's rotation and the filter's velocity during the readout)."""
+        (``camera.readout_s > 0``: the gyro's rotation and the camera's velocity during the readout)."""
         ro = self.camera.readout_s
         if ro <= 0:
             return X, px
         w_c = None if self._body_rate is None else self.R_body_cam.T @ self._body_rate
-        v_map = self._R_out_c0.T @ self._vel.x[:, 1] if self._vel.initialized else None
+        v_out = self._rs_velocity_out()
+        v_map = None if v_out is None else self._R_out_c0.T @ v_out
         px_c, X_c = rs_compensate(self.K, px, X, height_px=self.camera.height_px, readout_s=ro, omega_c=w_c,
                                   v_map=v_map)
         return X_c, px_c.astype(np.float32)
@@ -593,8 +620,8 @@ class MonocularVO:
         lost_s = t_s - self._lost_since_s
         self._lost_since_s = None
         C = self._R_out_c0 @ (-R.T @ t)
-        self._vel.reset()
-        self._vel.update(C, t_s)
+        self._vel_reset()
+        self._vel_update(C, t_s)
         self._att.reset()
         events.append("relocalized")
         log.info("relocalized in map %d at t=%.3f s after %.3f s lost (%d inliers, keyframe %d matched)", self.map_id,

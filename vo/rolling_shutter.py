@@ -11,8 +11,15 @@ First order in ``δ`` (exact enough for ``|ω δ| ≪ 1``), the row's camera is 
 ``exp([ω_c] δ)`` and moved by ``v δ``: a feature's bearing is turned back into the stamp's camera
 (:func:`derotate`) and its map point is moved by ``-v δ`` (:func:`compensate`), after which the
 ordinary global-shutter PnP gives the pose at the stamp. ``ω_c`` is the camera-frame angular velocity
-(a gyro: :func:`body_rate_from_attitudes`), ``v`` the camera centre's velocity in map units (the VO's
-own constant-velocity filter).
+(a gyro: :func:`body_rate_from_attitudes`), ``v`` the camera centre's velocity in map units.
+
+Where ``v`` comes from matters at slow cameras: the VO's constant-velocity filter velocity is one-step
+differenced position noise (its noise gain is ~1.3 position-sigmas per frame interval), and the term puts
+``−δ·v`` back into the positions the filter reads next, a loop inside the VO (at 25 fps / 100 ms it read a
++32 % scale on a held-out flight, docs/sitl/heldout_cameras.md). :func:`window_velocity` is the
+least-squares slope of the recent VO positions over a window given in seconds (so it means the same at any
+frame rate): for ``n`` evenly spaced samples its noise gain is ``sqrt(12 / (n (n² − 1)))`` per interval,
+0.11 for 10 samples, at a lag of half the window.
 """
 from __future__ import annotations
 
@@ -70,6 +77,29 @@ def compensate(K, px, X, *, height_px: int, readout_s: float, omega_c=None, v_ma
     if v_map is not None and np.all(np.isfinite(v_map)):
         X = X - np.outer(dt, np.asarray(v_map, float))
     return px, X
+
+
+def window_velocity(t_s, positions, window_s: float, *, min_span_fraction: float = 0.5):
+    """Least-squares slope of ``positions`` (N x 3, map units) against ``t_s`` (N, seconds) over the samples
+    within ``window_s`` of the newest one: a velocity, map units/s, or None when those samples span less than
+    ``min_span_fraction · window_s`` (too few to average the position noise: right after an initialization
+    or relocalization; no translation correction is better than a noisy one there)."""
+    if not (np.isfinite(window_s) and window_s > 0):
+        raise ValueError(f"window_velocity: window_s = {window_s!r}, expected a positive number of seconds")
+    t = np.asarray(t_s, float).reshape(-1)
+    P = np.asarray(positions, float).reshape(len(t), 3)
+    if len(t) < 2:
+        return None
+    sel = t >= t[-1] - window_s - 1e-9
+    t, P = t[sel], P[sel]
+    if len(t) < 2 or t[-1] - t[0] < min_span_fraction * window_s:
+        return None
+    tc = t - t.mean()
+    den = float(tc @ tc)
+    if not den > 0:
+        return None
+    v = tc @ (P - P.mean(axis=0)) / den
+    return v if np.all(np.isfinite(v)) else None
 
 
 def body_rate_from_attitudes(R_wb_a, t_a_s: float, R_wb_b, t_b_s: float) -> np.ndarray:
