@@ -96,7 +96,9 @@ class VOConfig:
     Rolling shutter (see :mod:`vo.rolling_shutter`; only with ``camera.readout_s > 0``)
         rs_velocity_window_s: the camera velocity of the translation term is the least-squares slope of
             the VO positions of the last this many seconds (:func:`vo.rolling_shutter.window_velocity`);
-            0 = the constant-velocity filter's velocity (differenced position noise at slow cameras).
+            0 = the constant-velocity filter's velocity (differenced position noise at slow cameras). The
+            default stays 0: 0.2 s measured no better in the SITL at 25 fps / 100 ms (36 flights) and lost a
+            flight at 30 fps / 50 ms (docs/sitl/heldout_cameras.md, rs12 section).
     Output
         R_body_cam: 3x3 camera-to-body rotation (default forward-looking camera on FLU body).
     """
