@@ -129,6 +129,7 @@ CASES = [
     ("tune", ["--scenarios", "{s}"], {"s.toml": LATENCY}, "vo_noise.latency_s = 100.0"),
     ("fly", ["--duration-s", "nan"], None, "--duration-s = nan"),
     ("fly", ["--rate-hz", "0"], None, "--rate-hz = 0"),
+    ("fly", ["--vo-rs-velocity-window-s", "2.5"], None, "--vo-rs-velocity-window-s = 2.5"),
     # item 7: files of the wrong type or shape, huge seeds, zero counts, string numbers, bad --out / URL / camera
     ("mc", ["--scenarios", "{s}"], {"s.toml": BINARY}, "s.toml"),
     ("tune", ["--scenarios", "{s}"], {"s.json": "[1, 2]"}, "s.json"),
