@@ -13,6 +13,11 @@ from .objectives import ObjectiveWeights
 SEED_MAX = 2 ** 31 - 1               # seeds(): seed * 10_007 + offsets stays a valid PRNG seed
 
 
+#: the comparison's rows besides the gradient: cma_gradient is CMA-ES then the gradient, cma_covariance CMA-ES with the
+#: covariance detector (its own environments)
+BASELINES = ("paper", "random", "cma", "cma_gradient", "cma_covariance")
+
+
 @dataclass(frozen=True)
 class TuneConfig:
     """Everything that defines a tuning run (saved in ``config.json``)."""
@@ -42,8 +47,7 @@ class TuneConfig:
     cma_popsize: int = 8
     baseline_episodes: int = 12        # episodes per candidate for random search / CMA-ES
     rs_box: float = 1.4                # random search: θ0 ± rs_box (log units, ×/÷ 4)
-    # cma_gradient: CMA-ES then the gradient; cma_covariance: CMA-ES with the covariance detector (its own environments)
-    baselines: tuple = ("paper", "random", "cma", "cma_gradient", "cma_covariance")
+    baselines: tuple = BASELINES       # every comparison row (BASELINES); a subset runs fewer
     compare_alpha_models: bool = True  # α(N) vs constant α on a wide-delay distribution
     calibrate: bool = True             # per-delay α(N) and noise_bias_gain calibrated after each search
     compare_delay_steps: tuple = (0, 12)
@@ -82,8 +86,6 @@ class TuneConfig:
         d["compare_delay_steps"] = list(self.compare_delay_steps)
         return d
 
-
-BASELINES = ("paper", "random", "cma", "cma_gradient", "cma_covariance")
 
 PRESETS = {
     # fits <= 15 min on a 2-core CPU (measured; see README)
