@@ -20,3 +20,18 @@ def test_second_call_does_not_recompile():
     rollout.run_batch(env, scenarios.sample(sc, 2, 13), law)                                # same padded shape
     rollout.run_batch(env, scenarios.sample(sc, 3, 40), law, chunk_size=16)                 # chunks of 16
     assert fn._cache_size() == after_first
+
+
+def test_episode_sampling_compiles_once_per_distribution_and_size():
+    """scenarios.sample reuses one compiled draw per (distribution, batch size): the tuning job draws a fresh block
+    of episodes per CMA-ES generation / gradient iteration, and a recompile per draw was its main host cost."""
+    sc = ScenarioConfig(duration_s=1.0)
+    first = scenarios.sample(sc, 0, 10, start=0)
+    fn = scenarios._sampler(sc)
+    n = fn._cache_size()
+    for seed, start in ((0, 10), (5, 0), (7, 12345)):
+        scenarios.sample(sc, seed, 10, start=start)
+    assert fn._cache_size() == n
+    # and the stream itself is unchanged: episode i depends only on (seed, i), whatever the block
+    again = scenarios.sample(ScenarioConfig(duration_s=1.0), 0, 4, start=6)
+    assert (jax.numpy.asarray(again.scale) == first.scale[6:10]).all()

@@ -6,6 +6,7 @@ device count or batch split (each episode's draws come from ``fold_in(key, episo
 """
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import numpy as np
@@ -93,10 +94,19 @@ def sample(cfg: ScenarioConfig, seed: int, n: int, start: int = 0) -> EpisodePar
     """Episodes ``start .. start+n-1`` of the stream given by ``seed`` (independent of batching)."""
     import jax
     import jax.numpy as jnp
-    base = jax.random.PRNGKey(seed)
-    idx = jnp.arange(start, start + n)
-    keys = jax.vmap(lambda i: jax.random.fold_in(base, i))(idx)
-    return jax.jit(jax.vmap(lambda k: _one(cfg, k)))(keys)
+    return _sampler(cfg)(jax.random.PRNGKey(seed), jnp.arange(start, start + n))
+
+
+@functools.lru_cache(maxsize=32)
+def _sampler(cfg: ScenarioConfig):
+    """The jitted draw of one distribution, compiled once per (distribution, batch size): a fresh ``jit`` per
+    :func:`sample` call recompiled every time (1.5 s a call on CPU, the tuning job's per-block host cost)."""
+    import jax
+
+    def draw(base, idx):
+        keys = jax.vmap(lambda i: jax.random.fold_in(base, i))(idx)
+        return jax.vmap(lambda k: _one(cfg, k))(keys)
+    return jax.jit(draw)
 
 
 def with_overrides(ep: EpisodeParams, **values) -> EpisodeParams:
