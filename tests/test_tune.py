@@ -286,6 +286,36 @@ def test_cma_then_gradient_spends_the_same_budget_and_refines_cma_pick(tmp_path)
     assert params.read_tuned(tmp_path / "t" / "params_cma_gradient.json").method == "cma_gradient"
 
 
+class _MemStages:
+    """Stages in memory: what the methods cache, without a run folder."""
+
+    def __init__(self):
+        self.d = {}
+
+    def get(self, k):
+        return self.d.get(k)
+
+    def put(self, k, v):
+        self.d[k] = v
+
+
+def test_cma_half_is_the_prefix_of_the_full_search(runner):
+    """The combined method's CMA-ES half, taken from the full CMA-ES run as it passes half the generations, is the
+    search the half would have run on its own (same seed, episodes, candidates and validation), so the job does not
+    search it twice."""
+    from diffscale.tune.methods import cma_generations, cma_stage
+    theta0 = runner.space.theta0(PAPER_LAW)
+    budget = 4 * TC.baseline_episodes * TC.cma_popsize
+    shared = _MemStages()
+    full = cma_stage(runner, shared, theta0, budget, also={"cma_half": budget // 2})
+    alone = cma_stage(runner, _MemStages(), theta0, budget // 2, key="cma_half")
+    half = shared.get("cma_half")
+    assert cma_generations(TC, budget // 2) == 2 and len(full["trace"]) == 4
+    assert half["budget_episodes"] == alone["budget_episodes"] == budget // 2
+    np.testing.assert_array_equal(half["theta"], alone["theta"])
+    assert half["val"] == alone["val"] and half["trace"] == alone["trace"] == full["trace"][:2]
+
+
 def test_covariance_row_runs_cma_es_with_the_covariance_detector_on_the_same_episodes(tmp_path):
     """``cma_covariance``: the comparison gets a CMA-ES row with the covariance detector, on its own environments
     (the detector is LawStatic structure) but the same seeds and budget as the others; its tuned document flies that
@@ -297,6 +327,10 @@ def test_covariance_row_runs_cma_es_with_the_covariance_detector_on_the_same_epi
     summ = json.loads((tmp_path / "t" / "summary.json").read_text())["methods"]
     assert {"cma", "cma_covariance", "gradient"} <= set(summ)
     assert summ["cma_covariance"]["episodes"] == summ["cma"]["episodes"] == tc.test_episodes
+    # its own Runner's rollouts count in the job's timings (the phase is not reported as zero episodes/s)
+    ph = res["timings"]["phases"]
+    assert ph["cma_covariance"]["episodes"] == cc["budget_episodes"] + 2 * tc.val_episodes
+    assert ph["cma"]["episodes"] == cm["budget_episodes"] + 2 * tc.val_episodes
     assert params.read_tuned(tmp_path / "t" / "params_cma_covariance.json").law.detector == "covariance"
     assert params.read_tuned(tmp_path / "t" / "params_cma.json").law.detector == "mean_abs"
     # the two rows differ in the detector only: not the same test numbers

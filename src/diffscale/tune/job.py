@@ -27,18 +27,26 @@ class PhaseClock:
     """Wall time and rollout episodes per phase of a tuning run (``timings.json``'s ``phases``): where a
     user waits, and whether each phase keeps the device busy (episodes/s)."""
 
-    def __init__(self, runner: "Runner"):
-        self.runner, self.rows = runner, {}
+    def __init__(self, runners: list):
+        self.runners, self.rows = runners, {}      # the job's Runner and those of other detectors, added as made
+
+    def episodes(self) -> dict:
+        """Rollout episodes of every runner so far, by kind (train / eval)."""
+        out = {}
+        for rn in self.runners:
+            for k, v in rn.rollout_episodes.items():
+                out[k] = out.get(k, 0) + v
+        return out
 
     @contextlib.contextmanager
     def __call__(self, name: str):
-        t0, n0 = time.perf_counter(), sum(self.runner.rollout_episodes.values())
+        t0, n0 = time.perf_counter(), sum(self.episodes().values())
         try:
             yield
         finally:
             row = self.rows.setdefault(name, {"wall_s": 0.0, "episodes": 0})
             row["wall_s"] += time.perf_counter() - t0
-            row["episodes"] += sum(self.runner.rollout_episodes.values()) - n0
+            row["episodes"] += sum(self.episodes().values()) - n0
             row["episodes_per_s"] = row["episodes"] / row["wall_s"] if row["wall_s"] > 0 else float("nan")
 
 
@@ -73,7 +81,7 @@ def _run(scenario: ScenarioConfig, tc: TuneConfig, rf: "outputs.RunFolder", base
     stages = Stages(out, resume, rf.run_key)
     r = Runner(scenario, base, tc)
     stamps = {}
-    phase = PhaseClock(r)
+    phase = PhaseClock([r])
 
     log("[1/6] paper defaults: alpha calibration (zero-intercept regression)")
     with phase("paper"):
@@ -94,7 +102,8 @@ def _run(scenario: ScenarioConfig, tc: TuneConfig, rf: "outputs.RunFolder", base
     if "cma" in tc.baselines:
         log(f"[4/6] CMA-ES, {budget} episodes")
         with phase("cma"):
-            res["cma"] = cma_stage(r, stages, theta0, budget)
+            res["cma"] = cma_stage(r, stages, theta0, budget,   # cma_half is a prefix of this search
+                                   also={"cma_half": max(budget // 2, 1)} if "cma_gradient" in tc.baselines else None)
     if "cma_gradient" in tc.baselines:
         log(f"      CMA-ES on {budget // 2} episodes, then the gradient from its law on the rest")
         with phase("cma_gradient"):
@@ -103,6 +112,7 @@ def _run(scenario: ScenarioConfig, tc: TuneConfig, rf: "outputs.RunFolder", base
     if "cma_covariance" in tc.baselines and r.base.detector != "covariance":
         log(f"      CMA-ES with the covariance detector, {budget} episodes")
         rc = runners["cma_covariance"] = r.with_detector("covariance")
+        phase.runners.append(rc)
         th0 = rc.space.theta0(r.space.law_config(theta0), r.space.natural(theta0).get("alpha_factor", 1.0))
         with phase("cma_covariance"):
             res["cma_covariance"] = cma_stage(rc, stages, th0, budget, key="cma_covariance")
@@ -152,7 +162,7 @@ def _run(scenario: ScenarioConfig, tc: TuneConfig, rf: "outputs.RunFolder", base
         with phase("alpha_models"):
             alpha_cmp = alpha_model_stage(r, stages, r.space.law_config(grad["theta"]))
     wall = time.perf_counter() - t_start
-    n_ep = r.rollout_episodes
+    n_ep = phase.episodes()
     timings = {"wall_s": wall, "wall_to_tuned_params_s": stamps["tuned_params_s"],
                "gradient_wall_s": grad["wall_s"],
                "episodes_simulated_this_process": dict(n_ep),

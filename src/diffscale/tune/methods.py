@@ -179,16 +179,27 @@ def random_stage(r: Runner, stages: Stages, theta0, budget: int, n_select: int =
     return res
 
 
-def cma_stage(r: Runner, stages: Stages, theta0, budget: int, key: str = "cma") -> dict:
+def cma_generations(tc: TuneConfig, budget: int) -> int:
+    """Generations of CMA-ES at ``budget`` episodes (at least one)."""
+    return max(budget // (tc.baseline_episodes * tc.cma_popsize), 1)
+
+
+def cma_stage(r: Runner, stages: Stages, theta0, budget: int, key: str = "cma", also: dict | None = None) -> dict:
     """CMA-ES (``cma`` package) on the hard training objective: each generation's population shares
-    ``baseline_episodes`` fresh episodes; candidates = best-ever and the final mean, picked on validation."""
+    ``baseline_episodes`` fresh episodes; candidates = best-ever and the final mean, picked on validation.
+
+    ``also`` = {stage key: budget}: the same search stopped at a smaller budget is a prefix of this one (same seed,
+    start and episodes), so its result is taken from this run's trajectory when it passes that generation instead
+    of being searched again (the combined method's CMA-ES half, ``cma_half``)."""
     import cma
     got = stages.get(key)
     if got is not None:
         return got
     tc = r.tc
     per, pop = tc.baseline_episodes, tc.cma_popsize
-    gens = max(budget // (per * pop), 1)
+    gens = cma_generations(tc, budget)
+    prefixes = {k: g for k, g in ((k, cma_generations(tc, b)) for k, b in (also or {}).items())
+                if g <= gens and stages.get(k) is None}
     ck = stages.get(f"{key}_ckpt")
     if ck is None:
         es = cma.CMAEvolutionStrategy(np.asarray(theta0, float).tolist(), tc.cma_sigma,
@@ -196,6 +207,17 @@ def cma_stage(r: Runner, stages: Stages, theta0, budget: int, key: str = "cma") 
                                        "bounds": [r.space.lo.tolist(), r.space.hi.tolist()], "verbose": -9})
         ck = {"gen": 0, "es": es, "best": (math.inf, np.asarray(theta0, float)), "trace": []}
     es = ck["es"]
+
+    def finish(k, g):            # the search's result after g generations, as a stage of its own
+        theta, val, vals = _select_by_val(r, cma_candidates(ck["best"][1], es.mean, r.space))
+        res = {"theta": theta, "val": val, "val_candidates": vals, "trace": list(ck["trace"]),
+               "budget_episodes": g * per * pop}
+        stages.put(k, res)
+        return res
+
+    for k, g in prefixes.items():
+        if ck["gen"] == g:       # a checkpoint taken at that generation (or zero generations: never)
+            finish(k, g)
     while ck["gen"] < gens:
         X = es.ask()
         ep = r.episodes("baseline", per, start=20_000_000 + ck["gen"] * per)
@@ -207,11 +229,11 @@ def cma_stage(r: Runner, stages: Stages, theta0, budget: int, key: str = "cma") 
         ck["trace"].append({"gen": ck["gen"] + 1, "best_f": float(min(f)), "mean_f": float(np.mean(f)),
                             "mean": np.asarray(es.mean, float).tolist()})
         ck["gen"] += 1
+        for k, g in prefixes.items():
+            if ck["gen"] == g and stages.get(k) is None:
+                finish(k, g)
         stages.put(f"{key}_ckpt", ck)
-    theta, val, vals = _select_by_val(r, cma_candidates(ck["best"][1], es.mean, r.space))
-    res = {"theta": theta, "val": val, "val_candidates": vals, "trace": ck["trace"], "budget_episodes": gens * per * pop}
-    stages.put(key, res)
-    return res
+    return finish(key, gens)
 
 
 def cma_candidates(best, mean, space) -> list:
