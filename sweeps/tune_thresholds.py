@@ -35,15 +35,16 @@ NOMINAL = "nominal"
 
 
 def parse_args(argv):
-    from diffscale import cli
+    from diffscale import cli, tune
     p = cli.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--scenarios", help="scenario TOML (default: the flight envelope sweeps/scenarios/envelope.toml "
                                        "with its [law]; 'nominal': the narrower built-in distribution, "
                                        "diffscale.config.ScenarioConfig())")
     p.add_argument("--law", help="base law parameters (JSON/TOML; structural W, n, timeout... come from here); "
                                  "default: the [law] table of --scenarios, else LawConfig's defaults")
-    p.add_argument("--preset", choices=("cpu", "gpu"), default="cpu",
-                   help="cpu: about 15 min on 2 cores; gpu: thousands of episodes on one GPU")
+    p.add_argument("--preset", choices=tuple(tune.PRESETS), default="cpu",
+                   help="cpu: about 15 min on 2 cores; gpu: thousands of episodes on one GPU; gpu_x10: ten "
+                        "times gpu's training budget (default: cpu)")
     p.add_argument("--episodes", type=cli.count(), help="training episodes per gradient iteration (default: the "
                                                          "preset's, cpu 48, gpu 1024)")
     p.add_argument("--iterations", type=cli.count(), help="gradient iterations (default: the preset's, cpu 24, gpu 30)")

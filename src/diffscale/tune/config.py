@@ -95,6 +95,13 @@ PRESETS = {
                       test_episodes=4096, calibration_episodes=1024, eval_chunk=1024, baseline_episodes=128,
                       cma_popsize=8, val_every=5, patience=3, checkpoint_every=5, compare_episodes=1024,
                       remat_ticks=300),
+    # one H100, ten times the gpu preset's training budget (30 x 10 240 episodes per method, 1280 per CMA-ES / random
+    # candidate): the GPU is launch-bound at 1024 episodes a call, so ten times the episodes cost far less than ten
+    # times the wall; validation and test 4x larger
+    "gpu_x10": TuneConfig(episodes=10240, iterations=30, train_duration_s=30.0, eval_duration_s=45.0,
+                          val_episodes=4096, test_episodes=16384, calibration_episodes=4096, eval_chunk=4096,
+                          baseline_episodes=1280, cma_popsize=8, val_every=5, patience=3, checkpoint_every=5,
+                          compare_episodes=4096, remat_ticks=300),
 }
 
 # seconds, every phase but the baselines' comparison table: checks that a job runs end to end (benchmark --quick, the
