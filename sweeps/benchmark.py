@@ -2,7 +2,7 @@
 """Throughput benchmark, side by side in one process, on whatever device JAX finds.
 
     python sweeps/benchmark.py [--batches 1024,4096,16384,65536] [--duration-s 60]
-        [--grad-batch 4096] [--rollout-batch 4096] [--devices 1,2,4] [--tune-preset cpu|gpu] [--out DIR] [--quick]
+        [--grad-batch 4096] [--rollout-batch 4096] [--devices 1,2,4] [--tune-preset cpu|gpu|gpu_x10] [--out DIR] [--quick]
 
 Prints a table (MJX closed-loop forward at each batch size, gradient of the tuning objective with
 peak device memory, mujoco.rollout on all CPU cores, a pure-JAX linear model) with ratios against
@@ -38,7 +38,7 @@ def main(argv=None) -> int:
     ap.add_argument("--scaling-batch-per-device", type=int, default=16384)
     ap.add_argument("--substeps", type=int, default=0, help="physics substeps per control tick (0 = vehicle default)")
     ap.add_argument("--out", default="runs/benchmark")
-    ap.add_argument("--tune-preset", choices=("cpu", "gpu"), default=None,
+    ap.add_argument("--tune-preset", choices=("cpu", "gpu", "gpu_x10"), default=None,
                     help="add the tuning job at this preset: episodes/s per phase and overall")
     ap.add_argument("--quick", action="store_true", help="tiny sizes (CPU smoke test)")
     ap.add_argument("--distributed-batch", type=int, default=0,

@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from . import io as dio
+from .tune.config import BASELINES
 
 # units of the tuned parameters (thrust mode; velocity mode: D_thr in m/s, alpha in 1/s)
 PARAM_UNITS = {"d_thr": "m/s²", "p_gain": "–", "alpha": "N·s/m", "alpha_factor": "–", "k0": "N·s / VO unit",
@@ -25,7 +26,7 @@ METHOD_LABEL = {"paper": "paper defaults (D_thr 1.5, α regression)",
                 "cma_gradient": "CMA-ES → gradient (half the budget each)",
                 "cma_covariance": "CMA-ES, covariance detector (de Croon 2016, at the critical half period)"}
 #: the comparison table's rows, the gradient last (its paired column compares every other row with it)
-TABLE_ORDER = ("paper", "paper_delay", "random", "cma", "cma_gradient", "cma_covariance", "gradient")
+TABLE_ORDER = ("paper", "paper_delay") + tuple(b for b in BASELINES if b != "paper") + ("gradient",)
 
 
 def _png(fig, alt: str, caption: str = "") -> str:

@@ -9,6 +9,7 @@ import numpy as np
 from ..config import LawConfig, ScenarioConfig
 from ..params import AlphaModel, TunedParams
 from .calibration import CALIBRATED_NOTE
+from .config import BASELINES
 from .runner import Runner
 from .space import Space
 
@@ -64,7 +65,8 @@ SHIP_RULES = ("best_validation", "gradient")
 
 
 #: the tuned methods, the gradient first (the others are its baselines at the same budget)
-TUNED_METHODS = ("gradient", "random", "cma", "cma_gradient", "cma_covariance")
+#: the methods that tune a law (the paper row is a fixed law): the gradient, then every searching baseline
+TUNED_METHODS = ("gradient",) + tuple(b for b in BASELINES if b != "paper")
 
 
 def select_method(res: dict, rule: str = "best_validation") -> tuple:
