@@ -23,6 +23,9 @@ class VOConfig:
         klt_fb_max_px: forward-backward consistency threshold (pixels), <= 0 disables the check.
         anchor_refine: refine every track against the keyframe it was born in (stops KLT drift,
             which otherwise becomes scale drift over long hovers).
+        corner_subpixel: where new corners sit against the pixel grid (:func:`vo.frontend.detect_corners`):
+            "dither" (fixed R2 offsets in [-1/2, 1/2) px) or "none" (integer pixels, as before
+            2026-12-15: KLT then reads motion well below a pixel 10-25 % large).
     Initialization
         init_min_flow_px: median corner displacement (pixels) before a two-view init is tried.
         init_good_flow_px: displacement at which init is tried at once.
@@ -115,6 +118,7 @@ class VOConfig:
     klt_levels: int = 3
     klt_fb_max_px: float = 0.0
     anchor_refine: bool = True
+    corner_subpixel: str = "dither"
     init_min_flow_px: float = 3.0
     init_good_flow_px: float = 10.0
     init_patience_s: float = 0.4
@@ -187,6 +191,8 @@ class VOConfig:
         for key in ("lost_reinit", "anchor_refine"):
             if not isinstance(getattr(self, key), bool):
                 raise ValueError(f"VOConfig.{key}={getattr(self, key)!r}: expected True or False")
+        if self.corner_subpixel not in ("dither", "none"):
+            raise ValueError(f"VOConfig.corner_subpixel={self.corner_subpixel!r}: expected 'dither' or 'none'")
         if self.ba_window_keyframes == 1:
             raise ValueError("VOConfig.ba_window_keyframes=1: expected 0 (off) or >= 2")
         R = np.asarray(self.R_body_cam, float)

@@ -33,9 +33,30 @@ def build_pyramid(gray: np.ndarray, window_px: int, levels: int):
     return gray
 
 
+SUBPIXEL_MODES = ("dither", "none")
+_R2 = np.array([0.7548776662466927, 0.5698402909980532])   # the plastic-number (R2) low-discrepancy sequence
+
+
 def detect_corners(gray: np.ndarray, max_count: int, quality: float, min_distance_px: float,
-                   existing_px: np.ndarray | None = None, border_px: int = 8) -> np.ndarray:
-    """Shi-Tomasi corners (Nx2 float32 px) away from the image border and from ``existing_px``."""
+                   existing_px: np.ndarray | None = None, border_px: int = 8,
+                   subpixel: str = "dither") -> np.ndarray:
+    """Shi-Tomasi corners (Nx2 float32 px) away from the image border and from ``existing_px``.
+
+    ``subpixel`` decides where the returned points sit against the pixel grid, which KLT needs to read
+    small motion at unit gain. ``goodFeaturesToTrack`` returns integer pixels, and KLT's bilinear
+    interpolation has a sub-pixel bias that is periodic in a track's offset from the grid (zero at 0 and
+    1/2 px, slope about ω/sin ω − 1 at 0 for image content of ω rad/px). Tracks anchored at integer pixels
+    all share that phase, so a motion well below a pixel since the anchor's keyframe reads 10–25 % large
+    at the SITL's walls, and the gain wanders with the drift since the keyframe (0.9–1.2). Anchors whose
+    phases are spread uniformly average the bias out (docs/sitl/velocity_mode.md, "KLT phase" section).
+    "dither": each corner moved by a fixed low-discrepancy (R2) offset in [-1/2, 1/2)² px: uniform
+    phases whatever the scene, the patch still holds the corner (the KLT window is ~21 px);
+    "none": the integer pixels (the behaviour before 2026-12-15). ``cornerSubPix`` does not do it here:
+    on the SITL's speckled texture it leaves 20–50 % of the corners on the grid and moves 30–60 % by
+    more than 1.5 px.
+    """
+    if subpixel not in SUBPIXEL_MODES:
+        raise ValueError(f"subpixel = {subpixel!r}: expected one of {SUBPIXEL_MODES}")
     if max_count <= 0:
         return np.zeros((0, 2), np.float32)
     h, w = gray.shape
@@ -48,7 +69,11 @@ def detect_corners(gray: np.ndarray, max_count: int, quality: float, min_distanc
     pts = cv2.goodFeaturesToTrack(gray, int(max_count), quality, min_distance_px, mask=mask, blockSize=5)
     if pts is None:
         return np.zeros((0, 2), np.float32)
-    return pts.reshape(-1, 2).astype(np.float32)
+    pts = pts.reshape(-1, 2).astype(np.float32)
+    if subpixel == "dither":
+        k = np.arange(1, len(pts) + 1)[:, None]
+        pts = (pts + (k * _R2) % 1.0 - 0.5).astype(np.float32)
+    return pts
 
 
 def track_klt(pyr_prev, pyr_next, pts_prev: np.ndarray, guess: np.ndarray | None, window_px: int,

@@ -285,7 +285,8 @@ class MonocularVO:
     # ------------------------------------------------------------------ initialization
     def _set_reference(self, gray, pyr, t_s, R_att):
         c = self.cfg
-        px = detect_corners(gray, c.max_features, c.corner_quality, c.min_corner_distance_px)
+        px = detect_corners(gray, c.max_features, c.corner_quality, c.min_corner_distance_px,
+                            subpixel=c.corner_subpixel)
         self._ref = dict(t_s=t_s, R_att=R_att, max_flow=0.0, uid=np.arange(len(px)), hist=[])
         self._pyr = {0: pyr}
         self._trk_px = px.copy()
@@ -768,7 +769,8 @@ class MonocularVO:
         need = c.max_features - len(self._trk_px)
         if need < 0.1 * c.max_features:
             return
-        px = detect_corners(gray, need, c.corner_quality, c.min_corner_distance_px, self._trk_px)
+        px = detect_corners(gray, need, c.corner_quality, c.min_corner_distance_px, self._trk_px,
+                            subpixel=c.corner_subpixel)
         if len(px) == 0:
             return
         self._trk_px = np.vstack([self._trk_px, px])
