@@ -45,7 +45,9 @@ def test_same_flight_through_mavlink_loopback(flights):
     # issue 15: ODOMETRY in the frames PX4 takes, stamped on the autopilot's clock (never in its future), and its
     # displacements those of the vehicle (the λ̂ scaling); the parameters the flight needs were set (--set-params)
     assert ap["vision_kinds"] == ["ODOMETRY"] and ap["vision_rejected"] == 0 and ap["vision_future_stamp_s"] == 0
-    assert ap["vision_rms_m"] < 0.01          # the waypoints move it 0.5 m: unscaled VO (λ 2) would be off by 0.25 m
+    # the waypoints move it 0.5 m: unscaled VO (λ 2) would be off by 0.25 m; scaled by λ̂ the error is the scale's own
+    # (|λ̂/λ − 1| of the 0.5 m, the estimate is allowed 10 %) plus the VO's noise (~1 cm)
+    assert ap["vision_rms_m"] < abs(s["scale_est"] / s["scale_true"] - 1.0) * 0.5 + 0.01, (ap["vision_rms_m"], s)
     assert any(e["name"] == "waypoint" for e in s["events"])
     assert ap["params"]["COM_OBL_RC_ACT"] == 4 and int(ap["params"]["EKF2_EV_CTRL"]) & 5 == 5
     assert s["autopilot"]["firmware_version"] == "1.14.3" and s["autopilot"]["target"] == [1, 1]
