@@ -100,7 +100,8 @@ def sample(cfg: ScenarioConfig, seed: int, n: int, start: int = 0) -> EpisodePar
 @functools.lru_cache(maxsize=32)
 def _sampler(cfg: ScenarioConfig):
     """The jitted draw of one distribution, compiled once per (distribution, batch size): a fresh ``jit`` per
-    :func:`sample` call recompiled every time (1.5 s a call on CPU, the tuning job's per-block host cost)."""
+    :func:`sample` call recompiled every time (0.1-2 s a call on this 2-core CPU depending on its load; the tuning
+    job draws a block per CMA-ES generation, random-search block and gradient iteration)."""
     import jax
 
     def draw(base, idx):
