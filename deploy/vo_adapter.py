@@ -35,6 +35,14 @@ class VOSample:
     events: list = field(default_factory=list)
 
 
+#: the flight VO's settings over ``VOConfig``'s defaults (a dict config given to :class:`VOAdapter` overrides them):
+#: hovering at the edge of stability the oscillation is millimetres at metres, far below a pixel since the
+#: keyframe, where integer-pixel KLT anchors read the motion 10-25 % large and the detector's gain with it (the
+#: velocity twin 6-15 % apart, far walls' λ̂ low; docs/sitl/velocity_mode.md); dithered anchors read it at unit
+#: gain. Not the dataset default: on real sequences of large motion it costs accuracy (``VOConfig`` docstring).
+FLIGHT_VO = {"corner_subpixel": "dither"}
+
+
 class VOAdapter:
     """Monocular VO for the flight loop.
 
@@ -50,10 +58,10 @@ class VOAdapter:
         from vo.config import VOConfig
         from vo.odometry import MonocularVO
         if isinstance(config, dict):
-            config = VOConfig.from_dict(config)
+            config = VOConfig.from_dict({**FLIGHT_VO, **config})
         if sim_scale is not None and (truth_center is None or not sim_scale > 0):
             raise ValueError(f"sim_scale = {sim_scale!r}: needs a positive scale and ground truth (SITL only)")
-        self.vo = MonocularVO(camera, config or VOConfig())
+        self.vo = MonocularVO(camera, config or VOConfig.from_dict(FLIGHT_VO))
         self.camera = camera
         self.sim_scale = sim_scale
         self.truth_center = truth_center

@@ -24,8 +24,12 @@ class VOConfig:
         anchor_refine: refine every track against the keyframe it was born in (stops KLT drift,
             which otherwise becomes scale drift over long hovers).
         corner_subpixel: where new corners sit against the pixel grid (:func:`vo.frontend.detect_corners`):
-            "dither" (fixed R2 offsets in [-1/2, 1/2) px) or "none" (integer pixels, as before
-            2026-12-15: KLT then reads motion well below a pixel 10-25 % large).
+            "none" (integer pixels: KLT then reads motion well below a pixel since the keyframe 10-25 % large)
+            or "dither" (fixed R2 offsets in [-1/2, 1/2) px: unit gain on sub-pixel motion). The flight VO
+            (``deploy.vo_adapter.FLIGHT_VO``: hovering at the stability edge, millimetres at metres) dithers;
+            the default does not, because on real sequences of large motion the dither costs accuracy (24
+            attitude-prior draws: KITTI 07 mean |drift| 15.2 / 18.9 % vs 12.5 / 13.8 %, EuRoC MH_01 median
+            ATE 0.49 vs 0.31-0.35 % of the path; docs/history.md).
     Initialization
         init_min_flow_px: median corner displacement (pixels) before a two-view init is tried.
         init_good_flow_px: displacement at which init is tried at once.
@@ -118,7 +122,7 @@ class VOConfig:
     klt_levels: int = 3
     klt_fb_max_px: float = 0.0
     anchor_refine: bool = True
-    corner_subpixel: str = "dither"
+    corner_subpixel: str = "none"
     init_min_flow_px: float = 3.0
     init_good_flow_px: float = 10.0
     init_patience_s: float = 0.4

@@ -39,7 +39,7 @@ _R2 = np.array([0.7548776662466927, 0.5698402909980532])   # the plastic-number 
 
 def detect_corners(gray: np.ndarray, max_count: int, quality: float, min_distance_px: float,
                    existing_px: np.ndarray | None = None, border_px: int = 8,
-                   subpixel: str = "dither") -> np.ndarray:
+                   subpixel: str = "none") -> np.ndarray:
     """Shi-Tomasi corners (Nx2 float32 px) away from the image border and from ``existing_px``.
 
     ``subpixel`` decides where the returned points sit against the pixel grid, which KLT needs to read

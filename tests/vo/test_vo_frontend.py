@@ -44,7 +44,7 @@ def test_dithered_anchors_read_subpixel_motion_at_unit_gain(cam, distance_m):
 def test_dither_keeps_the_corners_and_spreads_their_phases():
     r = Renderer(PinholeCamera.default(320, 240), wall_scene(4.0, seed=1), seed=0, noise_sigma=2.0)
     img = r.render(R_BODY_CAM_FORWARD, np.zeros(3))
-    a, b = detect_corners(img, 300, 0.01, 14.0, subpixel="none"), detect_corners(img, 300, 0.01, 14.0)
+    a, b = detect_corners(img, 300, 0.01, 14.0), detect_corners(img, 300, 0.01, 14.0, subpixel="dither")
     assert len(a) == len(b) > 100
     assert np.all(np.abs(b - a) <= 0.5) and np.allclose(a, np.round(a))
     frac = (b - np.floor(b)).ravel()
