@@ -222,20 +222,15 @@ def test_vehicle_with_attitude_prior_scale_drift(kitti_with_attitude):
     assert np.median(drifts) <= 0.05, drifts
 
 
-@pytest.mark.parametrize("start", [
-    pytest.param(0, marks=pytest.mark.xfail(reason=(
-        "since the corners are dithered off the pixel grid (vo.frontend, issue 12) start 0 loses tracking at frame 98 "
-        "of 100 at the end of the turn; over starts 0-11 the VO loses tracking in 5 / 12 (3 / 12 before; three other "
-        "dither origins 2, 3, 6 / 12): docs/sitl/velocity_mode.md"), strict=False)),
-    2, 5])
-def test_vehicle_without_attitude_keeps_tracking(start):
+def test_vehicle_without_attitude_keeps_tracking():
     """KITTI 07 (100 frames, a long turn) without attitude, started at three different frames: tracking is
     never lost. (Before map points were re-acquired from recent keyframes, vo.reacquire, the map
     thinned out in the turn: lost in 2 of these 3 starts, once with a new map.)"""
     images, t, cam, gp, _ = _load("kitti_07")
-    ok, mid, pos, events = _run(images[start:], t[start:], cam)
-    assert not any(name == "lost" for _, name in events), (start, events)
-    assert len(np.unique(mid[ok])) == 1 and ok.mean() >= 0.95, (start, events)
+    for start in (0, 2, 5):
+        ok, mid, pos, events = _run(images[start:], t[start:], cam)
+        assert not any(name == "lost" for _, name in events), (start, events)
+        assert len(np.unique(mid[ok])) == 1 and ok.mean() >= 0.95, (start, events)
 
 
 def test_distorted_mav_camera_with_attitude_prior():
