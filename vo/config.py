@@ -8,6 +8,7 @@ import numpy as np
 # Forward-looking camera on a FLU body (x forward, y left, z up); camera optical frame is
 # x right, y down, z forward. Columns are the camera axes expressed in the body frame.
 R_BODY_CAM_FORWARD = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+BA_LOSSES = ("soft_l1", "huber", "cauchy", "arctan", "linear")   # VOConfig.ba_loss
 RS_VELOCITY_WINDOW_MAX_S = 2.0        # VOConfig.rs_velocity_window_s upper bound, s
 
 
@@ -51,6 +52,9 @@ class VOConfig:
         tri_min_parallax_deg: a candidate track is promoted to a map point above this angle.
         ba_window_keyframes: keyframes in the windowed bundle adjustment (0 disables BA).
         ba_max_nfev: function evaluations per BA call.
+        ba_loss: robust loss of the bundle adjustment (``scipy.optimize.least_squares``, scale 1.5 px):
+            ``soft_l1`` (default), ``huber`` (before issue 14's KITTI work: on a car's windows its
+            steps were all rejected and the BA returned its start), ``cauchy``, ``arctan``, ``linear``.
         kf_max_rotation_deg: new keyframe when the camera has turned this much since the last
             keyframe (new corners are detected in the part of the view that rotated in).
         kf_min_live_tracks_ratio: new keyframe (and corner re-detection) when the live tracks,
@@ -137,6 +141,7 @@ class VOConfig:
     tri_min_parallax_deg: float = 1.0
     ba_window_keyframes: int = 6
     ba_max_nfev: int = 8
+    ba_loss: str = "soft_l1"
     kf_max_rotation_deg: float = 15.0
     kf_min_live_tracks_ratio: float = 0.5
     klt_rescue_levels: int = 2
@@ -197,6 +202,8 @@ class VOConfig:
                 raise ValueError(f"VOConfig.{key}={getattr(self, key)!r}: expected True or False")
         if self.corner_subpixel not in ("dither", "none"):
             raise ValueError(f"VOConfig.corner_subpixel={self.corner_subpixel!r}: expected 'dither' or 'none'")
+        if self.ba_loss not in BA_LOSSES:
+            raise ValueError(f"VOConfig.ba_loss={self.ba_loss!r}: expected one of {BA_LOSSES}")
         if self.ba_window_keyframes == 1:
             raise ValueError("VOConfig.ba_window_keyframes=1: expected 0 (off) or >= 2")
         R = np.asarray(self.R_body_cam, float)

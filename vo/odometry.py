@@ -808,7 +808,8 @@ class MonocularVO:
             opx.append(kf.obs_px[m])
         poses = [(self.kfs[i].R_cw, self.kfs[i].t_cw) for i in pose_idx]
         new_poses, X, rms = bundle_adjust(poses, fixed, self.map_X[pids], np.concatenate(op), np.concatenate(opt),
-                                          np.vstack(opx).astype(float), self.K, max_nfev=c.ba_max_nfev)
+                                          np.vstack(opx).astype(float), self.K, max_nfev=c.ba_max_nfev,
+                                          loss=c.ba_loss)
         for (R, t), i, f in zip(new_poses, pose_idx, fixed):
             if not f:
                 self.kfs[i].R_cw, self.kfs[i].t_cw = R, t

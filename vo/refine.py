@@ -29,7 +29,8 @@ def _rotate(rvecs: np.ndarray, pts: np.ndarray) -> np.ndarray:
 
 
 def bundle_adjust(poses: list, fixed: list, points: np.ndarray, obs_pose: np.ndarray, obs_point: np.ndarray,
-                  obs_px: np.ndarray, K: np.ndarray, max_nfev: int = 8, huber_px: float = 1.5):
+                  obs_px: np.ndarray, K: np.ndarray, max_nfev: int = 8, huber_px: float = 1.5,
+                  loss: str = "soft_l1"):
     """Refine poses and points.
 
     Args:
@@ -39,6 +40,11 @@ def bundle_adjust(poses: list, fixed: list, points: np.ndarray, obs_pose: np.nda
         obs_pose, obs_point: int arrays (O,) indexing poses / points of each observation.
         obs_px: Ox2 observed pixels.
         K: intrinsics.
+        huber_px: scale of the robust loss (pixels).
+        loss: robust loss of ``scipy.optimize.least_squares``. Not ``"huber"``: with it the
+            trust-region steps of a car window (KITTI) were all rejected and the call returned its
+            starting point unchanged within the VO's 8 evaluations (11 of 14 calls on KITTI 07's
+            first 60 frames); ``soft_l1`` (the same scale) converges there and is as robust.
     Returns:
         (poses, points, rms_px): refined copies and the final RMS reprojection error (pixels).
     """
@@ -78,7 +84,7 @@ def bundle_adjust(poses: list, fixed: list, points: np.ndarray, obs_pose: np.nda
     for k in range(6):
         A[2 * rows[has], 6 * slot[has] + k] = 1
         A[2 * rows[has] + 1, 6 * slot[has] + k] = 1
-    res = least_squares(residual, x0, jac_sparsity=A, method="trf", loss="huber", f_scale=huber_px,
+    res = least_squares(residual, x0, jac_sparsity=A, method="trf", loss=loss, f_scale=huber_px,
                         max_nfev=max_nfev, x_scale="jac", verbose=0)
     r, t, X = unpack(res.x)
     rms = float(np.sqrt(np.mean(res.fun ** 2))) if len(res.fun) else 0.0
