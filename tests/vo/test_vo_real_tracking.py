@@ -183,9 +183,9 @@ def test_kitti_excerpt_one_map():
 
 @pytest.mark.xfail(strict=True, reason="issue 14 goal |drift| <= 10 % missed on this excerpt (KITTI 07 frames 0-49, the "
                                        "first turn) since the bundle adjustment converges (soft-L1; the Huber one returned its "
-                                       "start on these windows): -11.1 % (Huber -8.9 %); 50-frame excerpts from frames "
-                                       "0/10/20/30/40/50 without attitude: soft-L1 -11.1 -13.8 -7.7 -3.7 +0.0 -1.0 %, ATE "
-                                       "0.03-0.19 m; Huber -8.9 -11.9 +2.3 -6.3 +3.2 +1.1 %, ATE 0.06-0.20 m")
+                                       "start on these windows): -12.9 % (Huber -2.8 %); 50-frame excerpts from frames "
+                                       "0/10/20/30/40/50 without attitude: soft-L1 -12.9 -15.2 -5.6 -1.9 -0.9 +0.2 %, ATE "
+                                       "0.03-0.21 m; Huber -2.8 -1.4 +9.5 -3.5 -3.2 -17.2 %, ATE up to 0.92 m")
 def test_kitti_excerpt_scale_drift():
     """The same excerpt: |drift| <= 10 % (issue 14 goal)."""
     images, t, cam, gp, _ = _load("kitti_07", 50)
@@ -221,7 +221,7 @@ def test_vehicle_with_attitude_prior_one_map_covers_90_percent(kitti_with_attitu
 
 
 @pytest.mark.xfail(strict=True, reason="issue 14 goal |drift| <= 5 % not reached on KITTI 07 (100 frames) with a "
-                                       "1-deg-noise attitude: median |drift| 9.2 % over 6 draws with the soft-L1 bundle "
+                                       "1-deg-noise attitude: median |drift| 8.3 % over 6 draws with the soft-L1 bundle "
                                        "adjustment (15 % with the Huber one, whose steps were rejected on these windows); "
                                        "the 50-frame excerpts that start in the first turn drift 13-15 %, the others 1-7 %")
 def test_vehicle_with_attitude_prior_scale_drift(kitti_with_attitude):
