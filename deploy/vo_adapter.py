@@ -40,7 +40,9 @@ class VOSample:
 #: keyframe, where integer-pixel KLT anchors read the motion 10-25 % large and the detector's gain with it (the
 #: velocity twin 6-15 % apart, far walls' λ̂ low; docs/sitl/velocity_mode.md); dithered anchors read it at unit
 #: gain. Not the dataset default: on real sequences of large motion it costs accuracy (``VOConfig`` docstring).
-FLIGHT_VO = {"corner_subpixel": "dither"}
+#: ``ba_loss`` stays the Huber loss every SITL result (twin tables, held-out flights, shipped artifacts) was measured
+#: with; the dataset VO's soft-L1 BA (Huber's trust-region steps were rejected on KITTI) is not measured in the SITL yet.
+FLIGHT_VO = {"corner_subpixel": "dither", "ba_loss": "huber"}
 
 
 class VOAdapter:
