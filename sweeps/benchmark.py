@@ -23,6 +23,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
 
 
 def main(argv=None) -> int:
+    from diffscale.tune import PRESETS
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--batches", default="1024,4096,16384,65536")
     ap.add_argument("--duration-s", type=float, default=60.0)
@@ -38,7 +39,7 @@ def main(argv=None) -> int:
     ap.add_argument("--scaling-batch-per-device", type=int, default=16384)
     ap.add_argument("--substeps", type=int, default=0, help="physics substeps per control tick (0 = vehicle default)")
     ap.add_argument("--out", default="runs/benchmark")
-    ap.add_argument("--tune-preset", choices=("cpu", "gpu", "gpu_x10"), default=None,
+    ap.add_argument("--tune-preset", choices=tuple(PRESETS), default=None,
                     help="add the tuning job at this preset: episodes/s per phase and overall")
     ap.add_argument("--quick", action="store_true", help="tiny sizes (CPU smoke test)")
     ap.add_argument("--distributed-batch", type=int, default=0,

@@ -230,7 +230,7 @@ def cma_stage(r: Runner, stages: Stages, theta0, budget: int, key: str = "cma", 
                             "mean": np.asarray(es.mean, float).tolist()})
         ck["gen"] += 1
         for k, g in prefixes.items():
-            if ck["gen"] == g and stages.get(k) is None:
+            if ck["gen"] == g:       # prefixes holds only stages not stored yet, and gen passes g once
                 finish(k, g)
         stages.put(f"{key}_ckpt", ck)
     return finish(key, gens)
