@@ -4,15 +4,17 @@ measurement tool, because single draws scatter by several points and a setting h
 the median and the worst of >= 12 draws, main and variant on the same draws.
 
     PYTHONPATH=$PWD/src:$PWD python tests/vo/drift_draws.py OUT.json [SEQ ...] [--seeds 0-11]
-        [--noise 1.0] [--cfg FIELD=VALUE ...] [--starts 0,25,50 --frames 50]
+        [--noise 1.0] [--cfg FIELD=VALUE ...] [--starts 0,25,50 --frames 50] [--focal-scale 1.0]
 
 SEQ: folders of ../shared/data (default tum_fr3_teddy euroc_mh01 kitti_07); ``--cfg`` overrides a
 ``VOConfig`` field; ``--frames N`` cuts each sequence into N-frame excerpts starting at each of
 ``--starts`` (comma-separated frame indices; default 0), every excerpt run with every seed (the
-KITTI-style goal is stated on 50-frame excerpts). Prints one line per draw and a summary per sequence; writes all rows to OUT.json.
+KITTI-style goal is stated on 50-frame excerpts); ``--focal-scale X`` gives the VO a camera whose fx and fy are X times
+the dataset's (the sensitivity to a calibration error: KITTI's turn drift moves by ~5 points per 1 % of focal length). Prints one line per draw and a summary per sequence; writes all rows to OUT.json.
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import sys
 import time
@@ -27,7 +29,7 @@ from vo.metrics import ate_rmse, scale_drift  # noqa: E402
 
 
 def _parse(argv):
-    out, seqs, seeds, noise, cfg, starts, frames = argv[0], [], list(range(12)), 1.0, {}, [0], None
+    out, seqs, seeds, noise, cfg, starts, frames, fscale = argv[0], [], list(range(12)), 1.0, {}, [0], None, 1.0
     i = 1
     while i < len(argv):
         a = argv[i]
@@ -38,6 +40,8 @@ def _parse(argv):
             starts = [int(x) for x in argv[i + 1].split(",")]
         elif a == "--frames":
             frames = int(argv[i + 1])
+        elif a == "--focal-scale":
+            fscale = float(argv[i + 1])
         elif a == "--noise":
             noise = float(argv[i + 1])
         elif a == "--cfg":
@@ -49,14 +53,15 @@ def _parse(argv):
             i += 1
             continue
         i += 2
-    return out, seqs or ["tum_fr3_teddy", "euroc_mh01", "kitti_07"], seeds, noise, cfg, starts, frames
+    return out, seqs or ["tum_fr3_teddy", "euroc_mh01", "kitti_07"], seeds, noise, cfg, starts, frames, fscale
 
 
 def main(argv):
-    out, seqs, seeds, noise, cfg, starts, frames = _parse(argv)
+    out, seqs, seeds, noise, cfg, starts, frames, fscale = _parse(argv)
     res = {}
     for name in seqs:
         images_all, t_all, cam, gp_all, gR_all = H._load(name)
+        cam = dataclasses.replace(cam, fx_px=cam.fx_px * fscale, fy_px=cam.fy_px * fscale)
         rows = []
         for start in starts:
             cut = slice(start, None if frames is None else start + frames)
@@ -81,7 +86,7 @@ def main(argv):
               f"{100 * res[name]['median_ate_over_path']:.2f} % ({res[name]['median_ate_m']:.3f} m), one map >= 90 % in "
               f"{sum(r['one_map'] >= 0.9 for r in rows)}/{len(rows)}, >= 95 % in {sum(r['one_map'] >= 0.95 for r in rows)} (min {100 * res[name]['min_one_map']:.0f} %)",
               flush=True)
-    Path(out).write_text(json.dumps(dict(config=cfg, seeds=seeds, noise_deg=noise, starts=starts, frames=frames,
+    Path(out).write_text(json.dumps(dict(config=cfg, seeds=seeds, noise_deg=noise, starts=starts, frames=frames, focal_scale=fscale,
                                           results=res), indent=1))
 
 

@@ -185,7 +185,10 @@ def test_kitti_excerpt_one_map():
                                        "first turn) since the bundle adjustment converges (soft-L1; the Huber one returned its "
                                        "start on these windows): -12.9 % (Huber -2.8 %); 50-frame excerpts from frames "
                                        "0/10/20/30/40/50 without attitude: soft-L1 -12.9 -15.2 -5.6 -1.9 -0.9 +0.2 %, ATE "
-                                       "0.03-0.21 m; Huber -2.8 -1.4 +9.5 -3.5 -3.2 -17.2 %, ATE up to 0.92 m")
+                                       "0.03-0.21 m; Huber -2.8 -1.4 +9.5 -3.5 -3.2 -17.2 %, ATE up to 0.92 m. The turn's drift "
+                                       "moves ~5 points per 1 % of focal length (fx, fy x 0.98: -4.1 %, x 1.02: -15.5 % on this "
+                                       "excerpt); the calibration is right, the VO carries a bias that acts like a 2 % long focal "
+                                       "(docs/history.md, 'The turn's scale drift, looked for')")
 def test_kitti_excerpt_scale_drift():
     """The same excerpt: |drift| <= 10 % (issue 14 goal)."""
     images, t, cam, gp, _ = _load("kitti_07", 50)
@@ -223,7 +226,9 @@ def test_vehicle_with_attitude_prior_one_map_covers_90_percent(kitti_with_attitu
 @pytest.mark.xfail(strict=True, reason="issue 14 goal |drift| <= 5 % not reached on KITTI 07 (100 frames) with a "
                                        "1-deg-noise attitude: median |drift| 8.3 % over 6 draws with the soft-L1 bundle "
                                        "adjustment (15 % with the Huber one, whose steps were rejected on these windows); "
-                                       "the 50-frame excerpts that start in the first turn drift 13-15 %, the others 1-7 %")
+                                       "the 50-frame excerpts that start in the first turn drift 13-15 %, the others 1-7 %; with fx, fy x "
+                                       "0.98 the 12-draw median is 4.4 % (8.4 % at the calibration; docs/history.md, 'The turn's "
+                                       "scale drift, looked for')")
 def test_vehicle_with_attitude_prior_scale_drift(kitti_with_attitude):
     """Goal: |scale drift| <= 5 % with the attitude prior, in the median of the noise draws."""
     gp, runs = kitti_with_attitude
