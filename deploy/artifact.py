@@ -66,7 +66,7 @@ def law_units(control: str) -> dict:
             "window_samples": "samples", "n_windows": "1", "n_windows_stable": "1", "max_step_ratio": "1",
             "k_up_weight": "1", "noise_floor_gain": "1", "noise_bias_gain": "1", "noise_bias_alpha_gain": "1",
             "noise_bias_quad": "1", "fall_boost": "1", "detector": "-",
-            "step2": "-", "k_max": k, "timeout_s": "s", "xy_kp_per_s2": "1/s^2", "xy_kd_per_s": "1/s",
+            "step2": "-", "stable_check": "-", "k_max": k, "timeout_s": "s", "xy_kp_per_s2": "1/s^2", "xy_kd_per_s": "1/s",
             "rtf_z_kp_per_s2": "1/s^2", "rtf_z_kd_per_s": "1/s", "rtf_z_kp_vel_per_s": "1/s",
             "rtf_settle_s": "s"}
 
@@ -127,9 +127,10 @@ def checksum(obj: Mapping) -> str:
 #: law parameters added after artifacts were first frozen, with the value every older artifact's law used
 #: (an artifact without the key was frozen before the parameter existed and flies as it always did)
 #: law parameters that are names, not numbers (LawConfig validates the choice)
-LAW_CHOICES = ("detector", "step2")
+LAW_CHOICES = ("detector", "step2", "stable_check")
 LAW_ADDED_LATER = {"k_up_weight": 0.5, "noise_floor_gain": 0.0, "noise_bias_gain": 0.0, "fall_boost": 0.0,
-                   "detector": "mean_abs", "noise_bias_alpha_gain": 0.0, "noise_bias_quad": 0.0, "step2": "decrease"}
+                   "detector": "mean_abs", "noise_bias_alpha_gain": 0.0, "noise_bias_quad": 0.0, "step2": "decrease",
+                   "stable_check": "window"}
 
 
 def _body(law: LawConfig, control, rate_hz, vehicle, limits, metrics, provenance, camera=None) -> dict:

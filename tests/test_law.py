@@ -255,3 +255,44 @@ def test_fall_boost_leaves_a_large_oscillation_faster_and_keeps_the_rate_near_th
         assert float(s.k) == pytest.approx(10.0 * np.exp(-p.decrease_rate_per_s * speed * DT), rel=1e-12), \
             (d_ratio, boost)
         assert L.fall_speedup(st, d_ratio * p.d_thr, p.d_thr, np) == pytest.approx(speed)
+
+
+def _fall_end(n_osc, **kw):
+    """Detect (10 samples of |u| = 2 > D_thr at m = 1), oscillate on for ``n_osc`` samples, then go quiet: the
+    state at the stable tick and the quiet samples it took."""
+    p, st, s = make(mass=1.0, **kw)
+    s = feed(p, st, s, [2.0] * 10 + [2.0] * n_osc)
+    assert s.phase == L.FALLING
+    for j in range(1, 200):
+        prev = s
+        s = feed(p, st, s, [0.1])
+        if s.phase == L.DONE:
+            return prev, s, j
+    raise AssertionError("no stable window")
+
+
+def test_sliding_stability_check_ends_the_fall_once_the_last_windows_are_quiet():
+    # W = 10, n_windows_stable = 2: stable once every 10-sample window of the last 20 samples has D < 1.5; after 23
+    # oscillating samples the window of the last 10 drops below 1.5 at the 3rd quiet sample ((2·7 + 0.1·3)/10 =
+    # 1.43), so the 11th such window (the 13th quiet sample) ends the fall
+    prev, s, j = _fall_end(23, stable_check="sliding")
+    assert j == 13
+    assert s.k_down == pytest.approx(prev.k) and s.k_down == pytest.approx(2.0 * np.exp(-0.5 * DT * (23 + 12)))
+    # the window check waits for the end of its aligned 20-sample window: 20 - 3 = 17 quiet samples
+    _, _, j = _fall_end(23)
+    assert j == 17
+
+
+def test_sliding_stability_check_resolves_k_down_to_a_tick():
+    # the oscillation outlasts the detection by 21..39 samples: with the window check k_down takes one value per
+    # 20-sample window, with the sliding check one value per sample (one tick's decrease, e^(r T_s), apart)
+    win = {round(float(_fall_end(n)[1].k_down), 9) for n in range(21, 40)}
+    sli = [float(_fall_end(n, stable_check="sliding")[1].k_down) for n in range(21, 40)]
+    assert len(win) <= 2
+    assert len(set(np.round(sli, 9))) == 19
+    np.testing.assert_allclose(np.diff(np.log(sli)), -0.5 * DT, rtol=1e-9)
+
+
+def test_sliding_check_is_validated():
+    with pytest.raises(Exception, match="stable_check"):
+        LawConfig(stable_check="every_tick")

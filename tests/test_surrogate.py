@@ -35,17 +35,19 @@ def _run(impl, v, temp=None, static=STATIC, lp=LP):
 
 @pytest.mark.parametrize("name", list(_sequences()))
 @pytest.mark.parametrize("mode,temp,rtol", [("soft", 1e-5, 1e-3), ("st", 0.2, 1e-6)])
-@pytest.mark.parametrize("k_up_weight,kappa,boost,det,step2", [
-    (0.5, 0.0, 0.0, L.MEAN_ABS, L.DECREASE), (0.0, 0.0, 0.0, L.MEAN_ABS, L.DECREASE),
-    (0.5, 1.5, 0.0, L.MEAN_ABS, L.DECREASE), (0.0, 0.0, 2.0, L.MEAN_ABS, L.DECREASE),
-    (0.0, 1.0, 0.0, L.RMS, L.DECREASE), (0.0, 0.0, 0.0, L.MEAN_ABS, L.FALLBACK),
-    (0.5, 1.0, 2.0, L.MEAN_ABS, L.FALLBACK), (0.0, 0.0, 0.0, L.COVARIANCE, L.DECREASE)])
-def test_limit_reproduces_hard_law_open_loop(name, mode, temp, rtol, k_up_weight, kappa, boost, det, step2):
+@pytest.mark.parametrize("k_up_weight,kappa,boost,det,step2,check", [
+    (0.5, 0.0, 0.0, L.MEAN_ABS, L.DECREASE, L.WINDOW), (0.0, 0.0, 0.0, L.MEAN_ABS, L.DECREASE, L.WINDOW),
+    (0.5, 1.5, 0.0, L.MEAN_ABS, L.DECREASE, L.WINDOW), (0.0, 0.0, 2.0, L.MEAN_ABS, L.DECREASE, L.WINDOW),
+    (0.0, 1.0, 0.0, L.RMS, L.DECREASE, L.WINDOW), (0.0, 0.0, 0.0, L.MEAN_ABS, L.FALLBACK, L.WINDOW),
+    (0.5, 1.0, 2.0, L.MEAN_ABS, L.FALLBACK, L.WINDOW), (0.0, 0.0, 0.0, L.COVARIANCE, L.DECREASE, L.WINDOW),
+    (0.0, 0.0, 0.0, L.MEAN_ABS, L.DECREASE, L.SLIDING), (0.5, 1.0, 2.0, L.MEAN_ABS, L.FALLBACK, L.SLIDING)])
+def test_limit_reproduces_hard_law_open_loop(name, mode, temp, rtol, k_up_weight, kappa, boost, det, step2, check):
     """Also with the noise-floor detector (κ > 0), measured the same way in both laws, with the faster
-    decrease while D is above the threshold (fall_boost > 0), with the RMS and covariance detectors and with step
-    2's fall back to the last gain without detection and the slow rise to the next detection (step2 "fallback")."""
+    decrease while D is above the threshold (fall_boost > 0), with the RMS and covariance detectors, with step
+    2's fall back to the last gain without detection and the slow rise to the next detection (step2 "fallback")
+    and with step 2's stability tested every tick on a sliding window (stable_check "sliding")."""
     v = _sequences()[name]
-    static = STATIC._replace(k_up_weight=k_up_weight, fall_boost=boost, detector=det, step2=step2)
+    static = STATIC._replace(k_up_weight=k_up_weight, fall_boost=boost, detector=det, step2=step2, stable_check=check)
     lp = LP._replace(noise_floor_gain=jnp.float32(kappa))
     sh, (kh, ph, dh) = _run(None, v, static=static, lp=lp)
     ss, (ks, ps, ds) = _run(S.SurrogateLaw(mode), v, temp, static=static, lp=lp)

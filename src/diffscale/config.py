@@ -443,6 +443,9 @@ class LawConfig:
     # "fallback": K returns to the last gain whose window showed no detection, settles there (the decrease and
     # stable window as in "decrease"), then rises at decrease_rate_per_s until D > D_thr again: k_down = that gain
     step2: str = "decrease"
+    # step 2's stability test: "window" (the paper: once per window of n_windows_stable sub-windows, so k_down moves in
+    # steps of exp(decrease_rate_per_s * window)) or "sliding": every tick, on the last n_windows_stable * W samples
+    stable_check: str = "window"
     k_max: float = 1e4
     timeout_s: float = 45.0                 # no estimate by then -> failure
     # horizontal PID on unscaled X, Y (metric gains, scaled by the pseudo-scale, eq. 30)
@@ -468,6 +471,8 @@ class LawConfig:
             raise ConfigError(f"{w}.detector = {self.detector!r}: expected one of {', '.join(DETECTORS)}")
         if self.step2 not in STEP2_MODES:
             raise ConfigError(f"{w}.step2 = {self.step2!r}: expected one of {', '.join(STEP2_MODES)}")
+        if self.stable_check not in STABLE_CHECKS:
+            raise ConfigError(f"{w}.stable_check = {self.stable_check!r}: expected one of {', '.join(STABLE_CHECKS)}")
         for k in ("window_samples", "n_windows", "n_windows_stable"):
             _check_number(w, k, getattr(self, k), lo=1, integer=True)
         if self.k0 > self.k_max:
@@ -481,6 +486,9 @@ DETECTORS = ("mean_abs", "rms", "covariance")
 #: detection and a slow rise to the next detection (velocity mode: the loop's oscillation must stay small, see
 #: docs/sitl/velocity_mode.md)
 STEP2_MODES = ("decrease", "fallback")
+#: ``LawConfig.stable_check``: step 2's "stable again" test once per window (the paper) or on a sliding window every tick
+#: (:func:`diffscale.law.quiet_update`)
+STABLE_CHECKS = ("window", "sliding")
 TUNABLE = ("d_thr", "p_gain", "alpha", "k0", "decrease_rate_per_s", "noise_floor_gain")
 #: the thesis' law (its detector has no noise floor): ``TuneConfig(tuned=PAPER_TUNABLE)`` keeps κ at 0
 PAPER_TUNABLE = TUNABLE[:5]

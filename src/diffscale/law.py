@@ -18,7 +18,8 @@ One control tick (:func:`estimator_step`):
    ``D > D_thr`` is a detection: ``k_up = K`` and step 2 starts. Step 2 (falling): ``K`` decays at
    ``decrease_rate_per_s``; a window of ``n_windows_stable · W`` samples with ``D < D_thr`` means
    stable again: ``k_down = K``, ``K_cr ≈ w k_up + (1 − w) k_down`` (:func:`critical_gain`; the paper's
-   midpoint ``w = 1/2``), ``λ̂ = K_cr / α``, RTF mode.
+   midpoint ``w = 1/2``), ``λ̂ = K_cr / α``, RTF mode. ``stable_check = "sliding"`` (:attr:`LawConfig.stable_check`)
+   tests the same window every tick (:func:`quiet_update`), so ``k_down`` is not quantized by the window's length.
    No estimate after ``timeout_s`` → failed (RTF on the last pseudo-scale).
    ``step2 = "fallback"`` (:attr:`LawConfig.step2`, velocity mode's profile): on detection ``K`` returns to
    ``k_last``, the gain of the last main window without detection; step 2's decrease runs from there until a stable
@@ -43,6 +44,7 @@ MEAN_ABS, RMS, COVARIANCE = 0, 1, 2     # LawStatic.detector (LawConfig.detector
 DETECTOR_CODES = {"mean_abs": MEAN_ABS, "rms": RMS, "covariance": COVARIANCE}
 HIST_TICKS = 64                         # the covariance detector's command history: its longest lag, ticks
 DECREASE, FALLBACK = 0, 1               # LawStatic.step2 (LawConfig.step2 "decrease" / "fallback")
+WINDOW, SLIDING = 0, 1                  # LawStatic.stable_check (LawConfig.stable_check "window" / "sliding")
 RMS_PER_MEAN_ABS = float(np.sqrt(np.pi / 2))   # RMS / mean |n| of Gaussian noise
 
 
@@ -81,6 +83,7 @@ class LawStatic(NamedTuple):
     rtf_z_kp: float
     rtf_z_kd: float
     rtf_z_kp_vel: float
+    stable_check: int = WINDOW    # step 2's stability test: WINDOW (the paper) or SLIDING (quiet_update)
 
 
 class LawState(NamedTuple):
@@ -108,6 +111,8 @@ class LawState(NamedTuple):
     creep: object        # 0: settling at the fall-back gain; 1: rising slowly to the next detection (int)
     # detector "covariance"
     hist: object         # [HIST_TICKS] the command u of the last valid ticks, newest first
+    # stable_check "sliding"
+    quiet: object        # consecutive falling ticks whose sub-window D (the last W samples) is below D_thr (int)
 
 
 class Measurement(NamedTuple):
@@ -147,7 +152,8 @@ def static_from_config(cfg: LawConfig, *, control: str, dt_s: float, mass_kg: fl
         k_max=float(cfg.k_max), timeout_s=float(cfg.timeout_s), u_max=float(u_max),
         a_xy_max=float(9.81 * np.tan(max_tilt_rad)), xy_kp=float(cfg.xy_kp_per_s2),
         xy_kd=float(cfg.xy_kd_per_s), rtf_z_kp=float(cfg.rtf_z_kp_per_s2), rtf_z_kd=float(cfg.rtf_z_kd_per_s),
-        rtf_z_kp_vel=float(cfg.rtf_z_kp_vel_per_s))
+        rtf_z_kp_vel=float(cfg.rtf_z_kp_vel_per_s),
+        stable_check=SLIDING if cfg.stable_check == "sliding" else WINDOW)
 
 
 def critical_gain(static: LawStatic, k_up, k_down):
@@ -197,7 +203,7 @@ def init(params: LawParams, static: LawStatic, xp=np, *, pos0=None) -> LawState:
         z_ref=pos0[2] + zero, z_hold=zero, xy_ref=pos0[:2] + zero,
         e_prev=zero, fl_sum=zero, fl_n=zero, fl_ticks=xp.asarray(0),
         k_last=params.k0 / (1.0 + static.max_step_ratio) + zero, creep=xp.asarray(0),
-        hist=xp.zeros(HIST_TICKS) + zero)
+        hist=xp.zeros(HIST_TICKS) + zero, quiet=xp.asarray(0))
 
 
 def detector_input(static: LawStatic, state, meas: Measurement):
@@ -333,20 +339,35 @@ def window_push(params: LawParams, static: LawStatic, state, sample, xp=np):
     return ring, count, detector_value(params, static, state, xp.sum(ring), xp)
 
 
-def window_events(params: LawParams, static: LawStatic, state, count, d, t_s) -> WindowEvents:
-    """The law's timing on the window's D (its running max since the window started) after ``count`` samples."""
+def quiet_update(params: LawParams, static: LawStatic, state, count, d_now, xp=np):
+    """``stable_check = "sliding"``: the number of consecutive falling ticks (this one included) at which the last
+    ``W`` samples' D is below ``D_thr`` (0 while the sub-window since the fall's start is not yet full, and outside
+    step 2's decrease). :func:`window_events` calls the loop stable once it reaches ``(n_windows_stable − 1) W + 1``,
+    i.e. once every ``W``-sample window in the last ``n_windows_stable · W`` samples is quiet: the paper's test,
+    evaluated every tick instead of once per window, so ``k_down`` is found to one tick's decrease
+    (``e^(r T_s)``) instead of one window's (``e^(r n_windows_stable W T_s)``: ×1.37 at 0.317 /s and 1 s)."""
+    falling = (state.phase == FALLING) & (state.creep == 0)
+    quiet = xp.where(d_now < params.d_thr, state.quiet + 1, 0)
+    return xp.where(falling & (count >= static.window_samples), quiet, 0)
+
+
+def window_events(params: LawParams, static: LawStatic, state, count, d, t_s, quiet=None) -> WindowEvents:
+    """The law's timing on the window's D (its running max since the window started) after ``count`` samples;
+    ``quiet``: :func:`quiet_update`'s count (``stable_check = "sliding"``: the settling ends on it, not on D)."""
     W = static.window_samples
     rising, falling = state.phase == RISING, state.phase == FALLING
     detect = rising & (d > params.d_thr)
     end_rise = rising & (~detect) & (count >= static.n_windows * W)
     end_fall = falling & (count >= static.n_windows_stable * W)
-    if static.step2 == FALLBACK:
-        creeping = falling & (state.creep > 0)
+    creeping = falling & (state.creep > 0) if static.step2 == FALLBACK else falling & False
+    if static.stable_check == SLIDING:     # the settling's window has no fixed end: it ends once it is quiet
+        settled = falling & ~creeping & (quiet >= (static.n_windows_stable - 1) * W + 1)
+        end_fall = settled | (end_fall & creeping)
+    else:
         settled = end_fall & (d < params.d_thr) & ~creeping
+    if static.step2 == FALLBACK:
         stable = creeping & (d > params.d_thr)
     else:
-        creeping = falling & False
-        settled = end_fall & (d < params.d_thr)
         stable = settled
     timeout = (state.phase < DONE) & (~stable) & (t_s >= static.timeout_s)
     return WindowEvents(detect, end_rise, end_fall, stable, timeout, detect | end_rise | end_fall, settled, creeping)
@@ -373,7 +394,8 @@ def detector_update(params: LawParams, static: LawStatic, state: LawState, u_abs
     d = xp.where(count >= static.window_samples, xp.maximum(state.d, d_now), state.d)
     falling = state.phase == FALLING
     t_s = state.t_s + dt
-    ev = window_events(params, static, state, count, d, t_s)
+    quiet = quiet_update(params, static, state, count, d_now, xp)
+    ev = window_events(params, static, state, count, d, t_s, quiet)
     # step 1: end-of-window adaptation (eq. 29); step 2: slow decrease, which a stable window ends ("fallback": a
     # stable window ends the settling at the fall-back gain, and the slow rise after it ends at the next detection)
     k_adapted = xp.clip(state.k + gain_step(params, static, state.k, d, xp), 1e-6, static.k_max)
@@ -405,7 +427,7 @@ def detector_update(params: LawParams, static: LawStatic, state: LawState, u_abs
         t_s=t_s, t_est_s=xp.where(ev.stable, t_s, state.t_est_s),
         n_adapt=state.n_adapt + xp.where(ev.end_rise, 1, 0),
         k_last=xp.where(ev.end_rise, state.k, state.k_last),
-        creep=xp.where(ev.settled & fallback, 1, state.creep))
+        creep=xp.where(ev.settled & fallback, 1, state.creep), quiet=xp.where(reset, 0, quiet))
 
 
 def estimator_step(params: LawParams, static: LawStatic, state: LawState, meas: Measurement,

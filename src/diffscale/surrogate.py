@@ -80,6 +80,7 @@ class SurrogateState(NamedTuple):
     w_creep: object      # soft weight of the slow rise (step2 "fallback"; 0 otherwise)
     w_creep0: object     # w_creep at the start of the current window
     hist: object         # detector "covariance" (law.LawState): the command's delay line
+    quiet: object        # stable_check "sliding" (law.quiet_update): hard skeleton like phase
 
     @property
     def k_up(self):
@@ -153,7 +154,7 @@ class SurrogateLaw:
             w_rise=one, w_fall=zero, w_done=zero, w_rise0=one, kup_num=zero, kup_den=zero,
             kdn_num=zero, kdn_den=zero, t_num=zero, temp=zero + self.temperature,
             e_prev=h.e_prev, fl_sum=h.fl_sum, fl_n=h.fl_n, fl_ticks=h.fl_ticks,
-            k_last=h.k_last, creep=h.creep, w_creep=zero, w_creep0=zero, hist=h.hist)
+            k_last=h.k_last, creep=h.creep, w_creep=zero, w_creep0=zero, hist=h.hist, quiet=h.quiet)
 
     def detector_update(self, params: LawParams, static: LawStatic, s: SurrogateState, u_abs,
                         xp) -> SurrogateState:
@@ -166,7 +167,8 @@ class SurrogateLaw:
         # hard skeleton (timing): law.window_events, the hard law's own, on the smooth D
         fallback = static.step2 == L.FALLBACK
         t_s = s.t_s + dt
-        ev = L.window_events(params, static, s, count, d, t_s)
+        quiet = L.quiet_update(params, static, s, count, d_now, xp)
+        ev = L.window_events(params, static, s, count, d, t_s, quiet)
         end_rise, end_fall, stable_h, timeout, restart = ev.end_rise, ev.end_fall, ev.stable, ev.timeout, ev.restart
         settled_h = ev.settled
 
@@ -235,7 +237,8 @@ class SurrogateLaw:
             kup_num=keep(kup_num, s.kup_num), kup_den=keep(kup_den, s.kup_den),
             kdn_num=keep(kdn_num, s.kdn_num), kdn_den=keep(kdn_den, s.kdn_den), t_num=keep(t_num, s.t_num),
             k_last=xp.where(end_rise, s.k, s.k_last), creep=xp.where(settled_h & fallback, 1, s.creep),
-            w_creep=keep(w_creep, s.w_creep), w_creep0=xp.where(active & restart, w_creep, s.w_creep0))
+            w_creep=keep(w_creep, s.w_creep), w_creep0=xp.where(active & restart, w_creep, s.w_creep0),
+            quiet=xp.where(reset, 0, quiet))
 
     def estimator_step(self, params: LawParams, static: LawStatic, state: SurrogateState, meas: Measurement,
                        xp=np) -> tuple[SurrogateState, Command]:

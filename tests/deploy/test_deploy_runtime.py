@@ -22,9 +22,9 @@ def test_runtime_imports_no_jax_no_mujoco():
     assert json.loads(out.strip().splitlines()[-1]) == []
 
 
-def _parity_artifact(step2="decrease", detector="mean_abs"):
+def _parity_artifact(step2="decrease", detector="mean_abs", stable_check="window"):
     law = LawConfig(window_samples=10, n_windows=2, n_windows_stable=2, timeout_s=3.5, k0=1.0, step2=step2,
-                    detector=detector)
+                    detector=detector, stable_check=stable_check)
     return build_artifact(law, control="thrust", rate_hz=100.0, vehicle=vehicle_block("ardrone"),
                           limits={"scale_min": 1e-3, "scale_max": 1e9})
 
@@ -46,11 +46,13 @@ def _inputs(n_seq=120, n_t=400, seed=0):
     return pos, vel, valid, params
 
 
-@pytest.mark.parametrize("step2,detector", [("decrease", "mean_abs"), ("fallback", "mean_abs"),
-                                            ("decrease", "covariance")])
-def test_runtime_matches_jax_law(tmp_path, step2, detector):
+@pytest.mark.parametrize("step2,detector,stable_check", [("decrease", "mean_abs", "window"),
+                                                         ("fallback", "mean_abs", "window"),
+                                                         ("decrease", "covariance", "window"),
+                                                         ("decrease", "mean_abs", "sliding")])
+def test_runtime_matches_jax_law(tmp_path, step2, detector, stable_check):
     pytest.importorskip("jax", reason="the parity reference is the study's JAX law ([sim]); .[deploy] has no JAX")
-    art = _parity_artifact(step2, detector)
+    art = _parity_artifact(step2, detector, stable_check)
     static = law_static(art)
     pos, vel, valid, params = _inputs()
     np.savez(tmp_path / "in.npz", pos=pos, vel=vel, valid=valid, params=params, static=np.array(static, float))
