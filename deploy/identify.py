@@ -52,6 +52,11 @@ RISE_SHARE = 0.6
 #: detection puts it a whole rung higher; within one delay the study's k_down/λ deviates 1.8 % (median, p90
 #: 3.3 %) against 3.8 % (p90 8.2 %) for the paper's midpoint (SITL profile, 1024 test episodes)
 K_UP_WEIGHT = 0.0
+#: step 2's stability test (LawConfig.stable_check): every tick on the last n_windows_stable sub-windows, not once per
+#: such window, so k_down is found to one tick's decrease instead of e^(r · 1 s) (×1.37 for the 25 fps / 100 ms law's
+#: 0.317/s): study test medians with the same tuned laws 6.6 -> 1.6 % (25/100), 3.3 -> 0.3 % (30/50), 3.8 -> 0.4 % (45/80);
+#: thrust mode only (docs/sitl/heldout_cameras.md)
+STABLE_CHECK = "sliding"
 #: velocity mode's step 2 (LawConfig.step2): above a few cm of oscillation the vertical velocity loop saturates (the
 #: rotor thrust clamp) and the oscillation outlives K_cr: with the paper's slow decrease from the detected gain k_down
 #: ends at K_cr/2-K_cr/4 (docs/sitl/velocity_mode.md). The fall back to the last gain without detection ends the
@@ -105,6 +110,8 @@ def law_structure(scale_range, rate_hz: float, estimate_within_s: float, *, step
     out = dict(max_step_ratio=float(step_ratio), n_windows=int(n), timeout_s=float(estimate_within_s),
                k_up_weight=K_UP_WEIGHT,
                rise_windows=int(rungs), rise_s=float(rungs * n * sub_s))
+    if control == "thrust":         # velocity mode's fall back (below) was measured with the window test only
+        out["stable_check"] = STABLE_CHECK
     if control == "velocity":
         from diffscale.theory import alpha_prediction
         alpha = alpha_prediction(ts_s=1.0 / float(rate_hz), delay_steps=int(delay_steps_max), mode="velocity",
@@ -704,6 +711,9 @@ def profile_toml(res: dict, *, git_rev: str, created: str, position_noise: str =
     lines.append(f"k_up_weight = {lw['k_up_weight']!r}    # K_cr = w k_up + (1 - w) k_down: k_up is on the x"
                  f"{1 + lw['max_step_ratio']:g} ladder, k_down (where the decrease found the loop stable) is 2x tighter "
                  "in the study")
+    if "stable_check" in lw:
+        lines.append(f"stable_check = {lw['stable_check']!r}    # step 2's stable window tested every tick (sliding), "
+                     "not once per window: k_down is not quantized by the window's decrease")
     if "step2" in lw:
         lines.append(f"step2 = {lw['step2']!r}    # on detection back to the last gain without detection, then a slow rise "
                      "to the next detection (= k_down): the velocity loop's oscillation saturates above a few cm and "

@@ -221,6 +221,8 @@ def test_sitl_identification_recovers_latency(sitl_ident):
     law = prof["law"]
     assert law["timeout_s"] == 30.0 and law["n_windows"] == ident["law"]["n_windows"] and law["max_step_ratio"] == 0.3
     assert law["k_up_weight"] == 0.0
+    from diffscale.config import law_from_dict
+    assert law["stable_check"] == "sliding" and law_from_dict(law).stable_check == "sliding"
     # the SITL's thrust slope at hover (realism thrust curve; test-only truth): the metric scale's correction
     from deploy.vehicles.realism import RealismConfig, rotor_forces
     f_max, f_h = 2.5, M * 9.81 / 4
@@ -256,6 +258,7 @@ def test_law_structure_fits_the_rise_over_the_envelope_into_the_time_limit():
     s = law_structure((0.3, 5.0), 100.0, 30.0)
     # ceil(ln(16.7)/ln(1.3)) = 11 capped rises of n x 0.5 s within 0.6 x 30 s -> n = 3
     assert (s["rise_windows"], s["n_windows"], s["timeout_s"], s["max_step_ratio"], s["k_up_weight"]) == (11, 3, 30.0, 0.3, 0.0)
+    assert s["stable_check"] == "sliding"           # k_down to one tick's decrease, not one stable window's
     assert s["rise_s"] <= RISE_SHARE * 30.0
     assert law_structure((0.3, 5.0), 100.0, 30.0 * 4)["n_windows"] == 4          # never longer than the default
     assert law_structure((1.0, 2.0), 100.0, 30.0)["n_windows"] == 4
@@ -279,4 +282,5 @@ def test_velocity_law_structure_falls_back_and_starts_below_the_envelope():
     a = alpha_prediction(ts_s=0.01, delay_steps=6, mode="velocity", tau_s=0.08)
     assert v["step2"] == "fallback" and v["k0"] == pytest.approx(a * 0.3 / 1.3, rel=1e-3) and v["fall_boost"] > 0
     assert v["n_windows"] == thrust["n_windows"]
+    assert "stable_check" not in v                     # velocity mode keeps the window test (not measured there)
     LawConfig(**{k: v[k] for k in ("step2", "k0", "decrease_rate_per_s", "fall_boost", "max_step_ratio", "n_windows")})
