@@ -2,12 +2,6 @@ import os
 
 os.environ.setdefault("MPLBACKEND", "Agg")
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
-# The suite is compile-bound: each MJX program is compiled once and run on a few episodes, where LLVM's
-# optimization passes cost more time than they save (compile-heavy tests 30-45 % faster, e.g. the two gradient
-# checks of test_freebody/test_tune 227 -> 125 s). Results are the same programs' (tolerances unchanged); a flag
-# given in XLA_FLAGS wins. Subprocesses started by tests inherit it.
-if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0").strip()
 
 
 import shutil  # noqa: E402

@@ -47,6 +47,12 @@ NOT_RESULTS = ("episodes_per_s", "episodes_wall_s", "traces_wall_s", "wall_s", "
 
 def _env():
     env = dict(os.environ, JAX_PLATFORMS="cpu", MPLBACKEND="Agg")
+    # these jobs are compile-bound (every process compiles the whole job for a few episodes): XLA's CPU backend at
+    # optimization level 0 compiles the gradient checks of test_freebody/test_tune in 125 s instead of 227 s here.
+    # Every process of a comparison gets the same flags. Not for the whole suite: level 0 rounds differently from
+    # the default in places, and test_freebody asserts that two different programs agree bit for bit.
+    if "xla_backend_optimization_level" not in env.get("XLA_FLAGS", ""):
+        env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0").strip()
     env["PYTHONPATH"] = os.pathsep.join([str(ROOT / "src"), str(ROOT), env.get("PYTHONPATH", "")])
     for k in distributed.ENV.values():
         env.pop(k, None)
