@@ -8,7 +8,6 @@ import numpy as np
 from vo.attitude import FrameAlignment
 from vo.config import R_BODY_CAM_FORWARD, VOConfig
 from vo.geometry import rodrigues, rotvec
-from vo.metrics import scale_drift
 from vo.odometry import MonocularVO
 
 import test_vo_real_tracking as H
@@ -61,16 +60,3 @@ def test_map_frame_is_turned_onto_the_attitudes_on_a_real_sequence():
     8-frame mean's own noise and the tracker's drift since)."""
     on, off = zip(*(_offsets(s) for s in range(4)))
     assert np.median(off) > 2 * np.median(on), (on, off)
-
-
-def test_handheld_scale_drift_over_twelve_draws():
-    """Issue 14 goal on fr3_teddy with the 1-deg attitude prior: median |scale drift| <= 5 % over
-    twelve noise draws (the number of draws tests/vo/drift_draws.py judges settings on; the six
-    draws of test_vo_real_tracking's fixture scatter by several points)."""
-    images, t, cam, gp, gR = H._load("tum_fr3_teddy")
-    drifts = []
-    for seed in range(12):
-        ok, mid, pos, _ = H._run(images, t, cam, gR, noise_deg=1.0, seed=seed)
-        main = H._main_map(ok, mid)
-        drifts.append(abs(scale_drift(pos[main], gp[main])))
-    assert np.median(drifts) <= 0.05, drifts

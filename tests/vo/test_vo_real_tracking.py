@@ -95,12 +95,14 @@ def teddy():
 
 
 SEEDS = (0, 1, 2, 3, 4, 5)
+DRIFT_SEEDS = tuple(range(12))     # the number of draws tests/vo/drift_draws.py judges settings on
 
 
 @pytest.fixture(scope="module")
 def teddy_with_attitude(teddy):
+    """Twelve attitude-noise draws (DRIFT_SEEDS); the map and ATE goals read the first six (SEEDS)."""
     images, t, cam, gp, gR = teddy
-    return [_run(images, t, cam, gR, noise_deg=1.0, seed=s) for s in SEEDS]
+    return [_run(images, t, cam, gR, noise_deg=1.0, seed=s) for s in DRIFT_SEEDS]
 
 
 def test_handheld_with_attitude_prior_one_map_and_ate(teddy, teddy_with_attitude):
@@ -109,7 +111,7 @@ def test_handheld_with_attitude_prior_one_map_and_ate(teddy, teddy_with_attitude
     attitude noise makes single draws scatter: 0.8-2.9 % measured over six)."""
     _, _, _, gp, _ = teddy
     ates = []
-    for ok, mid, pos, events in teddy_with_attitude:
+    for ok, mid, pos, events in teddy_with_attitude[:len(SEEDS)]:
         main = _main_map(ok, mid)
         assert main.mean() >= 0.90, (main.mean(), events)
         ates.append(ate_rmse(pos[main], gp[main]) / _path_length(gp[main]))
@@ -117,13 +119,13 @@ def test_handheld_with_attitude_prior_one_map_and_ate(teddy, teddy_with_attitude
 
 
 def test_handheld_with_attitude_prior_scale_drift(teddy, teddy_with_attitude):
-    """Goal: |scale drift| <= 5 % with the attitude prior, in the median of the noise draws. (Missed,
-    median 5.3 %, until the bundle adjustment's loss was changed from Huber, whose steps were rejected
-    on car windows, to soft-L1: docs/history.md, issue 14, KITTI session.)"""
+    """Goal: |scale drift| <= 5 % with the attitude prior, in the median of twelve noise draws (the six draws of
+    the ATE test scatter by several points). (Missed, median 5.3 %, until the bundle adjustment's loss was changed
+    from Huber, whose steps were rejected on car windows, to soft-L1: docs/history.md, issue 14, KITTI session.)"""
     _, _, _, gp, _ = teddy
     drifts = [abs(scale_drift(pos[_main_map(ok, mid)], gp[_main_map(ok, mid)]))
               for ok, mid, pos, _ in teddy_with_attitude]
-    assert np.median(drifts) <= 0.05, drifts
+    assert len(drifts) == len(DRIFT_SEEDS) and np.median(drifts) <= 0.05, drifts
 
 
 def test_blank_frames_relocalize_into_the_same_map(teddy):
