@@ -346,12 +346,14 @@ def quiet_update(params: LawParams, static: LawStatic, state, count, d_now, xp=n
     i.e. once every ``W``-sample window in the last ``n_windows_stable · W`` samples is quiet: the paper's test,
     evaluated every tick instead of once per window, so ``k_down`` is found to one tick's decrease
     (``e^(r T_s)``) instead of one window's (``e^(r n_windows_stable W T_s)``: ×1.37 at 0.317 /s and 1 s)."""
+    if static.stable_check != SLIDING:     # the window test never reads the count: it stays 0
+        return state.quiet
     falling = (state.phase == FALLING) & (state.creep == 0)
     quiet = xp.where(d_now < params.d_thr, state.quiet + 1, 0)
     return xp.where(falling & (count >= static.window_samples), quiet, 0)
 
 
-def window_events(params: LawParams, static: LawStatic, state, count, d, t_s, quiet=None) -> WindowEvents:
+def window_events(params: LawParams, static: LawStatic, state, count, d, t_s, quiet) -> WindowEvents:
     """The law's timing on the window's D (its running max since the window started) after ``count`` samples;
     ``quiet``: :func:`quiet_update`'s count (``stable_check = "sliding"``: the settling ends on it, not on D)."""
     W = static.window_samples
