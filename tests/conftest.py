@@ -79,3 +79,25 @@ def mc_run(tmp_path_factory):
                                         run=rf)
     return {"out": out, "law": law, "info": info, "summary": summary, "scenario": sc, "base": law0,
             "run_key": rf.run_key}
+
+
+# Session fixtures that several modules share: under pytest-xdist (`make test` runs `-n auto --dist loadgroup`) the
+# modules that use one run in one worker, so the fixture is built once (the SITL flights are 14 fly.py processes).
+SHARED_SESSION_FIXTURES = ("flights", "mc_run")
+
+
+def pytest_collection_modifyitems(config, items):
+    """One xdist group per test module, or per shared session fixture for the modules that use it: a module's tests
+    stay in one worker (its module fixtures are built once), and so do all users of a shared session fixture."""
+    if not config.pluginmanager.hasplugin("xdist") or config.getoption("dist", "no") != "loadgroup":
+        return
+    uses: dict[str, str] = {}
+    for item in items:
+        mod = item.nodeid.split("::")[0]
+        for name in SHARED_SESSION_FIXTURES:
+            if name in getattr(item, "fixturenames", ()):
+                uses.setdefault(mod, name)
+    for item in items:
+        if not any(True for _ in item.iter_markers("xdist_group")):
+            mod = item.nodeid.split("::")[0]
+            item.add_marker(pytest.mark.xdist_group(uses.get(mod, mod)))
