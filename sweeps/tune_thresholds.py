@@ -74,6 +74,13 @@ def parse_args(argv):
                         "(law.detector 'rms', noise_floor_gain tuned); covariance: the command's delayed covariance "
                         "at half the critical period π m / (α T_s) (law.detector 'covariance', de Croon 2016; "
                         "no noise floor)")
+    p.add_argument("--calibration-episodes", type=cli.count(), metavar="N",
+                   help="episodes of the α(N) / noise-correction calibration (default: the preset's, cpu 256, gpu 1024)")
+    p.add_argument("--calibration-tail", type=cli.count(), metavar="N",
+                   help="calibrate the noise correction on N more episodes at the scenario's top VO noise "
+                        "(vo_noise_factor's upper end; own seed stream); default: none")
+    p.add_argument("--calibration-quad-alpha", action="store_true",
+                   help="the noise correction's rho^2 coefficient changes with ln alpha(N) (noise_bias_quad_alpha_gain)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.add_argument("--jax-cache", default=os.environ.get("DIFFSCALE_JAX_CACHE", "~/.cache/diffscale/jax"),
                    help="persistent XLA compilation cache ('' disables)")
@@ -112,7 +119,11 @@ def main(argv=None) -> int:
         over = {k: v for k, v in (("episodes", a.episodes), ("iterations", a.iterations),
                                    ("test_episodes", a.test_episodes), ("val_episodes", a.val_episodes),
                                    ("alpha_model", a.alpha_model), ("surrogate_mode", a.mode),
-                                   ("ship", a.ship)) if v is not None}
+                                   ("ship", a.ship), ("calibration_episodes", a.calibration_episodes),
+                                   ("calibration_tail_episodes", a.calibration_tail))
+                if v is not None}
+        if a.calibration_quad_alpha:
+            over["calibration_quad_alpha"] = True
         over["seed"] = a.seed
         no_floor = a.detector in ("paper", "covariance")     # the covariance needs no noise floor
         over["tuned"] = config.PAPER_TUNABLE if no_floor else config.TUNABLE

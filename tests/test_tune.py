@@ -428,3 +428,92 @@ def test_paper_row_keeps_the_thesis_detector_when_the_run_tunes_rms():
     assert r.paper_env.law_cfg.timeout_s == r.eval_env.law_cfg.timeout_s
     plain = tune.Runner(SC, PAPER_LAW, TC)
     assert plain.paper_env is plain.eval_env          # no second environment (no second compile) for the paper
+
+
+def test_delay_calibration_fits_a_quad_term_that_changes_with_the_delay():
+    """Synthetic estimates whose ρ² bias changes sign with ln α(N) (low at short delays, high at long ones, as the
+    envelope's 0.05 m/s episodes): ``quad_alpha=True`` recovers β₂ and β₂α and the law's own estimate
+    (law.scale_estimate) undoes the bias at every delay; the default fit keeps β₂α = 0 and leaves the short delay
+    biased."""
+    rng = np.random.default_rng(11)
+    n = 3000
+    alpha = np.array([60.0, 30.0, 16.0, 12.0, 9.6, 8.0, 7.1, 6.0, 5.3])
+    d = rng.integers(2, 9, n)
+    lam = np.exp(rng.uniform(np.log(0.2), np.log(8.0), n))
+    rho = rng.uniform(0.0, 0.9, n)
+    beta, beta_a, beta_q, beta_qa = -0.3, 0.0, -1.5, 0.8
+    la = np.log(alpha[d])
+    k = alpha[d] * lam * np.exp(-(beta + beta_a * la) * rho - (beta_q + beta_qa * la) * rho ** 2) \
+        * np.exp(0.02 * rng.standard_normal(n))
+    ok = np.ones(n, bool)
+    tab, nb = tune.fit_delay_calibration(k, lam, d, rho, ok, alpha, quad_alpha=True)
+    np.testing.assert_allclose(tab[2:9], alpha[2:9], rtol=0.02)
+    assert abs(nb.noise_bias_quad - beta_q) < 0.1 and abs(nb.noise_bias_quad_alpha_gain - beta_qa) < 0.05
+    law_cfg = config.LawConfig(**nb._asdict())                 # a valid law
+    assert law_cfg.noise_bias_quad_alpha_gain == pytest.approx(nb.noise_bias_quad_alpha_gain)
+
+    def errors(tab, nb):
+        lp = L.LawParams(d_thr=1.0, p_gain=0.1, alpha=tab[d], k0=1.0, decrease_rate_per_s=0.1, **nb._asdict())
+        # noise_ratio(K) = K ν̂ / (m D_thr): choose ν̂ per episode so that ρ(k) is the synthetic ρ
+        st = L.LawState(*([None] * len(L.LawState._fields)))._replace(fl_sum=rho * 0.42 / k * np.sqrt(2.0),
+                                                                           fl_n=np.ones(n))
+        static = L.static_from_config(config.LawConfig(), control="thrust", dt_s=0.01, mass_kg=0.42,
+                                      max_thrust_n=1e6, max_tilt_rad=0.35)
+        return L.scale_estimate(lp, static, st, k) / lam - 1.0
+
+    e = errors(tab, nb)
+    for n_ in (2, 8):
+        assert abs(np.median(e[d == n_])) < 0.01
+    tab3, nb3 = tune.fit_delay_calibration(k, lam, d, rho, ok, alpha)   # the default: one β₂ for every delay
+    assert nb3.noise_bias_quad_alpha_gain == 0.0
+    tail = (d == 2) & (rho > 0.6)
+    assert abs(np.median(errors(tab3, nb3)[tail])) > 3 * abs(np.median(e[tail]))
+
+
+def test_calibration_tail_options_stay_out_of_old_configs_and_pin_the_noise_top():
+    """The noise tail's options leave config.json (and so earlier runs' hashes) unchanged at their defaults and are
+    recorded when set; noise_tail pins vo_noise_factor at the scenario's upper end and changes nothing else; its
+    episodes come from a stream of their own."""
+    d = tune.TuneConfig().to_dict()
+    assert "calibration_tail_episodes" not in d and "calibration_quad_alpha" not in d
+    d2 = dataclasses.replace(tune.TuneConfig(), calibration_tail_episodes=64, calibration_quad_alpha=True).to_dict()
+    assert d2["calibration_tail_episodes"] == 64 and d2["calibration_quad_alpha"] is True
+    with pytest.raises(ValueError):
+        tune.TuneConfig(calibration_tail_episodes=-1)
+    sc = dataclasses.replace(SC, vo_noise_factor=(0.5, 2.5))
+    from diffscale.tune.calibration import noise_tail
+    t = noise_tail(sc)
+    assert t.vo_noise_factor == (2.5, 2.5) and dataclasses.replace(t, vo_noise_factor=sc.vo_noise_factor) == sc
+    s = tune.seeds(0)
+    assert len(set(s.values())) == len(s)
+
+
+def test_calibrate_stage_adds_the_noise_tail_episodes_and_the_quad_term(tmp_path, monkeypatch):
+    """``calibration_tail_episodes`` / ``calibration_quad_alpha``: the calibration fits the calibration batch plus that
+    many episodes at the top VO noise (their noise is the scenario's highest) with the ln α gain on ρ², and the
+    calibrated law carries the fitted β₂α."""
+    from diffscale.tune import calibration as C
+    sc = dataclasses.replace(SC, vo_noise_factor=(0.5, 2.5))
+    tc = dataclasses.replace(TC, alpha_model="constant", calibration_episodes=8, calibration_tail_episodes=8,
+                             calibration_quad_alpha=True)
+    r = tune.Runner(sc, PAPER_LAW, tc)
+    seen = {}
+    real = C.fit_delay_calibration
+
+    def spy(k_cr, scale, delay, rho, ok, base, **kw):
+        seen.update(n=len(k_cr), **kw)
+        tab, nb = real(k_cr, scale, delay, rho, ok, base, **kw)
+        return tab, nb._replace(noise_bias_quad_alpha_gain=0.125)     # a marker the calibrated law must carry
+    monkeypatch.setattr(C, "fit_delay_calibration", spy)
+    theta = r.space.theta0(PAPER_LAW)
+    got = C.calibrate_stage(r, tune.Stages(tmp_path, False, "x"), "m", theta)
+    assert seen == {"n": 16, "quad_alpha": True}
+    assert got["noise_bias"]["noise_bias_quad_alpha_gain"] == 0.125
+    sp, th = tune.calibrated_space(r.space, theta, got)
+    assert sp.law_config(th).noise_bias_quad_alpha_gain == 0.125
+    tail = r.episodes("calibration_tail", 8, scenario=C.noise_tail(sc))
+    cal = r.episodes("calibration", 8)
+    from diffscale import scenarios
+    factor = lambda ep: np.asarray(ep.vel_sigma_mps) / scenarios.noise_at_distance(sc, np.asarray(ep.scene_distance_m))[0]
+    np.testing.assert_allclose(factor(tail), 2.5, rtol=1e-5)          # every tail episode at the top of the range
+    assert factor(cal).min() < 2.0                                     # the calibration batch spans the range

@@ -438,6 +438,7 @@ class LawConfig:
     noise_bias_gain: float = 0.0            # β: λ̂ = K_cr / α · exp(β ρ), ρ = K_cr ν̂ / (m D_thr) (calibrated; 0 = paper)
     noise_bias_alpha_gain: float = 0.0      # β_α: slope β + β_α ln α (α = α(N): changes with the delay; calibrated)
     noise_bias_quad: float = 0.0            # β₂: + β₂ ρ² in the exponent (calibrated)
+    noise_bias_quad_alpha_gain: float = 0.0  # β₂α: the ρ² coefficient β₂ + β₂α ln α (calibrated; 0 = one β₂)
     detector: str = "mean_abs"              # D from mean |u| (the paper's eq. 25) or "rms": √(mean u² − noise power)
     # step 2: "decrease" (the paper: slow decrease from the detected gain, k_down where a window is stable) or
     # "fallback": K returns to the last gain whose window showed no detection, settles there (the decrease and
@@ -465,7 +466,7 @@ class LawConfig:
         for k in ("decrease_rate_per_s", "rtf_settle_s", "noise_floor_gain", "fall_boost"):
             _check_number(w, k, getattr(self, k), lo=0.0)
         _check_number(w, "k_up_weight", self.k_up_weight, lo=0.0, hi=1.0)
-        for k in ("noise_bias_gain", "noise_bias_alpha_gain", "noise_bias_quad"):
+        for k in ("noise_bias_gain", "noise_bias_alpha_gain", "noise_bias_quad", "noise_bias_quad_alpha_gain"):
             _check_number(w, k, getattr(self, k), lo=-10.0, hi=10.0)
         if self.detector not in DETECTORS:
             raise ConfigError(f"{w}.detector = {self.detector!r}: expected one of {', '.join(DETECTORS)}")

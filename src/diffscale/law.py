@@ -59,6 +59,7 @@ class LawParams(NamedTuple):
     noise_bias_gain: object = 0.0    # β: λ̂ = K_cr / α · exp(β ρ) (calibrated with α; 0 = the paper's estimate)
     noise_bias_alpha_gain: object = 0.0   # β_α: the noise slope's change with ln α (α(N): with the delay)
     noise_bias_quad: object = 0.0    # β₂: the correction's ρ² term
+    noise_bias_quad_alpha_gain: object = 0.0   # β₂α: the ρ² term's change with ln α
 
 
 class LawStatic(NamedTuple):
@@ -133,7 +134,8 @@ class Command(NamedTuple):
 def params_from_config(cfg: LawConfig) -> LawParams:
     return LawParams(float(cfg.d_thr), float(cfg.p_gain), float(cfg.alpha), float(cfg.k0),
                      float(cfg.decrease_rate_per_s), float(cfg.noise_floor_gain), float(cfg.noise_bias_gain),
-                     float(cfg.noise_bias_alpha_gain), float(cfg.noise_bias_quad))
+                     float(cfg.noise_bias_alpha_gain), float(cfg.noise_bias_quad),
+                     float(cfg.noise_bias_quad_alpha_gain))
 
 
 def static_from_config(cfg: LawConfig, *, control: str, dt_s: float, mass_kg: float,
@@ -174,15 +176,19 @@ def noise_ratio(params: LawParams, static: LawStatic, state, k, xp=np):
 
 
 def scale_estimate(params: LawParams, static: LawStatic, state, k_cr, xp=np):
-    """``λ̂ = K_cr / α · exp((β + β_α ln α) ρ + β₂ ρ²)``, ``ρ = ρ(K_cr)``: eq. 22 with a correction for the
-    measured noise level (noise seeds the near-critical response, so the detection comes at another K/K_cr the
+    """``λ̂ = K_cr / α · exp((β + β_α ln α) ρ + (β₂ + β₂α ln α) ρ²)``, ``ρ = ρ(K_cr)``: eq. 22 with a correction for
+    the measured noise level (noise seeds the near-critical response, so the detection comes at another K/K_cr the
     noisier the VO: lower at short delays, higher at long ones, hence a slope that changes with α(N), the
     delay's fixed-gain ratio, and a ρ² term for the noisiest). ``β = noise_bias_gain``, ``β_α =
-    noise_bias_alpha_gain``, ``β₂ = noise_bias_quad`` are calibrated together with α
-    (:func:`diffscale.tune.calibrate_stage`); all 0 is the paper's ``K_cr / α``."""
+    noise_bias_alpha_gain``, ``β₂ = noise_bias_quad``, ``β₂α = noise_bias_quad_alpha_gain`` are calibrated together
+    with α (:func:`diffscale.tune.calibrate_stage`); all 0 is the paper's ``K_cr / α``. ``β₂α``: at 2 ticks and
+    0.05 m/s the noise-triggered detection reads K_cr 20–27 % low once ρ > 0.6 while longer delays read high, a bend
+    that one ρ² coefficient for every delay cannot follow (docs/detector/README.md)."""
     rho = noise_ratio(params, static, state, k_cr, xp)
-    slope = params.noise_bias_gain + params.noise_bias_alpha_gain * xp.log(params.alpha)
-    return k_cr / params.alpha * xp.exp(slope * rho + params.noise_bias_quad * rho * rho)
+    ln_a = xp.log(params.alpha)
+    slope = params.noise_bias_gain + params.noise_bias_alpha_gain * ln_a
+    quad = params.noise_bias_quad + params.noise_bias_quad_alpha_gain * ln_a
+    return k_cr / params.alpha * xp.exp(slope * rho + quad * rho * rho)
 
 
 def fall_speedup(static: LawStatic, d_now, d_thr, xp=np):

@@ -2,6 +2,7 @@
 (:func:`fit_delay_calibration`, :func:`calibrate_stage`)."""
 from __future__ import annotations
 
+import dataclasses
 from typing import NamedTuple
 
 import numpy as np
@@ -12,7 +13,8 @@ from .runner import Runner
 from .space import calibrated_space
 
 CALIBRATED_NOTE = ("alpha(N) calibrated per delay N (control ticks) after the tuning: log(K_cr / lambda) = log alpha(N) - "
-                   "(noise_bias_gain + noise_bias_alpha_gain * ln alpha(N)) * rho - noise_bias_quad * rho^2, least "
+                   "(noise_bias_gain + noise_bias_alpha_gain * ln alpha(N)) * rho - (noise_bias_quad + noise_bias_quad_alpha_gain "
+                   "* ln alpha(N)) * rho^2, least "
                    "squares on the calibration episodes (diffscale.tune.calibrate_stage); delays without calibration "
                    "episodes follow the fixed-gain shape; alpha_factor is the tuned multiplier before calibration")
 CAL_MIN_EPISODES = 8      # a delay needs this many estimated calibration episodes for its own α(N)
@@ -25,10 +27,13 @@ class NoiseBias(NamedTuple):
     noise_bias_gain: float = 0.0
     noise_bias_alpha_gain: float = 0.0
     noise_bias_quad: float = 0.0
+    noise_bias_quad_alpha_gain: float = 0.0
 
 
-def fit_delay_calibration(k_cr, scale, delay, rho, ok, base_table) -> tuple[np.ndarray, NoiseBias]:
-    """``(α(N) table, NoiseBias)`` from ``log(K_cr / λ) = log α(N) − (β + β_α ln α_0(N)) ρ − β₂ ρ²`` (per-delay
+def fit_delay_calibration(k_cr, scale, delay, rho, ok, base_table, *, quad_alpha: bool = False
+                          ) -> tuple[np.ndarray, NoiseBias]:
+    """``(α(N) table, NoiseBias)`` from ``log(K_cr / λ) = log α(N) − (β + β_α ln α_0(N)) ρ − (β₂ + β₂α ln α_0(N)) ρ²``
+    (β₂α only with ``quad_alpha``; per-delay
     intercepts; the slope's change with the delay is carried by ``ln α``, which the flight runtime knows for
     its own delay), least squares over the estimated episodes ``ok``, refitted once without the residuals
     beyond 4 MADs. Measured on the envelope (5-fold cross-validation on 1024 calibration episodes of the
@@ -41,6 +46,9 @@ def fit_delay_calibration(k_cr, scale, delay, rho, ok, base_table) -> tuple[np.n
     coefficient beyond :data:`NOISE_BIAS_MAX` (``LawConfig``'s range) drops the last term (β₂, then β_α, then β)
     and refits. ``ln α`` in the slope is the law's own α(N), i.e. the fitted intercepts: the fit starts from
     ``base_table`` and is repeated with the fitted table (three fits; the first one's residuals make the 4-MAD cut).
+
+    ``quad_alpha``: the ρ² coefficient changes with ``ln α`` as the slope does (``β₂ + β₂α ln α``, fitted with β₂,
+    dropped first when a coefficient is too large); measured with the noise tail (``TuneConfig.calibration_tail_episodes``) in docs/detector/README.md.
 
     Delays with fewer than :data:`CAL_MIN_EPISODES` episodes keep ``base_table``'s shape, scaled by the ratio of
     the nearest calibrated delay; with none at all the table is ``base_table`` and every coefficient 0."""
@@ -57,22 +65,25 @@ def fit_delay_calibration(k_cr, scale, delay, rho, ok, base_table) -> tuple[np.n
     if np.subtract(*np.quantile(rho[sel], [0.9, 0.1])) >= RHO_SPREAD_MIN:
         terms = ["slope"] + (["alpha"] if len(use) >= 2 else []) \
             + (["quad"] if int(sel.sum()) >= 3 * (len(use) + 3) else [])
+        if quad_alpha and "quad" in terms and "alpha" in terms and int(sel.sum()) >= 3 * (len(use) + 4):
+            terms.append("quad_alpha")
     near = np.array([min(use, key=lambda u: (abs(u - d), u)) for d in range(len(base))])   # per delay
 
     def table(log_a):
         return np.where(np.isin(np.arange(len(base)), use), np.exp(log_a), base * np.exp(log_a[near]) / base[near])
 
     def fit(mask, terms, ln_a):
-        cols = {"slope": -rho, "alpha": -rho * ln_a[n], "quad": -rho ** 2}
+        cols = {"slope": -rho, "alpha": -rho * ln_a[n], "quad": -rho ** 2, "quad_alpha": -rho ** 2 * ln_a[n]}
         X = np.column_stack([(n[mask] == d).astype(float) for d in use] + [cols[t][mask] for t in terms])
         coef, *_ = np.linalg.lstsq(X, y[mask], rcond=None)
         log_a = np.zeros(len(base))
         log_a[use] = coef[:len(use)]
         c = dict(zip(terms, (float(v) for v in coef[len(use):])))
-        return log_a, NoiseBias(c.get("slope", 0.0), c.get("alpha", 0.0), c.get("quad", 0.0))
+        return log_a, NoiseBias(c.get("slope", 0.0), c.get("alpha", 0.0), c.get("quad", 0.0), c.get("quad_alpha", 0.0))
 
     def predict(log_a, nb, ln_a):
-        return log_a[n] - (nb.noise_bias_gain + nb.noise_bias_alpha_gain * ln_a[n]) * rho - nb.noise_bias_quad * rho ** 2
+        return log_a[n] - (nb.noise_bias_gain + nb.noise_bias_alpha_gain * ln_a[n]) * rho \
+            - (nb.noise_bias_quad + nb.noise_bias_quad_alpha_gain * ln_a[n]) * rho ** 2
 
     while True:
         ln_a, keep = np.log(np.maximum(base, 1e-12)), sel
@@ -90,22 +101,33 @@ def fit_delay_calibration(k_cr, scale, delay, rho, ok, base_table) -> tuple[np.n
     return tab, nb
 
 
+def noise_tail(scenario):
+    """The scenario with its VO noise at the top of its range (``vo_noise_factor`` = its upper end): where the noise
+    correction is largest and the envelope's log-uniform draw puts fewest calibration episodes."""
+    hi = float(scenario.vo_noise_factor[1])
+    return dataclasses.replace(scenario, vo_noise_factor=(hi, hi))
+
+
 def calibrate_stage(r: Runner, stages: Stages, name: str, theta) -> dict:
     """Calibrate method ``name``'s α(N) and noise correction (:class:`NoiseBias`) on the calibration episodes (the
     stream the paper's α regression uses), then re-validate: ``{"table", "noise_bias", "val"}`` (cached; checkpoints
     from before the correction's two later terms hold ``"beta"`` instead, which :func:`calibrated_space` reads)."""
     got = stages.get(f"calibrate_{name}")
     if got is None:
-        ep = r.episodes("calibration", r.tc.calibration_episodes)
-        m = r.hard_eval(theta, ep)
+        m = r.hard_eval(theta, r.episodes("calibration", r.tc.calibration_episodes))
+        if r.tc.calibration_tail_episodes:
+            tail = r.hard_eval(theta, r.episodes("calibration_tail", r.tc.calibration_tail_episodes,
+                                                 scenario=noise_tail(r.sc)))
+            m = {k: np.concatenate([m[k], tail[k]]) for k in m}
         factor = r.space.natural(theta).get("alpha_factor", 1.0) if r.space.alpha_model == "delay" else 1.0
         base = np.asarray(r.space.table, float) * factor if r.space.alpha_model == "delay" else None
         if base is None:                    # one α for every delay: a one-entry table at delay 0
             tab, nb = fit_delay_calibration(m["k_cr_est"], m["scale"], np.zeros_like(m["delay_steps"]),
-                                            m["noise_ratio"], valid_estimates(m), [r.space.law_config(theta).alpha])
+                                            m["noise_ratio"], valid_estimates(m), [r.space.law_config(theta).alpha],
+                                            quad_alpha=r.tc.calibration_quad_alpha)
         else:
             tab, nb = fit_delay_calibration(m["k_cr_est"], m["scale"], m["delay_steps"], m["noise_ratio"],
-                                            valid_estimates(m), base)
+                                            valid_estimates(m), base, quad_alpha=r.tc.calibration_quad_alpha)
         got = {"table": [float(v) for v in tab], "noise_bias": nb._asdict()}
         sp, th = calibrated_space(r.space, theta, got)
         got["val"] = float(r.objective_on(r.hard_eval(th, r.episodes("val", r.tc.val_episodes), space=sp))[0])

@@ -18,6 +18,10 @@ SEED_MAX = 2 ** 31 - 1               # seeds(): seed * 10_007 + offsets stays a 
 BASELINES = ("paper", "random", "cma", "cma_gradient", "cma_covariance")
 
 
+#: fields added after runs were first recorded, with the value those runs used (to_dict omits them at that value)
+ADDED_LATER = {"calibration_tail_episodes": 0, "calibration_quad_alpha": False}
+
+
 @dataclass(frozen=True)
 class TuneConfig:
     """Everything that defines a tuning run (saved in ``config.json``)."""
@@ -29,6 +33,11 @@ class TuneConfig:
     val_episodes: int = 128            # = eval_chunk: validation and test share one compiled shape
     test_episodes: int = 1024
     calibration_episodes: int = 256    # the paper's α regression batch
+    # the noise correction's calibration (calibrate_stage) sees the top of the noise range: this many more episodes
+    # with vo_noise_factor at its upper end (own stream), and the rho^2 term's ln alpha gain (calibration_quad_alpha);
+    # 0 / False: as before (config.json leaves them out then, so earlier runs keep their hash)
+    calibration_tail_episodes: int = 0
+    calibration_quad_alpha: bool = False
     eval_chunk: int = 128              # episodes per compiled hard-evaluation call
     tuned: tuple = PAPER_TUNABLE        # TUNABLE: also the noise floor's κ (sweeps/tune_thresholds.py --detector floor)
     alpha_model: str = "delay"         # α(N) = alpha_factor α_0(N) (alpha_table), or "constant" (the paper's)
@@ -67,6 +76,8 @@ class TuneConfig:
             raise ValueError(f"baselines = {self.baselines!r}: {bad[0]!r} is not one of {BASELINES}")
         if self.ship not in ("best_validation", "gradient"):
             raise ValueError(f"ship = {self.ship!r}: expected 'best_validation' or 'gradient'")
+        if isinstance(self.calibration_tail_episodes, bool) or int(self.calibration_tail_episodes) < 0:
+            raise ValueError(f"calibration_tail_episodes = {self.calibration_tail_episodes!r}: expected >= 0")
         for k in ("episodes", "iterations", "val_episodes", "test_episodes", "calibration_episodes",
                   "eval_chunk", "val_every", "checkpoint_every", "remat_ticks", "cma_popsize",
                   "baseline_episodes"):
@@ -82,6 +93,9 @@ class TuneConfig:
 
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
+        for k, v in ADDED_LATER.items():
+            if d[k] == v:
+                del d[k]
         d["tuned"], d["baselines"] = list(self.tuned), list(self.baselines)
         d["compare_delay_steps"] = list(self.compare_delay_steps)
         return d
@@ -115,4 +129,5 @@ SMOKE = TuneConfig(episodes=4, iterations=2, train_duration_s=3.0, eval_duration
 def seeds(seed: int) -> dict:
     """Disjoint episode streams of one run."""
     return {"train": seed * 10_007 + 101, "val": seed * 10_007 + 202, "test": seed * 10_007 + 303,
-            "baseline": seed * 10_007 + 404, "calibration": seed + CALIBRATION_SEED_OFFSET}
+            "baseline": seed * 10_007 + 404, "calibration": seed + CALIBRATION_SEED_OFFSET,
+            "calibration_tail": seed + 2 * CALIBRATION_SEED_OFFSET - 3}
