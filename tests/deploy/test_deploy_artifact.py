@@ -196,3 +196,21 @@ def _law_choice_round_trips(tmp_path, old, key: str, value: str, static_value: i
     _edit(p, lambda o: o["law"].__setitem__(key, bad))
     with pytest.raises(ArtifactError, match=key):
         load_artifact(p)
+
+
+def test_quad_alpha_noise_term_freezes_and_older_artifacts_keep_one_quad(tmp_path):
+    """``noise_bias_quad_alpha_gain`` (β₂α): a law calibrated with it freezes with its unit and the flight law's params
+    carry it; every artifact frozen before the key existed keeps β₂α = 0 and its checksum."""
+    from diffscale import law as L
+    src = ROOT / "docs" / "detector" / "envelope_sliding_recal_tail_quad_alpha_tuned_params.json"
+    want = json.loads(src.read_text())["law"]["noise_bias_quad_alpha_gain"]
+    assert want != 0.0
+    art = freeze(src, tmp_path / "e.json")
+    obj = json.loads((tmp_path / "e.json").read_text())
+    assert obj["law"]["noise_bias_quad_alpha_gain"] == pytest.approx(want) and obj["units"]["noise_bias_quad_alpha_gain"] == "1"
+    assert load_artifact(tmp_path / "e.json").law.noise_bias_quad_alpha_gain == pytest.approx(want)
+    assert L.params_from_config(art.law).noise_bias_quad_alpha_gain == pytest.approx(want)
+    for f in ("estimator_sitl_handset.json", "estimator_sitl.json", "estimator_default.json"):
+        old = load_artifact(ROOT / "deploy" / f)
+        assert "noise_bias_quad_alpha_gain" not in json.loads((ROOT / "deploy" / f).read_text())["law"]
+        assert old.law.noise_bias_quad_alpha_gain == 0.0 and old.to_json_obj()["sha256"] == old.sha256, f
