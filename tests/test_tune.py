@@ -517,3 +517,35 @@ def test_calibrate_stage_adds_the_noise_tail_episodes_and_the_quad_term(tmp_path
     factor = lambda ep: np.asarray(ep.vel_sigma_mps) / scenarios.noise_at_distance(sc, np.asarray(ep.scene_distance_m))[0]
     np.testing.assert_allclose(factor(tail), 2.5, rtol=1e-5)          # every tail episode at the top of the range
     assert factor(cal).min() < 2.0                                     # the calibration batch spans the range
+
+
+def test_delay_calibration_records_its_rho_range_and_the_law_holds_rho_there():
+    """The fit records the largest ρ of the episodes it kept (``noise_ratio_max``); the law's estimate holds ρ at
+    that edge (a ρ beyond it reads as the edge: the fitted polynomial is not extrapolated), and 0 leaves ρ free."""
+    rng = np.random.default_rng(5)
+    n = 2000
+    alpha = np.array([60.0, 30.0, 16.0, 12.0, 9.6, 8.0, 7.1, 6.0, 5.3])
+    d = rng.integers(2, 9, n)
+    lam = np.exp(rng.uniform(np.log(0.2), np.log(8.0), n))
+    rho = rng.uniform(0.0, 0.8, n)
+    k = alpha[d] * lam * np.exp(0.3 * rho - 0.5 * rho ** 2) * np.exp(0.02 * rng.standard_normal(n))
+    tab, nb = tune.fit_delay_calibration(k, lam, d, rho, np.ones(n, bool), alpha)
+    assert nb.noise_bias_quad != 0.0
+    assert 0.79 < nb.noise_ratio_max <= float(rho.max())
+    assert tune.fit_delay_calibration(k, lam, d, np.zeros(n), np.ones(n, bool), alpha)[1].noise_ratio_max == 0.0
+
+    static = L.static_from_config(config.LawConfig(), control="thrust", dt_s=0.01, mass_kg=0.42,
+                                  max_thrust_n=1e6, max_tilt_rad=0.35)
+
+    def estimate(rho_now, rho_max):
+        nbd = nb._replace(noise_ratio_max=rho_max)._asdict()
+        lp = L.LawParams(d_thr=1.0, p_gain=0.1, alpha=10.0, k0=1.0, decrease_rate_per_s=0.1, **nbd)
+        st = L.LawState(*([None] * len(L.LawState._fields)))._replace(fl_sum=np.sqrt(2.0) * rho_now * 0.42 / 5.0,
+                                                                       fl_n=1.0)
+        return float(L.scale_estimate(lp, static, st, 5.0))
+    edge = nb.noise_ratio_max
+    assert estimate(1.5, edge) == pytest.approx(estimate(edge, edge), rel=1e-12)
+    assert estimate(0.5 * edge, edge) == pytest.approx(estimate(0.5 * edge, 0.0), rel=1e-12)
+    assert estimate(1.5, 0.0) != pytest.approx(estimate(1.5, edge), rel=1e-3)
+    with pytest.raises(config.ConfigError, match="noise_ratio_max"):
+        config.LawConfig(noise_ratio_max=-1.0)

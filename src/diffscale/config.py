@@ -439,6 +439,7 @@ class LawConfig:
     noise_bias_alpha_gain: float = 0.0      # β_α: slope β + β_α ln α (α = α(N): changes with the delay; calibrated)
     noise_bias_quad: float = 0.0            # β₂: + β₂ ρ² in the exponent (calibrated)
     noise_bias_quad_alpha_gain: float = 0.0  # β₂α: the ρ² coefficient β₂ + β₂α ln α (calibrated; 0 = one β₂)
+    noise_ratio_max: float = 0.0            # ρ at most this in the correction: the calibration episodes' largest (0 = no clamp)
     detector: str = "mean_abs"              # D from mean |u| (the paper's eq. 25) or "rms": √(mean u² − noise power)
     # step 2: "decrease" (the paper: slow decrease from the detected gain, k_down where a window is stable) or
     # "fallback": K returns to the last gain whose window showed no detection, settles there (the decrease and
@@ -463,7 +464,7 @@ class LawConfig:
         for k in ("d_thr", "p_gain", "alpha", "k0", "max_step_ratio", "k_max", "timeout_s", "xy_kp_per_s2",
                   "xy_kd_per_s", "rtf_z_kp_per_s2", "rtf_z_kd_per_s", "rtf_z_kp_vel_per_s"):
             _check_number(w, k, getattr(self, k), lo=0.0, lo_open=True)
-        for k in ("decrease_rate_per_s", "rtf_settle_s", "noise_floor_gain", "fall_boost"):
+        for k in ("decrease_rate_per_s", "rtf_settle_s", "noise_floor_gain", "fall_boost", "noise_ratio_max"):
             _check_number(w, k, getattr(self, k), lo=0.0)
         _check_number(w, "k_up_weight", self.k_up_weight, lo=0.0, hi=1.0)
         for k in ("noise_bias_gain", "noise_bias_alpha_gain", "noise_bias_quad", "noise_bias_quad_alpha_gain"):

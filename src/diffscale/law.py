@@ -60,6 +60,7 @@ class LawParams(NamedTuple):
     noise_bias_alpha_gain: object = 0.0   # β_α: the noise slope's change with ln α (α(N): with the delay)
     noise_bias_quad: object = 0.0    # β₂: the correction's ρ² term
     noise_bias_quad_alpha_gain: object = 0.0   # β₂α: the ρ² term's change with ln α
+    noise_ratio_max: object = 0.0    # ρ clamp of the correction (the calibration's largest ρ; 0 = none)
 
 
 class LawStatic(NamedTuple):
@@ -135,7 +136,7 @@ def params_from_config(cfg: LawConfig) -> LawParams:
     return LawParams(float(cfg.d_thr), float(cfg.p_gain), float(cfg.alpha), float(cfg.k0),
                      float(cfg.decrease_rate_per_s), float(cfg.noise_floor_gain), float(cfg.noise_bias_gain),
                      float(cfg.noise_bias_alpha_gain), float(cfg.noise_bias_quad),
-                     float(cfg.noise_bias_quad_alpha_gain))
+                     float(cfg.noise_bias_quad_alpha_gain), float(cfg.noise_ratio_max))
 
 
 def static_from_config(cfg: LawConfig, *, control: str, dt_s: float, mass_kg: float,
@@ -183,8 +184,11 @@ def scale_estimate(params: LawParams, static: LawStatic, state, k_cr, xp=np):
     noise_bias_alpha_gain``, ``β₂ = noise_bias_quad``, ``β₂α = noise_bias_quad_alpha_gain`` are calibrated together
     with α (:func:`diffscale.tune.calibrate_stage`); all 0 is the paper's ``K_cr / α``. ``β₂α``: at 2 ticks and
     0.05 m/s the noise-triggered detection reads K_cr 20–27 % low once ρ > 0.6 while longer delays read high, a bend
-    that one ρ² coefficient for every delay cannot follow (docs/detector/README.md)."""
+    that one ρ² coefficient for every delay cannot follow (docs/detector/README.md). ``noise_ratio_max`` > 0 holds ρ
+    at the largest ρ of the calibration episodes: beyond it the fitted polynomial is an extrapolation (ρ can reach
+    u_max / (m D_thr), ~1.5 on the envelope, where the 2-tick correction of a ρ² fit would triple λ̂)."""
     rho = noise_ratio(params, static, state, k_cr, xp)
+    rho = xp.where(params.noise_ratio_max > 0, xp.minimum(rho, params.noise_ratio_max), rho)
     ln_a = xp.log(params.alpha)
     slope = params.noise_bias_gain + params.noise_bias_alpha_gain * ln_a
     quad = params.noise_bias_quad + params.noise_bias_quad_alpha_gain * ln_a

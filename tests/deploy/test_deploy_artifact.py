@@ -210,7 +210,14 @@ def test_quad_alpha_noise_term_freezes_and_older_artifacts_keep_one_quad(tmp_pat
     assert obj["law"]["noise_bias_quad_alpha_gain"] == pytest.approx(want) and obj["units"]["noise_bias_quad_alpha_gain"] == "1"
     assert load_artifact(tmp_path / "e.json").law.noise_bias_quad_alpha_gain == pytest.approx(want)
     assert L.params_from_config(art.law).noise_bias_quad_alpha_gain == pytest.approx(want)
-    for f in ("estimator_sitl_handset.json", "estimator_sitl.json", "estimator_default.json"):
+    for f in ("estimator_sitl_handset.json", "estimator_sitl.json", "estimator_sitl_velocity.json"):
         old = load_artifact(ROOT / "deploy" / f)
-        assert "noise_bias_quad_alpha_gain" not in json.loads((ROOT / "deploy" / f).read_text())["law"]
-        assert old.law.noise_bias_quad_alpha_gain == 0.0 and old.to_json_obj()["sha256"] == old.sha256, f
+        law_keys = json.loads((ROOT / "deploy" / f).read_text())["law"]
+        assert "noise_bias_quad_alpha_gain" not in law_keys and "noise_ratio_max" not in law_keys
+        assert old.law.noise_bias_quad_alpha_gain == 0.0 and old.law.noise_ratio_max == 0.0
+        assert old.to_json_obj()["sha256"] == old.sha256, f
+    # the shipped envelope law was recalibrated with the term and the ρ clamp: both reach the flight law
+    shipped = load_artifact(ROOT / "deploy" / "estimator_default.json")
+    lp = L.params_from_config(shipped.law)
+    assert lp.noise_bias_quad_alpha_gain != 0.0 and lp.noise_ratio_max > 0.0
+    assert json.loads((ROOT / "deploy" / "estimator_default.json").read_text())["units"]["noise_ratio_max"] == "1"
