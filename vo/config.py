@@ -55,6 +55,10 @@ class VOConfig:
         ba_loss: robust loss of the bundle adjustment (``scipy.optimize.least_squares``, scale 1.5 px):
             ``soft_l1`` (default), ``huber`` (before issue 14's KITTI work: on a car's windows its
             steps were all rejected and the BA returned its start), ``cauchy``, ``arctan``, ``linear``.
+        ba_focal_sigma: 0 (default) holds the calibrated focal length. > 0 frees one shared focal
+            scale (fx = fy scale, principal point held) in every BA call, with a prior towards the
+            calibration of this width (log scale per pixel-equivalent residual); the VO then uses
+            the estimate everywhere (PnP, triangulation, prediction). Off by default: see vo/README.md.
         kf_max_rotation_deg: new keyframe when the camera has turned this much since the last
             keyframe (new corners are detected in the part of the view that rotated in).
         kf_min_live_tracks_ratio: new keyframe (and corner re-detection) when the live tracks,
@@ -142,6 +146,7 @@ class VOConfig:
     ba_window_keyframes: int = 6
     ba_max_nfev: int = 8
     ba_loss: str = "soft_l1"
+    ba_focal_sigma: float = 0.0
     kf_max_rotation_deg: float = 15.0
     kf_min_live_tracks_ratio: float = 0.5
     klt_rescue_levels: int = 2
@@ -173,7 +178,7 @@ class VOConfig:
             v = getattr(self, key)
             if not isinstance(v, (int, float)) or not np.isfinite(v) or v <= 0:
                 raise ValueError(f"VOConfig.{key}={v!r}: expected a positive number")
-        nonneg = ["klt_fb_max_px", "init_patience_s", "init_min_parallax_deg", "init_min_parallax_px", "ba_window_keyframes", "klt_levels", "reacquire_keyframes",
+        nonneg = ["klt_fb_max_px", "ba_focal_sigma", "init_patience_s", "init_min_parallax_deg", "init_min_parallax_px", "ba_window_keyframes", "klt_levels", "reacquire_keyframes",
                   "klt_rescue_levels", "reloc_timeout_s", "attitude_exact_below_deg",
                   "init_attitude_check_max_s", "attitude_align_frames"]
         for key in nonneg:

@@ -30,7 +30,7 @@ def _rotate(rvecs: np.ndarray, pts: np.ndarray) -> np.ndarray:
 
 def bundle_adjust(poses: list, fixed: list, points: np.ndarray, obs_pose: np.ndarray, obs_point: np.ndarray,
                   obs_px: np.ndarray, K: np.ndarray, max_nfev: int = 8, huber_px: float = 1.5,
-                  loss: str = "soft_l1"):
+                  loss: str = "soft_l1", focal_sigma: float | None = None, focal_prior: float = 0.0):
     """Refine poses and points.
 
     Args:
@@ -45,8 +45,12 @@ def bundle_adjust(poses: list, fixed: list, points: np.ndarray, obs_pose: np.nda
             trust-region steps of a car window (KITTI) were all rejected and the call returned its
             starting point unchanged within the VO's 8 evaluations (11 of 14 calls on KITTI 07's
             first 60 frames); ``soft_l1`` (the same scale) converges there and is as robust.
+        focal_sigma: None (default) holds ``K`` fixed. A number frees one shared focal scale
+            (fx and fy times ``exp(g)``, principal point held) with a prior residual
+            ``(g - focal_prior) / focal_sigma`` (pixel-equivalent, through the same loss).
+        focal_prior: the prior's centre for ``g`` (log of calibrated focal over ``K``'s).
     Returns:
-        (poses, points, rms_px): refined copies and the final RMS reprojection error (pixels).
+        (poses, points, rms_px), plus ``g`` (the log focal scale found) when ``focal_sigma`` is given.
     """
     n_pose = len(poses)
     free = [i for i in range(n_pose) if not fixed[i]]
@@ -56,6 +60,9 @@ def bundle_adjust(poses: list, fixed: list, points: np.ndarray, obs_pose: np.nda
     n_pt = len(points)
     n_free = len(free)
     x0 = np.concatenate([np.hstack([rv[free], tv[free]]).ravel(), points.ravel()])
+    n_g = 0 if focal_sigma is None else 1
+    if n_g:
+        x0 = np.concatenate([x0, [0.0]])
     fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
     slot = np.array([free_slot.get(int(p), -1) for p in obs_pose])
 
@@ -64,18 +71,24 @@ def bundle_adjust(poses: list, fixed: list, points: np.ndarray, obs_pose: np.nda
         r, t = rv.copy(), tv.copy()
         if n_free:
             r[free], t[free] = pr[:, :3], pr[:, 3:]
-        return r, t, x[6 * n_free:].reshape(n_pt, 3)
+        return r, t, x[6 * n_free:6 * n_free + 3 * n_pt].reshape(n_pt, 3)
 
     def residual(x):
         r, t, X = unpack(x)
+        f = np.exp(x[-1]) if n_g else 1.0
         Xc = _rotate(r[obs_pose], X[obs_point]) + t[obs_pose]
         z = np.maximum(Xc[:, 2], 1e-6)
-        u = fx * Xc[:, 0] / z + cx
-        v = fy * Xc[:, 1] / z + cy
-        return np.column_stack([u - obs_px[:, 0], v - obs_px[:, 1]]).ravel()
+        u = f * fx * Xc[:, 0] / z + cx
+        v = f * fy * Xc[:, 1] / z + cy
+        res = np.column_stack([u - obs_px[:, 0], v - obs_px[:, 1]]).ravel()
+        if n_g:
+            res = np.concatenate([res, [(x[-1] - focal_prior) / focal_sigma]])
+        return res
 
     n_obs = len(obs_point)
-    A = lil_matrix((2 * n_obs, len(x0)), dtype=int)
+    A = lil_matrix((2 * n_obs + n_g, len(x0)), dtype=int)
+    if n_g:
+        A[:, len(x0) - 1] = 1
     rows = np.arange(n_obs)
     for k in range(3):
         A[2 * rows, 6 * n_free + 3 * obs_point + k] = 1
@@ -87,7 +100,10 @@ def bundle_adjust(poses: list, fixed: list, points: np.ndarray, obs_pose: np.nda
     res = least_squares(residual, x0, jac_sparsity=A, method="trf", loss=loss, f_scale=huber_px,
                         max_nfev=max_nfev, x_scale="jac", verbose=0)
     r, t, X = unpack(res.x)
-    rms = float(np.sqrt(np.mean(res.fun ** 2))) if len(res.fun) else 0.0
+    fun = res.fun[:2 * n_obs]
+    rms = float(np.sqrt(np.mean(fun ** 2))) if len(fun) else 0.0
     out = [(cv2.Rodrigues(r[i])[0], t[i].copy()) for i in range(n_pose)]
     log.debug("BA: %d poses (%d free), %d points, %d obs, rms %.3f px, nfev %d", n_pose, n_free, n_pt, n_obs, rms, res.nfev)
+    if n_g:
+        return out, X, rms, float(res.x[-1])
     return out, X, rms

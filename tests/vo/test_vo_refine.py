@@ -104,3 +104,39 @@ def test_vo_bundle_adjustment_makes_progress_on_a_car_sequence():
         mp.undo()
     assert len(ratios) >= 5
     assert max(ratios) < 0.9999, np.round(ratios, 4)
+
+
+def _turn_window(seed, n_kf=8, n_pts=500, noise_px=0.5, yaw_deg=4.0):
+    """A car turning (``yaw_deg`` per keyframe while moving 0.8 units): where a wrong focal length shows."""
+    rng = np.random.default_rng(seed)
+    poses = []
+    for k in range(n_kf):
+        R = rodrigues(np.array([0.0, np.radians(yaw_deg) * k, 0.0]))
+        C = np.array([0.0, 0.0, 0.8 * k])
+        poses.append((R, -R @ C))
+    X = np.column_stack([rng.uniform(-40, 40, n_pts), rng.uniform(-3, 2, n_pts), rng.uniform(8, 50, n_pts)])
+    op, opt, opx = [], [], []
+    for k, (R, t) in enumerate(poses):
+        Xc = X @ R.T + t
+        uv = Xc[:, :2] / Xc[:, 2:3] * 700.0 + K[:2, 2]
+        idx = np.flatnonzero((Xc[:, 2] > 1) & (uv[:, 0] > 0) & (uv[:, 0] < 1226) & (uv[:, 1] > 0) & (uv[:, 1] < 370))
+        op.append(np.full(len(idx), k))
+        opt.append(idx)
+        opx.append(uv[idx] + rng.normal(0, noise_px, (len(idx), 2)))
+    return poses, X, np.concatenate(op), np.concatenate(opt), np.vstack(opx)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_ba_free_focal_recovers_a_wrong_focal_in_a_turn(seed):
+    """Given a focal 3 % too long, the BA with a free shared focal (``focal_sigma``) moves it at
+    least half-way back in a turning window; with the focal held (default) nothing is returned for it."""
+    truth, X_true, op, opt, opx = _turn_window(seed)
+    K_long = K.copy()
+    K_long[0, 0] *= 1.03
+    K_long[1, 1] *= 1.03
+    fixed = [True, True] + [False] * (len(truth) - 2)
+    out = bundle_adjust(truth, fixed, X_true, op, opt, opx, K_long, max_nfev=40, focal_sigma=0.03)
+    assert len(out) == 4
+    f = 1.03 * np.exp(out[3])
+    assert abs(f - 1.0) < 0.015, f
+    assert len(bundle_adjust(truth, fixed, X_true, op, opt, opx, K_long, max_nfev=2)) == 3
