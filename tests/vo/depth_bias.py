@@ -28,12 +28,14 @@ def run(images, t, cam, gR, seed, cfg):
     cv2.setNumThreads(1)
     vo = MonocularVO(cam, cfg)
     rng = np.random.default_rng(seed)
+    vo.centres = []
     for i, (img, ti) in enumerate(zip(images, t)):
         att = None
         if seed is not None:
             w = rng.normal(0.0, np.radians(1.0) / np.sqrt(3), 3)
             att = rodrigues(w) @ gR[i] @ R_BODY_CAM_FORWARD.T
-        vo.process(img, ti, attitude=att)
+        e = vo.process(img, ti, attitude=att)
+        vo.centres.append(-vo._pose[0].T @ vo._pose[1] if e.ok and vo._pose is not None else np.full(3, np.nan))
     return vo
 
 
@@ -120,6 +122,15 @@ def main(argv):
     print("per keyframe: frame, median raw depth ratio (VO/GT) i.e. the local scale")
     raw = r[:, 4] / r[:, 5]
     print("  " + " ".join(f"{kfi[int(k)]}:{np.median(raw[r[:, 0] == k]):.3f}" for k in np.unique(r[:, 0])))
+
+    # PnP's steps against the map it tracks: step length VO/GT per frame over the local map scale
+    C = np.array(vo.centres)
+    step = np.linalg.norm(np.diff(C, axis=0), axis=1) / np.maximum(np.linalg.norm(np.diff(gp, axis=0), axis=1), 1e-9)
+    kf_scale = {kfi[int(k)]: np.median(raw[r[:, 0] == k]) for k in np.unique(r[:, 0])}
+    fr = sorted(kf_scale)
+    print("frame: step ratio VO/GT over the scale of the last keyframe's map (1 = PnP consistent with its map)")
+    print("  " + " ".join(f"{j + 1}:{step[j] / kf_scale[max([f for f in fr if f <= j] or fr[:1])]:.3f}"
+                          for j in range(len(step)) if np.isfinite(step[j])))
 
 
 if __name__ == "__main__":
