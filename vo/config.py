@@ -59,8 +59,6 @@ class VOConfig:
             scale (fx = fy scale, principal point held) in every BA call, with a prior towards the
             calibration of this width (log scale per pixel-equivalent residual); the VO then uses
             the estimate everywhere (PnP, triangulation, prediction). Off by default: see vo/README.md.
-        ba_hold_newest: the newest keyframe's pose is held at its PnP (+ attitude) value in the BA
-            (the window's other poses and its points still move). Off by default: see vo/README.md.
         kf_max_rotation_deg: new keyframe when the camera has turned this much since the last
             keyframe (new corners are detected in the part of the view that rotated in).
         kf_min_live_tracks_ratio: new keyframe (and corner re-detection) when the live tracks,
@@ -149,7 +147,6 @@ class VOConfig:
     ba_max_nfev: int = 8
     ba_loss: str = "soft_l1"
     ba_focal_sigma: float = 0.0
-    ba_hold_newest: bool = False
     kf_max_rotation_deg: float = 15.0
     kf_min_live_tracks_ratio: float = 0.5
     klt_rescue_levels: int = 2

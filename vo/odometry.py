@@ -798,8 +798,6 @@ class MonocularVO:
             fixed = [j < 2 for j in range(len(win))]
         if all(fixed):
             return
-        if c.ba_hold_newest:
-            fixed[-1] = True   # its points and the other window poses still move
         remap = -np.ones(len(self.map_X), int)
         remap[pids] = np.arange(len(pids))
         op, opt, opx = [], [], []

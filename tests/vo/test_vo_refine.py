@@ -141,35 +141,3 @@ def test_ba_free_focal_recovers_a_wrong_focal_in_a_turn(seed):
     assert abs(f - 1.0) < 0.015, f
     assert len(bundle_adjust(truth, fixed, X_true, op, opt, opx, K_long, max_nfev=2)) == 3
 
-
-def test_vo_ba_hold_newest_keeps_the_newest_keyframe_pose():
-    """``ba_hold_newest``: every VO BA call holds the newest keyframe's pose (its PnP value) while the
-    other free window poses still move; by default the newest pose is free."""
-    import sys
-    from pathlib import Path
-    sys.path.insert(0, str(Path(__file__).resolve().parent))
-    import test_vo_real_tracking as H
-    import vo.odometry as O
-
-    images, t, cam, gp, gR = H._load("kitti_07", 40)
-    for hold in (True, False):
-        calls = []
-
-        def wrapped(poses, fixed, *a, **kw):
-            out = bundle_adjust(poses, fixed, *a, **kw)
-            moved = [not (np.allclose(R, R1) and np.allclose(t0, t1)) for (R, t0), (R1, t1) in zip(poses, out[0])]
-            calls.append((fixed[-1], moved[-1], any(m for m, f in zip(moved, fixed) if not f)))
-            return out
-
-        mp = pytest.MonkeyPatch()
-        mp.setattr(O, "bundle_adjust", wrapped)
-        try:
-            H._run(images, t, cam, gR, noise_deg=1.0, seed=0, config=VOConfig(ba_hold_newest=hold))
-        finally:
-            mp.undo()
-        assert len(calls) >= 3
-        if hold:
-            assert all(f and not m for f, m, _ in calls), calls
-            assert any(other for _, _, other in calls), calls
-        else:
-            assert not any(f for f, _, _ in calls) and any(m for _, m, _ in calls), calls
