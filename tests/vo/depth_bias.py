@@ -2,7 +2,9 @@
 Not a test: a measurement tool. Runs the VO on an excerpt, then compares every keyframe observation's
 depth in the VO map with the depth of the same point triangulated from the same keyframe pixels with
 the ground-truth poses (multi-view DLT, calibrated K). Depth ratios are normalized per keyframe by
-their median (the local scale), so what is left is the structure's shape, not its scale.
+their median (the local scale), so what is left is the structure's shape, not its scale. Also prints
+the keyframe pixels' residuals against the ground-truth poses (points seen by >= 3 keyframes) per column,
+and each frame's step length VO / ground truth over the local scale of the last keyframe's map.
 
     PYTHONPATH=$PWD/src:$PWD python tests/vo/depth_bias.py [SEQ] [--start 0 --frames 50] [--prior SEED]
         [--cfg FIELD=VALUE ...] [--focal-scale X]
@@ -75,6 +77,7 @@ def main(argv):
         for pid, px in zip(kf.obs_pid, kf.obs_px):
             obs.setdefault(int(pid), []).append((k, px))
     rows = []   # (kf, u, v, age, z_vo, z_gt)
+    gt_res = []  # (u, du, dv) for points with >= 3 keyframe observations
     for pid, ob in obs.items():
         if len(ob) < 2 or pid >= len(vo.map_X):
             continue
@@ -91,6 +94,10 @@ def main(argv):
         par = np.degrees(np.arccos(np.clip(d0 @ d1 / np.linalg.norm(d0) / np.linalg.norm(d1), -1, 1)))
         if par < 2.0:
             continue
+        if len(ob) >= 3:   # pixels against the ground truth: residuals of the GT-triangulated point
+            for k, px in ob:
+                q = K @ (P_gt[k] @ np.append(Xg, 1))
+                gt_res.append((px[0], px[0] - q[0] / q[2], px[1] - q[1] / q[2]))
         for k, px in ob:
             kf = vo.kfs[k]
             zv = (kf.R_cw @ vo.map_X[pid] + kf.t_cw)[2]
@@ -114,6 +121,15 @@ def main(argv):
             print(f"  x in [{lo:+.2f},{hi:+.2f}): {np.median(ratio[m]):.4f}  n={m.sum()}")
     print("slope of ratio vs x^2 (a focal error f'/f-1 gives depth ratio ~ 1 - (f'/f-1) * ...):",
           np.polyfit(x ** 2, ratio, 1)[0].round(4))
+    g = np.array(gt_res)
+    if len(g):
+        gx = (g[:, 0] - cam.cx_px) / cam.fx_px
+        print(f"pixels vs ground-truth poses ({len(g)} obs of >= 3-view points): median |res| {np.median(np.hypot(g[:, 1], g[:, 2])):.3f} px;"
+              " median du / dv per column bin:")
+        for lo, hi in zip(edges[:-1], edges[1:]):
+            m = (gx >= lo) & (gx < hi)
+            if m.sum() > 5:
+                print(f"  x in [{lo:+.2f},{hi:+.2f}): {np.median(g[m, 1]):+.3f} / {np.median(g[m, 2]):+.3f} px  n={m.sum()}")
     print("age bins (keyframes since the point's first): median normalized ratio, n")
     for a in range(0, 6):
         m = r[:, 3] == a if a < 5 else r[:, 3] >= a

@@ -140,4 +140,3 @@ def test_ba_free_focal_recovers_a_wrong_focal_in_a_turn(seed):
     f = 1.03 * np.exp(out[3])
     assert abs(f - 1.0) < 0.015, f
     assert len(bundle_adjust(truth, fixed, X_true, op, opt, opx, K_long, max_nfev=2)) == 3
-
