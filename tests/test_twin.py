@@ -82,3 +82,13 @@ def test_velocity_mode_boundary_is_where_the_oscillation_starts_to_grow():
     # the fitted growth and the envelope agree in sign away from the boundary
     g = twin.probe_growth(sc, np.array([0.85, 1.18]) * k_cr, 1.0, 5, 4.0)
     assert g[0] < 0 < g[1], (k_cr, g)
+
+
+def test_thrust_boundary_at_long_delay_is_where_the_oscillation_starts_to_grow():
+    """Thrust mode at 25 fps / 100 ms (10 ticks): the critical mode is below 2 Hz (~1.6 Hz). The probe's K_cr must
+    be where the kicked oscillation's envelope turns from decaying to growing, within ±5 % (a 2 Hz floor of the
+    fit's band read decaying off-band modes up to the clamp: K_cr came out ~10 % high, docs/sitl/heldout_cameras.md)."""
+    sc = ScenarioConfig(control="thrust", vo_rate_hz=25.0, delay_steps=(10, 10), vo_velocity="filter")
+    k_cr = float(twin.critical_gain_ratio(sc, 1.0, 10, 4.0))
+    env = twin.probe_growth(sc, np.array([0.95, 1.05]) * k_cr, 1.0, 10, 4.0, envelope=True)
+    assert env[0] < 0 < env[1], (k_cr, env)
