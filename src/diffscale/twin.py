@@ -37,10 +37,10 @@ CLAMPED = float("inf")
 #: the frequency band (Hz) of the boundary oscillation that :func:`growth_rate` reads, per control mode. The floor
 #: must sit below the critical mode of the longest delay probed: velocity mode's position loop (eq. 37: an
 #: integrator, the autopilot's velocity lag, the delay) oscillates at ~1.6 Hz at 30 fps / 50 ms (lag 0.1 s), and
-#: thrust mode's loop at 25 fps / 100 ms (10 ticks) at <= 1.6 Hz too (3-6 Hz at 30/50). Under a 2 Hz floor the fit
+#: thrust mode's loop at 25 fps / 100 ms (10 ticks) at <= 1.6 Hz too. Under a 2 Hz floor the fit
 #: read a decaying off-band mode at every gain and the boundary became where the kick reached the clamp: velocity
-#: mode 1.6x the true K_cr (docs/sitl/velocity_mode.md), thrust mode +10.6 % at 25/100 (4.974 vs the envelope's
-#: 4.497) and alpha_0(N) 2.5-28 % high from 8-10 ticks on; alpha_0 up to 7 ticks (30/50 profile) and 9 ticks (the
+#: mode 1.6x the true K_cr (docs/sitl/velocity_mode.md), thrust mode +10.6 % at 25/100 (4.974 vs 4.497 with the 0.5 Hz floor, where the kicked envelope turns from decay to growth;
+#: test_twin) and alpha_0(N) 2.5-28 % high from 8-10 ticks on; alpha_0 up to 7 ticks (30/50 profile) and 9 ticks (the
 #: envelope law's scenario) reads the same with 0.5 Hz (docs/sitl/heldout_cameras.md, sitl5 section)
 GROWTH_BAND_HZ = {"thrust": (0.5, 45.0), "velocity": (0.5, 45.0)}
 
