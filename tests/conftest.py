@@ -98,6 +98,6 @@ def pytest_collection_modifyitems(config, items):
             if name in getattr(item, "fixturenames", ()):
                 uses.setdefault(mod, name)
     for item in items:
-        if not any(True for _ in item.iter_markers("xdist_group")):
+        if item.get_closest_marker("xdist_group") is None:
             mod = item.nodeid.split("::")[0]
             item.add_marker(pytest.mark.xdist_group(uses.get(mod, mod)))

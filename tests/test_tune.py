@@ -430,6 +430,27 @@ def test_paper_row_keeps_the_thesis_detector_when_the_run_tunes_rms():
     assert plain.paper_env is plain.eval_env          # no second environment (no second compile) for the paper
 
 
+ALPHA_9 = np.array([60.0, 30.0, 16.0, 12.0, 9.6, 8.0, 7.1, 6.0, 5.3])     # a synthetic α(N) table, N 0..8
+
+
+def _calibration_draws(rng, n, rho_hi):
+    """Synthetic calibration episodes: delays 2..8, λ log-uniform 0.2..8, ρ uniform 0..rho_hi."""
+    d = rng.integers(2, 9, n)
+    lam = np.exp(rng.uniform(np.log(0.2), np.log(8.0), n))
+    return d, lam, rng.uniform(0.0, rho_hi, n)
+
+
+def _estimate_at_rho(nb, alpha, rho, k):
+    """The law's λ̂ (law.scale_estimate) at critical gain ``k`` with the correction ``nb`` and ν̂ chosen so that
+    noise_ratio(K) = K ν̂ / (m D_thr) is ``rho``."""
+    lp = L.LawParams(d_thr=1.0, p_gain=0.1, alpha=alpha, k0=1.0, decrease_rate_per_s=0.1, **nb._asdict())
+    st = L.LawState(*([None] * len(L.LawState._fields)))._replace(fl_sum=np.sqrt(2.0) * rho * 0.42 / k,
+                                                                   fl_n=np.ones_like(rho))
+    static = L.static_from_config(config.LawConfig(), control="thrust", dt_s=0.01, mass_kg=0.42,
+                                  max_thrust_n=1e6, max_tilt_rad=0.35)
+    return L.scale_estimate(lp, static, st, k)
+
+
 def test_delay_calibration_fits_a_quad_term_that_changes_with_the_delay():
     """Synthetic estimates whose ρ² bias changes sign with ln α(N) (low at short delays, high at long ones, as the
     envelope's 0.05 m/s episodes): ``quad_alpha=True`` recovers β₂ and β₂α and the law's own estimate
@@ -437,10 +458,8 @@ def test_delay_calibration_fits_a_quad_term_that_changes_with_the_delay():
     biased."""
     rng = np.random.default_rng(11)
     n = 3000
-    alpha = np.array([60.0, 30.0, 16.0, 12.0, 9.6, 8.0, 7.1, 6.0, 5.3])
-    d = rng.integers(2, 9, n)
-    lam = np.exp(rng.uniform(np.log(0.2), np.log(8.0), n))
-    rho = rng.uniform(0.0, 0.9, n)
+    alpha = ALPHA_9
+    d, lam, rho = _calibration_draws(rng, n, 0.9)
     beta, beta_a, beta_q, beta_qa = -0.3, 0.0, -1.5, 0.8
     la = np.log(alpha[d])
     k = alpha[d] * lam * np.exp(-(beta + beta_a * la) * rho - (beta_q + beta_qa * la) * rho ** 2) \
@@ -453,13 +472,7 @@ def test_delay_calibration_fits_a_quad_term_that_changes_with_the_delay():
     assert law_cfg.noise_bias_quad_alpha_gain == pytest.approx(nb.noise_bias_quad_alpha_gain)
 
     def errors(tab, nb):
-        lp = L.LawParams(d_thr=1.0, p_gain=0.1, alpha=tab[d], k0=1.0, decrease_rate_per_s=0.1, **nb._asdict())
-        # noise_ratio(K) = K ν̂ / (m D_thr): choose ν̂ per episode so that ρ(k) is the synthetic ρ
-        st = L.LawState(*([None] * len(L.LawState._fields)))._replace(fl_sum=rho * 0.42 / k * np.sqrt(2.0),
-                                                                           fl_n=np.ones(n))
-        static = L.static_from_config(config.LawConfig(), control="thrust", dt_s=0.01, mass_kg=0.42,
-                                      max_thrust_n=1e6, max_tilt_rad=0.35)
-        return L.scale_estimate(lp, static, st, k) / lam - 1.0
+        return _estimate_at_rho(nb, tab[d], rho, k) / lam - 1.0
 
     e = errors(tab, nb)
     for n_ in (2, 8):
@@ -524,25 +537,16 @@ def test_delay_calibration_records_its_rho_range_and_the_law_holds_rho_there():
     that edge (a ρ beyond it reads as the edge: the fitted polynomial is not extrapolated), and 0 leaves ρ free."""
     rng = np.random.default_rng(5)
     n = 2000
-    alpha = np.array([60.0, 30.0, 16.0, 12.0, 9.6, 8.0, 7.1, 6.0, 5.3])
-    d = rng.integers(2, 9, n)
-    lam = np.exp(rng.uniform(np.log(0.2), np.log(8.0), n))
-    rho = rng.uniform(0.0, 0.8, n)
+    alpha = ALPHA_9
+    d, lam, rho = _calibration_draws(rng, n, 0.8)
     k = alpha[d] * lam * np.exp(0.3 * rho - 0.5 * rho ** 2) * np.exp(0.02 * rng.standard_normal(n))
     tab, nb = tune.fit_delay_calibration(k, lam, d, rho, np.ones(n, bool), alpha)
     assert nb.noise_bias_quad != 0.0
     assert 0.79 < nb.noise_ratio_max <= float(rho.max())
     assert tune.fit_delay_calibration(k, lam, d, np.zeros(n), np.ones(n, bool), alpha)[1].noise_ratio_max == 0.0
 
-    static = L.static_from_config(config.LawConfig(), control="thrust", dt_s=0.01, mass_kg=0.42,
-                                  max_thrust_n=1e6, max_tilt_rad=0.35)
-
     def estimate(rho_now, rho_max):
-        nbd = nb._replace(noise_ratio_max=rho_max)._asdict()
-        lp = L.LawParams(d_thr=1.0, p_gain=0.1, alpha=10.0, k0=1.0, decrease_rate_per_s=0.1, **nbd)
-        st = L.LawState(*([None] * len(L.LawState._fields)))._replace(fl_sum=np.sqrt(2.0) * rho_now * 0.42 / 5.0,
-                                                                       fl_n=1.0)
-        return float(L.scale_estimate(lp, static, st, 5.0))
+        return float(_estimate_at_rho(nb._replace(noise_ratio_max=rho_max), 10.0, np.float64(rho_now), 5.0))
     edge = nb.noise_ratio_max
     assert estimate(1.5, edge) == pytest.approx(estimate(edge, edge), rel=1e-12)
     assert estimate(0.5 * edge, edge) == pytest.approx(estimate(0.5 * edge, 0.0), rel=1e-12)

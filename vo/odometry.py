@@ -160,7 +160,6 @@ class MonocularVO:
         self.camera = camera
         self.cfg = config or VOConfig()
         self.K = camera.K
-        self._K_calib = camera.K
         self._dist = camera.dist_array
         self._map_undistort = None
         if self._dist is not None:
@@ -810,7 +809,7 @@ class MonocularVO:
         poses = [(self.kfs[i].R_cw, self.kfs[i].t_cw) for i in pose_idx]
         focal = {}
         if c.ba_focal_sigma > 0:
-            focal = dict(focal_sigma=c.ba_focal_sigma, focal_prior=float(np.log(self._K_calib[0, 0] / self.K[0, 0])))
+            focal = dict(focal_sigma=c.ba_focal_sigma, focal_prior=float(np.log(self.camera.fx_px / self.K[0, 0])))
         out = bundle_adjust(poses, fixed, self.map_X[pids], np.concatenate(op), np.concatenate(opt),
                             np.vstack(opx).astype(float), self.K, max_nfev=c.ba_max_nfev, loss=c.ba_loss, **focal)
         new_poses, X, rms = out[:3]
@@ -819,7 +818,7 @@ class MonocularVO:
             K[0, 0] *= np.exp(out[3])
             K[1, 1] *= np.exp(out[3])
             self.K = K
-            log.debug("BA focal scale %.4f of the calibration", K[0, 0] / self._K_calib[0, 0])
+            log.debug("BA focal scale %.4f of the calibration", K[0, 0] / self.camera.fx_px)
         for (R, t), i, f in zip(new_poses, pose_idx, fixed):
             if not f:
                 self.kfs[i].R_cw, self.kfs[i].t_cw = R, t

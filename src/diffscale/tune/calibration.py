@@ -96,7 +96,7 @@ def fit_delay_calibration(k_cr, scale, delay, rho, ok, base_table, *, quad_alpha
                 mad = np.median(np.abs(r[sel] - np.median(r[sel]))) + 1e-12
                 keep = sel & (np.abs(r) <= 4.0 * 1.4826 * mad)
             ln_a = np.log(np.maximum(tab, 1e-12))
-        if not terms or max(abs(v) for v in nb[:4]) <= NOISE_BIAS_MAX:
+        if not terms or max(abs(v) for v in nb) <= NOISE_BIAS_MAX:
             break
         terms = terms[:-1]
     if terms:       # beyond the fitted ρ range the correction is an extrapolation: the law holds ρ at its edge
