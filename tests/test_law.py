@@ -293,6 +293,42 @@ def test_sliding_stability_check_resolves_k_down_to_a_tick():
     np.testing.assert_allclose(np.diff(np.log(sli)), -0.5 * DT, rtol=1e-9)
 
 
+def _creep_detection(n_quiet, **kw):
+    """step2 "fallback": detect, settle, then ``n_quiet`` quiet samples of the slow rise and loud ones (|u| = 2 at
+    m = 1) after them: how many loud samples the second detection (the estimate) took, and the slow rise's gain at
+    its start and at k_down."""
+    p, st, s = make(mass=1.0, step2="fallback", **kw)
+    s = feed(p, st, s, [2.0] * 10)
+    assert s.phase == L.FALLING
+    for _ in range(200):
+        s = feed(p, st, s, [0.1])
+        if int(s.creep) == 1:
+            break
+    assert int(s.creep) == 1 and s.phase == L.FALLING
+    k_start = float(s.k)
+    s = feed(p, st, s, [0.1] * n_quiet)
+    for j in range(1, 100):
+        s = feed(p, st, s, [2.0])
+        if s.phase == L.DONE:
+            return j, k_start, float(s.k_down), p
+    raise AssertionError("no detection in the slow rise")
+
+
+def test_sliding_check_tests_the_slow_rise_every_tick():
+    # W = 10: the last 10 samples' mean passes D_thr 1.5 at the 8th loud one ((2·8 + 0.1·2)/10 = 1.62); the sliding
+    # check detects there wherever the slow rise is, so k_down is one tick's rise further per quiet sample
+    n = range(2, 42)
+    sli = [_creep_detection(q, stable_check="sliding") for q in n]
+    assert [j for j, *_ in sli] == [8] * len(n)
+    p = sli[0][3]
+    for q, (j, k0, kd, _) in zip(n, sli):
+        assert kd == pytest.approx(k0 * np.exp(p.decrease_rate_per_s * DT * (q + j - 1)), rel=1e-9)
+    # the window check restarts the detector every n_windows_stable W = 20 samples and reads D only once a window
+    # holds W samples: a loud start in a window's first W samples is detected up to 9 ticks late
+    win = [_creep_detection(q)[0] for q in n]
+    assert min(win) == 8 and max(win) > 8 and len(set(win)) > 2
+
+
 def test_sliding_check_is_validated():
     with pytest.raises(Exception, match="stable_check"):
         LawConfig(stable_check="every_tick")

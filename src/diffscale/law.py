@@ -374,7 +374,10 @@ def window_events(params: LawParams, static: LawStatic, state, count, d, t_s, qu
     creeping = falling & (state.creep > 0) if static.step2 == FALLBACK else falling & False
     if static.stable_check == SLIDING:     # the settling's window has no fixed end: it ends once it is quiet
         settled = falling & ~creeping & (quiet >= (static.n_windows_stable - 1) * W + 1)
-        end_fall = settled | (end_fall & creeping)
+        # "fallback"'s slow rise is one window from the settling to the detection, tested every tick on its last W
+        # samples: a restart every n_windows_stable W samples would leave the detector blind for W of them (k_down
+        # then up to e^(r W T_s) late)
+        end_fall = settled
     else:
         settled = end_fall & (d < params.d_thr) & ~creeping
     if static.step2 == FALLBACK:
