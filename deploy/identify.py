@@ -45,6 +45,12 @@ from deploy.runtime import RuntimeCommand, law_static      # noqa: E402
 log = logging.getLogger("deploy.identify")
 #: the eq. 29 step limit written into the profile's [law] table (see the profile's comment)
 LAW_STEP_RATIO = 0.3
+#: velocity mode's step limit: with step 2's fall back (VELOCITY_STEP2) k_down comes from the slow rise, not from the
+#: x(1 + step) ladder, which only brackets K_cr, so its rungs can be coarser and the rise shorter. The 30/50 SITL
+#: velocity profile's tuned law (sliding check) with only this changed (study, 512 episodes, seed 8101): step 0.3 /
+#: 0.5 / 0.7: median |err| 3.45 / 3.38 / 3.36 %, p90 8.3 / 9.1 / 9.5 %, failures (time-outs, all at λ > 2.5) 4.7 / 0 /
+#: 0 %, median t_est 21.4 / 18.4 / 16.7 s (docs/sitl/velocity_mode.md)
+VELOCITY_STEP_RATIO = 0.5
 #: the capped rise of the law over the envelope's K_cr range may take this share of the time the estimate
 #: must come in (the rest: the detection window, the slow decrease of step 2, the stable window)
 RISE_SHARE = 0.6
@@ -54,8 +60,10 @@ RISE_SHARE = 0.6
 K_UP_WEIGHT = 0.0
 #: step 2's stability test (LawConfig.stable_check): every tick on the last n_windows_stable sub-windows, not once per
 #: such window, so k_down is found to one tick's decrease instead of e^(r · 1 s) (×1.37 for the 25 fps / 100 ms law's
-#: 0.317/s): study test medians with the same tuned laws 6.6 -> 1.6 % (25/100), 3.3 -> 0.3 % (30/50), 3.8 -> 0.4 % (45/80);
-#: thrust mode only (docs/sitl/heldout_cameras.md)
+#: 0.317/s): study test medians with the same tuned laws 6.6 -> 1.6 % (25/100), 3.3 -> 0.3 % (30/50), 3.8 -> 0.4 % (45/80)
+#: (docs/sitl/heldout_cameras.md). Velocity mode too: with the fall back it also tests the slow rise's and the capped
+#: rise's detection every tick (law.rolling_rise, no blind W samples after a window restart); the 30/50 SITL velocity
+#: chain's study test 8.3 -> 3.3 % median (window: session 10's chain), held-out flights (docs/sitl/velocity_mode.md)
 STABLE_CHECK = "sliding"
 #: velocity mode's step 2 (LawConfig.step2): above a few cm of oscillation the vertical velocity loop saturates (the
 #: rotor thrust clamp) and the oscillation outlives K_cr: with the paper's slow decrease from the detected gain k_down
@@ -77,7 +85,7 @@ _FLY_FLAGS = {"artifact", "vehicle", "connect", "autopilot", "lockstep", "vehicl
 _FLY_SKIP = {"sim_scene_distance_m"}       # identify flies --distances instead
 
 
-def law_structure(scale_range, rate_hz: float, estimate_within_s: float, *, step_ratio: float = LAW_STEP_RATIO,
+def law_structure(scale_range, rate_hz: float, estimate_within_s: float, *, step_ratio: float | None = None,
                   window_samples: int | None = None, control: str = "thrust", velocity_tau_s: float = 0.0,
                   delay_steps_max: int = 0) -> dict:
     """The law's structural parameters for an envelope: ``[law]`` of the profile (the base of the tuning).
@@ -88,12 +96,15 @@ def law_structure(scale_range, rate_hz: float, estimate_within_s: float, *, step
     takes at most ``RISE_SHARE`` of ``estimate_within_s``, which becomes the law's ``timeout_s``: an estimate
     later than that is a failure in the study, as it is for the user.
 
+    ``step_ratio`` defaults to :data:`LAW_STEP_RATIO` (thrust) or :data:`VELOCITY_STEP_RATIO` (velocity).
     Velocity mode also gets step 2's fall back (:data:`VELOCITY_STEP2`), the slow rise's rate and ``k0`` one capped
     step below the smallest ``K_cr`` (theory's ``α`` of the identified velocity loop at the largest delay, x the
     smallest scale): the rise above needs the start below the envelope, and from the default ``K0`` = 1 the capped
     rise reaches no ``K_cr`` of the envelope within the time-out.
     """
     from diffscale.config import LawConfig
+    if step_ratio is None:
+        step_ratio = VELOCITY_STEP_RATIO if control == "velocity" else LAW_STEP_RATIO
     lo, hi = (float(x) for x in scale_range)
     W = int(window_samples or LawConfig.window_samples)
     if not (0 < lo < hi):
@@ -102,7 +113,12 @@ def law_structure(scale_range, rate_hz: float, estimate_within_s: float, *, step
         raise F.IdentError(f"--estimate-within-s {estimate_within_s!r}: expected a positive number of seconds")
     rungs = math.ceil(math.log(hi / lo) / math.log1p(step_ratio))
     sub_s = W / float(rate_hz)
-    n = min(LawConfig.n_windows, math.floor(RISE_SHARE * estimate_within_s / (rungs * sub_s) + 1e-9))
+    # velocity mode: the main window is the x(1 + LAW_STEP_RATIO) ladder's, so the coarser ladder shortens the rise
+    # (the time left goes to the settling and the slow rise, which the budget does not count); the window of its own
+    # budget (4 sub-windows instead of 3 on the SITL profile) with the same tuned law: median |err| 3.4 -> 4.8 %, p90
+    # 9.1 -> 17.1 % (study, 512 episodes)
+    budget_rungs = math.ceil(math.log(hi / lo) / math.log1p(LAW_STEP_RATIO)) if control == "velocity" else rungs
+    n = min(LawConfig.n_windows, math.floor(RISE_SHARE * estimate_within_s / (max(rungs, budget_rungs) * sub_s) + 1e-9))
     if n < 2:
         raise F.IdentError(f"an envelope of λ {lo:g}..{hi:g} ({rungs} capped x{1 + step_ratio:g} rises of >= 2 x "
                            f"{sub_s:g} s) cannot be estimated within {estimate_within_s:g} s: narrow --envelope-scale "
@@ -110,8 +126,7 @@ def law_structure(scale_range, rate_hz: float, estimate_within_s: float, *, step
     out = dict(max_step_ratio=float(step_ratio), n_windows=int(n), timeout_s=float(estimate_within_s),
                k_up_weight=K_UP_WEIGHT,
                rise_windows=int(rungs), rise_s=float(rungs * n * sub_s))
-    if control == "thrust":         # velocity mode's fall back (below) was measured with the window test only
-        out["stable_check"] = STABLE_CHECK
+    out["stable_check"] = STABLE_CHECK     # velocity mode: the fall back's slow rise is then tested every tick too
     if control == "velocity":
         from diffscale.theory import alpha_prediction
         alpha = alpha_prediction(ts_s=1.0 / float(rate_hz), delay_steps=int(delay_steps_max), mode="velocity",
@@ -702,8 +717,10 @@ def profile_toml(res: dict, *, git_rev: str, created: str, position_noise: str =
     lw = res["law"]
     lines.append("[law]                             # the law's structure for this vehicle (base of the tuning)")
     lines.append(f"max_step_ratio = {lw['max_step_ratio']:g}    # eq. 29 rise limited to x{1 + lw['max_step_ratio']:g} per "
-                 "window: doubling steps read K_cr off a bracket up to 2x wide (SITL profile, 30 fps: median |err| "
-                 "9.8 % vs 3.8 %)")
+                 + ("window: k_down comes from the fall back's slow rise, the ladder only brackets K_cr (x1.3: "
+                    "4.7 % time-outs at large λ in the SITL profile's study)" if "step2" in lw else
+                    "window: doubling steps read K_cr off a bracket up to 2x wide (SITL profile, 30 fps: median |err| "
+                    "9.8 % vs 3.8 %)"))
     lines.append(f"n_windows = {lw['n_windows']}    # main window of {lw['n_windows']} sub-windows: the capped rise over "
                  f"the envelope's K_cr range takes {lw['rise_windows']} windows = {lw['rise_s']:.1f} s")
     lines.append(f"timeout_s = {lw['timeout_s']!r}    # the estimate must come within this (--estimate-within-s); "
@@ -713,7 +730,8 @@ def profile_toml(res: dict, *, git_rev: str, created: str, position_noise: str =
                  "in the study")
     if "stable_check" in lw:
         lines.append(f"stable_check = {lw['stable_check']!r}    # step 2's stable window tested every tick (sliding), "
-                     "not once per window: k_down is not quantized by the window's decrease")
+                     "not once per window: k_down is not quantized by the window's decrease"
+                     + (" (fallback: nor the slow rise's detection by restarts)" if "step2" in lw else ""))
     if "step2" in lw:
         lines.append(f"step2 = {lw['step2']!r}    # on detection back to the last gain without detection, then a slow rise "
                      "to the next detection (= k_down): the velocity loop's oscillation saturates above a few cm and "

@@ -329,6 +329,23 @@ def test_sliding_check_tests_the_slow_rise_every_tick():
     assert min(win) == 8 and max(win) > 8 and len(set(win)) > 2
 
 
+def test_sliding_fallback_rise_sees_an_oscillation_across_the_end_of_a_rising_window():
+    # W = 10, 3 sub-windows: a window ends with D = 1.4 just below D_thr 1.5 (eq. 29 raises K), then |u| = 2: with
+    # step2 "fallback" and the sliding check the last 10 samples pass D_thr at the 2nd loud one ((1.4·8 + 2·2)/10 =
+    # 1.52); the window check's restart waits for 10 new samples
+    for check, want in (("sliding", 2), ("window", 10)):
+        p, st, s = make(mass=1.0, step2="fallback", stable_check=check)
+        s = feed(p, st, s, [0.1] * 20 + [1.4] * 10)
+        assert s.phase == L.RISING and int(s.n_adapt) == 1, check
+        k_new, k_prev = float(s.k), float(s.k_last)
+        for j in range(1, 30):
+            s = feed(p, st, s, [2.0])
+            if s.phase == L.FALLING:
+                break
+        assert j == want, check
+        assert float(s.k_up) == pytest.approx(k_new) and float(s.k) == pytest.approx(k_prev), check
+
+
 def test_sliding_check_is_validated():
     with pytest.raises(Exception, match="stable_check"):
         LawConfig(stable_check="every_tick")

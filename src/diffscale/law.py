@@ -25,7 +25,9 @@ One control tick (:func:`estimator_step`):
    ``k_last``, the gain of the last main window without detection; step 2's decrease runs from there until a stable
    window, then ``K`` rises at ``decrease_rate_per_s`` until ``D > D_thr`` again: ``k_down`` = that gain. The
    oscillation is left while it is small (in velocity mode a saturated one outlives ``K_cr``) and ``K_cr`` is
-   approached from below.
+   approached from below. With ``stable_check = "sliding"`` as well, the slow rise is one window, tested every tick,
+   and step 1's ring is kept across the end of a rising window (:func:`rolling_rise`): no blind ``W`` samples after a
+   restart in either.
 
 Sums inside the detector only use samples of the current window, so a gain change is never judged on
 the response to the previous gain.
@@ -388,6 +390,17 @@ def window_events(params: LawParams, static: LawStatic, state, count, d, t_s, qu
     return WindowEvents(detect, end_rise, end_fall, stable, timeout, detect | end_rise | end_fall, settled, creeping)
 
 
+def rolling_rise(static: LawStatic) -> bool:
+    """``stable_check = "sliding"`` with ``step2 = "fallback"``: step 1's detector keeps its ring across the end of a
+    rising window (D every tick on the last ``W`` samples). Otherwise a window restart leaves it blind for ``W``
+    samples, in which an oscillation that stayed just below ``D_thr`` at the window's end grows on at the next,
+    higher gain (SITL, velocity mode, λ 4.8: D 0.76 D_thr at the end, the oscillation then at the 2 m/s clamp and the
+    flight aborted by the 0.5 m oscillation limit before the new window held ``W`` samples). With the fall back the
+    rise only brackets ``K_cr``, so a detection on the previous gain's response is harmless: the law falls back to
+    that gain and settles."""
+    return static.stable_check == SLIDING and static.step2 == FALLBACK
+
+
 def gain_step(params: LawParams, static: LawStatic, k, d, xp=np):
     """Eq. 29's increase at the end of a rising window, capped at ``max_step_ratio`` of K."""
     d_safe = xp.maximum(d, 1e-6)
@@ -406,7 +419,8 @@ def detector_update(params: LawParams, static: LawStatic, state: LawState, u_abs
     dt = static.dt_s
     active = state.phase < DONE
     ring, count, d_now = window_push(params, static, state, u_abs, xp)
-    d = xp.where(count >= static.window_samples, xp.maximum(state.d, d_now), state.d)
+    rolling = rolling_rise(static) & (state.phase == RISING)
+    d = xp.where((count >= static.window_samples) | rolling, xp.maximum(state.d, d_now), state.d)
     falling = state.phase == FALLING
     t_s = state.t_s + dt
     quiet = quiet_update(params, static, state, count, d_now, xp)
@@ -436,7 +450,7 @@ def detector_update(params: LawParams, static: LawStatic, state: LawState, u_abs
     return state._replace(
         k=xp.where(ev.stable, k_cr, k), phase=phase,
         count=xp.where(reset, 0, count),
-        ring=xp.where(reset, 0.0 * ring, ring),
+        ring=xp.where(reset & ~(rolling & ev.end_rise), 0.0 * ring, ring),
         d=xp.where(reset, 0.0 * d, d),
         k_up=k_up, k_down=k_down, scale_est=xp.where(active, scale_est, state.scale_est),
         t_s=t_s, t_est_s=xp.where(ev.stable, t_s, state.t_est_s),

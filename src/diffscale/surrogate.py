@@ -162,7 +162,8 @@ class SurrogateLaw:
         dt, thr, tau = static.dt_s, params.d_thr, s.temp
         active = s.phase < DONE
         ring, count, d_now = L.window_push(params, static, s, u_abs, xp)
-        d = xp.where(count >= static.window_samples, self.soft_max(s.d, d_now, tau * LSE_FRAC * thr, xp), s.d)
+        rolling = L.rolling_rise(static) & (s.phase == L.RISING)
+        d = xp.where((count >= static.window_samples) | rolling, self.soft_max(s.d, d_now, tau * LSE_FRAC * thr, xp), s.d)
 
         # hard skeleton (timing): law.window_events, the hard law's own, on the smooth D
         fallback = static.step2 == L.FALLBACK
@@ -229,7 +230,7 @@ class SurrogateLaw:
         keep = lambda new, old: xp.where(active, new, old)
         return s._replace(
             k=keep(xp.where(stable_h, k_cr, k), s.k), phase=phase,
-            count=xp.where(reset, 0, count), ring=xp.where(reset, 0.0 * ring, ring),
+            count=xp.where(reset, 0, count), ring=xp.where(reset & ~(rolling & end_rise), 0.0 * ring, ring),
             d=xp.where(reset, 0.0 * d, d), scale_est=keep(scale_est, s.scale_est), t_s=t_s,
             n_adapt=s.n_adapt + xp.where(end_rise, 1, 0),
             w_rise=keep(w_rise, s.w_rise), w_fall=keep(w_fall, s.w_fall), w_done=keep(w_done, s.w_done),

@@ -49,7 +49,8 @@ def _inputs(n_seq=120, n_t=400, seed=0):
 @pytest.mark.parametrize("step2,detector,stable_check", [("decrease", "mean_abs", "window"),
                                                          ("fallback", "mean_abs", "window"),
                                                          ("decrease", "covariance", "window"),
-                                                         ("decrease", "mean_abs", "sliding")])
+                                                         ("decrease", "mean_abs", "sliding"),
+                                                         ("fallback", "mean_abs", "sliding")])
 def test_runtime_matches_jax_law(tmp_path, step2, detector, stable_check):
     pytest.importorskip("jax", reason="the parity reference is the study's JAX law ([sim]); .[deploy] has no JAX")
     art = _parity_artifact(step2, detector, stable_check)
