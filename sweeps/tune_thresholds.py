@@ -81,6 +81,9 @@ def parse_args(argv):
                         "(vo_noise_factor's upper end; own seed stream); default: none")
     p.add_argument("--calibration-quad-alpha", action="store_true",
                    help="the noise correction's rho^2 coefficient changes with ln alpha(N) (noise_bias_quad_alpha_gain)")
+    p.add_argument("--amp-weight", type=float, metavar="W",
+                   help="objective weight w_a of the oscillation amplitude (peak / A_ref; diffscale.tune docstring); "
+                        "lower trades less accuracy for a smaller oscillation (default: ObjectiveWeights' 0.005)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.add_argument("--jax-cache", default=os.environ.get("DIFFSCALE_JAX_CACHE", "~/.cache/diffscale/jax"),
                    help="persistent XLA compilation cache ('' disables)")
@@ -132,6 +135,8 @@ def main(argv=None) -> int:
         base = dataclasses.replace(base, detector=a.detector if a.detector in ("rms", "covariance") else "mean_abs")
         if a.no_compare_alpha:
             over["compare_alpha_models"] = False
+        if a.amp_weight is not None:            # ObjectiveWeights names a bad value (weights.amp = ...)
+            over["weights"] = dataclasses.replace(tune.PRESETS[a.preset].weights, amp=a.amp_weight)
         tc = dataclasses.replace(tune.PRESETS[a.preset], **over)
     except (config.ConfigError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)

@@ -483,6 +483,23 @@ def test_delay_calibration_fits_a_quad_term_that_changes_with_the_delay():
     assert abs(np.median(errors(tab3, nb3)[tail])) > 3 * abs(np.median(e[tail]))
 
 
+@pytest.mark.parametrize("bad", [-0.001, float("nan"), float("inf")])
+def test_amp_weight_flag_reaches_the_objective_and_bad_weights_name_the_key(bad, tmp_path, capsys):
+    """``--amp-weight`` replaces only w_a of the preset's weights; a negative or non-finite weight is refused
+    before any work, naming the weight and its value."""
+    import importlib.util
+    spec = importlib.util.spec_from_file_location("tune_thresholds", Path(__file__).parents[1] / "sweeps" / "tune_thresholds.py")
+    tune_thresholds = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tune_thresholds)
+    a = tune_thresholds.parse_args(["--amp-weight", "0.002"])
+    assert a.amp_weight == 0.002
+    w = dataclasses.replace(tune.PRESETS["cpu"].weights, amp=0.002)
+    assert (w.amp, w.time, w.failure) == (0.002, tune.PRESETS["cpu"].weights.time, tune.PRESETS["cpu"].weights.failure)
+    rc = tune_thresholds.main(["--amp-weight", str(bad), "--out", str(tmp_path / "t")])
+    assert rc == 2 and f"weights.amp = {bad!r}" in capsys.readouterr().err
+    assert not (tmp_path / "t").exists()
+
+
 def test_calibration_tail_options_stay_out_of_old_configs_and_pin_the_noise_top():
     """The noise tail's options leave config.json (and so earlier runs' hashes) unchanged at their defaults and are
     recorded when set; noise_tail pins vo_noise_factor at the scenario's upper end and changes nothing else; its

@@ -23,6 +23,13 @@ class ObjectiveWeights:
     amp: float = 0.005         # w_a
     amp_ref_m: float = 0.05    # A_ref
 
+    def __post_init__(self):
+        for k in ("err_cap", "failure", "time", "amp", "amp_ref_m"):
+            v = getattr(self, k)
+            positive = k in ("err_cap", "amp_ref_m")
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v) or v < 0 or (positive and v == 0):
+                raise ValueError(f"weights.{k} = {v!r}: expected a finite number {'> 0' if positive else '>= 0'}")
+
 
 def hard_objective(m: dict, w: ObjectiveWeights, t_max_s: float) -> tuple[float, dict]:
     """The objective on hard-law metrics (``rollout.run_batch`` output). Returns (J, parts)."""
