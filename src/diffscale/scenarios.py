@@ -90,16 +90,33 @@ def max_delay_steps(cfg: ScenarioConfig) -> int:
     return int(cfg.delay_steps[1]) + extra
 
 
+#: episodes per compiled draw: every batch size is drawn in blocks of this many (the last one cut), so each
+#: distribution compiles its draw once whatever the sizes a job asks for (the GPU tuning job asked for 7 sizes:
+#: 7 compiles, 20 s of its 430 s)
+SAMPLE_BLOCK = 1024
+
+
 def sample(cfg: ScenarioConfig, seed: int, n: int, start: int = 0) -> EpisodeParams:
-    """Episodes ``start .. start+n-1`` of the stream given by ``seed`` (independent of batching)."""
+    """Episodes ``start .. start+n-1`` of the stream given by ``seed`` (independent of batching: episode i depends
+    only on (seed, i))."""
     import jax
     import jax.numpy as jnp
-    return _sampler(cfg)(jax.random.PRNGKey(seed), jnp.arange(start, start + n))
+    draw, key = _sampler(cfg), jax.random.PRNGKey(seed)
+    if n <= 0:
+        return draw(key, jnp.arange(start, start + n))
+    blocks = []
+    for b0 in range(start, start + n, SAMPLE_BLOCK):
+        m = min(SAMPLE_BLOCK, start + n - b0)
+        out = draw(key, jnp.arange(b0, b0 + SAMPLE_BLOCK))
+        blocks.append(out if m == SAMPLE_BLOCK else jax.tree_util.tree_map(lambda x: x[:m], out))
+    if len(blocks) == 1:
+        return blocks[0]
+    return jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs), *blocks)
 
 
 @functools.lru_cache(maxsize=32)
 def _sampler(cfg: ScenarioConfig):
-    """The jitted draw of one distribution, compiled once per (distribution, batch size): a fresh ``jit`` per
+    """The jitted draw of one distribution (called with :data:`SAMPLE_BLOCK` indices): a fresh ``jit`` per
     :func:`sample` call recompiled every time (0.1-2 s a call on this 2-core CPU depending on its load; the tuning
     job draws a block per CMA-ES generation, random-search block and gradient iteration)."""
     import jax
