@@ -24,7 +24,7 @@ demo: $(STAMP)
 	$(BIN)/python sweeps/tune_thresholds.py --out runs/demo --resume
 
 test: $(STAMP)
-	@$(BIN)/python -m pytest -q tests; rc=$$?; \
+	@$(BIN)/python -m pytest -q -n auto --maxprocesses 4 --dist loadgroup tests; rc=$$?; \
 	if [ $$rc -eq 5 ]; then echo "pytest collected no tests: failing on purpose"; exit 1; fi; exit $$rc
 
 sitl-artifact: $(STAMP)

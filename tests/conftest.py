@@ -81,7 +81,7 @@ def mc_run(tmp_path_factory):
             "run_key": rf.run_key}
 
 
-# Session fixtures that several modules share: under pytest-xdist (`pytest -n N --dist loadgroup`; `make test` is serial) the
+# Session fixtures that several modules share: under pytest-xdist (`make test` runs `-n auto --dist loadgroup`) the
 # modules that use one run in one worker, so the fixture is built once (the SITL flights are 14 fly.py processes).
 SHARED_SESSION_FIXTURES = ("flights", "mc_run")
 
