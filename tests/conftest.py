@@ -11,6 +11,21 @@ import pytest  # noqa: E402
 
 
 @pytest.fixture(scope="session")
+def sweeps_script():
+    """``sweeps_script(name)``: the module of ``sweeps/<name>.py`` (the scripts are not a package), for calling its
+    ``main`` / ``parse_args`` in-process."""
+    import importlib.util
+    root = Path(__file__).resolve().parents[1] / "sweeps"
+
+    def load(name: str):
+        spec = importlib.util.spec_from_file_location(f"_sweeps_{name}", root / f"{name}.py")
+        mod = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(mod)
+        return mod
+    return load
+
+
+@pytest.fixture(scope="session")
 def browser():
     """Headless Chromium for the report tests. Missing: the tests skip, or fail where
     ``DIFFSCALE_REQUIRE_BROWSER=1`` (CI installs Chromium and sets it, so a report check never skips silently)."""

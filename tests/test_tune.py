@@ -484,13 +484,10 @@ def test_delay_calibration_fits_a_quad_term_that_changes_with_the_delay():
 
 
 @pytest.mark.parametrize("bad", [-0.001, float("nan"), float("inf")])
-def test_amp_weight_flag_reaches_the_objective_and_bad_weights_name_the_key(bad, tmp_path, capsys):
+def test_amp_weight_flag_reaches_the_objective_and_bad_weights_name_the_key(bad, tmp_path, capsys, sweeps_script):
     """``--amp-weight`` replaces only w_a of the preset's weights; a negative or non-finite weight is refused
     before any work, naming the weight and its value."""
-    import importlib.util
-    spec = importlib.util.spec_from_file_location("tune_thresholds", Path(__file__).parents[1] / "sweeps" / "tune_thresholds.py")
-    tune_thresholds = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(tune_thresholds)
+    tune_thresholds = sweeps_script("tune_thresholds")
     a = tune_thresholds.parse_args(["--amp-weight", "0.002"])
     assert a.amp_weight == 0.002
     w = dataclasses.replace(tune.PRESETS["cpu"].weights, amp=0.002)
