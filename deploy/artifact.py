@@ -66,7 +66,7 @@ def law_units(control: str) -> dict:
             "window_samples": "samples", "n_windows": "1", "n_windows_stable": "1", "max_step_ratio": "1",
             "k_up_weight": "1", "noise_floor_gain": "1", "noise_bias_gain": "1", "noise_bias_alpha_gain": "1",
             "noise_bias_quad": "1", "noise_bias_quad_alpha_gain": "1", "noise_ratio_max": "1", "fall_boost": "1", "detector": "-",
-            "step2": "-", "stable_check": "-", "k_max": k, "timeout_s": "s", "xy_kp_per_s2": "1/s^2", "xy_kd_per_s": "1/s",
+            "step2": "-", "stable_check": "-", "stable_fraction": "1", "k_max": k, "timeout_s": "s", "xy_kp_per_s2": "1/s^2", "xy_kd_per_s": "1/s",
             "rtf_z_kp_per_s2": "1/s^2", "rtf_z_kd_per_s": "1/s", "rtf_z_kp_vel_per_s": "1/s",
             "rtf_settle_s": "s"}
 
@@ -131,7 +131,7 @@ LAW_CHOICES = ("detector", "step2", "stable_check")
 LAW_ADDED_LATER = {"k_up_weight": 0.5, "noise_floor_gain": 0.0, "noise_bias_gain": 0.0, "fall_boost": 0.0,
                    "detector": "mean_abs", "noise_bias_alpha_gain": 0.0, "noise_bias_quad": 0.0, "step2": "decrease",
                    "stable_check": "window", "noise_bias_quad_alpha_gain": 0.0,
-                   "noise_ratio_max": 0.0}
+                   "noise_ratio_max": 0.0, "stable_fraction": 1.0}
 
 
 def _body(law: LawConfig, control, rate_hz, vehicle, limits, metrics, provenance, camera=None) -> dict:

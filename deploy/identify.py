@@ -77,6 +77,13 @@ VELOCITY_RISE_RATE_PER_S = 0.15
 #: the slow rise's rate, which sets the estimate (one decrease_rate_per_s serves both); SITL profile, 96 episodes at
 #: the rate 0.15/s: median peak oscillation 0.24 -> 0.12 m, the error unchanged (5.5 / 5.7 %)
 VELOCITY_FALL_BOOST = 3.0
+#: velocity mode's step-2 stable test at this share of D_thr (LawConfig.stable_fraction): the settling at the fall-back
+#: gain ends on a quiet loop, so the slow rise does not start from a residual oscillation up to D_thr (which made the
+#: next detection come early: λ 0.5 flights read −14 / −11 %). The shipped law with only this changed, SITL, 30 fps /
+#: 50 ms, realism on, 22 flights (seeds 5123 / 6247 and λ 0.5 of 7411): 1 / 0.5 / 0.3: median 1.7 / 1.5 / 2.2 %, max
+#: 14.3 / 9.6 / 7.2 %, max t_est 26.1 / 26.5 / 26.5 s; the study sees no difference (512 episodes: median 2.4 / 2.3 /
+#: 2.3 %, p90 5.7 / 5.7 / 5.5 %) (docs/sitl/velocity_mode.md)
+VELOCITY_STABLE_FRACTION = 0.3
 #: the scale range the identification gains must be safe for (m per VO unit)
 SAFE_SCALE = (0.2, 10.0)
 # fly.py flags identify takes over as they are (the vehicle, camera and SITL ones)
@@ -132,6 +139,7 @@ def law_structure(scale_range, rate_hz: float, estimate_within_s: float, *, step
         alpha = alpha_prediction(ts_s=1.0 / float(rate_hz), delay_steps=int(delay_steps_max), mode="velocity",
                                  tau_s=float(velocity_tau_s))
         out.update(step2=VELOCITY_STEP2, decrease_rate_per_s=VELOCITY_RISE_RATE_PER_S, fall_boost=VELOCITY_FALL_BOOST,
+                   stable_fraction=VELOCITY_STABLE_FRACTION,
                    k0=float(f"{alpha * lo / (1.0 + step_ratio):.4g}"), alpha_theory=float(alpha))
     return out
 
@@ -740,6 +748,8 @@ def profile_toml(res: dict, *, git_rev: str, created: str, position_noise: str =
                      "rate, fall-back gain to K_cr within ~2 s")
         lines.append(f"fall_boost = {lw['fall_boost']!r}    # settling at the fall-back gain leaves a large oscillation "
                      "faster than the slow rise's rate")
+        lines.append(f"stable_fraction = {lw['stable_fraction']!r}    # the settling ends once D < this x D_thr: the "
+                     "slow rise starts from a quiet loop, not from a residual oscillation")
         lines.append(f"k0 = {lw['k0']!r}    # one capped step below the smallest K_cr: theory's alpha "
                      f"{lw['alpha_theory']:.3g} (velocity loop, largest delay) x the smallest scale")
     return "\n".join(lines) + "\n"

@@ -346,6 +346,38 @@ def test_sliding_fallback_rise_sees_an_oscillation_across_the_end_of_a_rising_wi
         assert float(s.k_up) == pytest.approx(k_new) and float(s.k) == pytest.approx(k_prev), check
 
 
+@pytest.mark.parametrize("check", ["sliding", "window"])
+def test_stable_fraction_ends_the_settling_only_once_the_residual_is_below_that_share_of_d_thr(check):
+    # step2 "fallback", W = 10, D_thr 1.5: after the detection the settling sees |u| = 1.0 (D = 1.0 < D_thr, a
+    # residual); with stable_fraction 1 that is quiet and the slow rise starts from it; with 0.5 (threshold 0.75) the
+    # decrease goes on until |u| = 0.3 (D 0.3 < 0.75), so the slow rise starts lower and from a quiet loop
+    ends = {}
+    for frac in (1.0, 0.5):
+        p, st, s = make(mass=1.0, step2="fallback", stable_check=check, stable_fraction=frac)
+        s = feed(p, st, s, [2.0] * 10)
+        assert s.phase == L.FALLING
+        s = feed(p, st, s, [1.0] * 60)
+        if frac == 1.0:
+            assert int(s.creep) == 1, check
+        else:
+            assert int(s.creep) == 0 and s.phase == L.FALLING, check
+            for j in range(1, 100):
+                s = feed(p, st, s, [0.3])
+                if int(s.creep) == 1:
+                    break
+            assert int(s.creep) == 1, check
+            assert j >= (10 if check == "sliding" else 1), (check, j)
+        ends[frac] = float(s.k)
+    assert ends[0.5] < ends[1.0]
+
+
+def test_stable_fraction_one_is_the_paper_test_and_others_are_validated():
+    for frac in (0.0, -0.1, 1.5, float("nan")):
+        with pytest.raises(Exception, match="stable_fraction"):
+            LawConfig(stable_fraction=frac)
+    assert LawConfig().stable_fraction == 1.0
+
+
 def test_sliding_check_is_validated():
     with pytest.raises(Exception, match="stable_check"):
         LawConfig(stable_check="every_tick")

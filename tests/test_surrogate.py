@@ -65,6 +65,19 @@ def test_limit_reproduces_hard_law_open_loop(name, mode, temp, rtol, k_up_weight
         np.testing.assert_allclose(float(sh.scale_est), k_cr / float(LP.alpha), rtol=1e-6)
 
 
+@pytest.mark.parametrize("name", list(_sequences()))
+@pytest.mark.parametrize("step2,check", [(L.FALLBACK, L.SLIDING), (L.FALLBACK, L.WINDOW), (L.DECREASE, L.WINDOW)])
+def test_limit_reproduces_hard_law_with_a_quieter_stable_test(name, step2, check):
+    """``stable_fraction`` < 1 (step 2's stable test at a share of D_thr): the zero-temperature limit still switches
+    at the hard law's ticks with its gains."""
+    static = STATIC._replace(step2=step2, stable_check=check, stable_fraction=0.4, k_up_weight=0.0)
+    sh, (kh, ph, _) = _run(None, _sequences()[name], static=static)
+    ss, (ks, ps, _) = _run(S.SurrogateLaw("soft"), _sequences()[name], 1e-5, static=static)
+    np.testing.assert_array_equal(np.asarray(ph), np.asarray(ps))
+    np.testing.assert_allclose(np.asarray(ks), np.asarray(kh), rtol=1e-3)
+    np.testing.assert_allclose(float(ss.scale_est), float(sh.scale_est), rtol=1e-3)
+
+
 def test_sequences_cover_both_outcomes():
     """The sequences above hit detection + recovery and also a timeout (so the test means something)."""
     phases = {name: int(_run(None, v)[0].phase) for name, v in _sequences().items()}

@@ -448,6 +448,10 @@ class LawConfig:
     # step 2's stability test: "window" (the paper: once per window of n_windows_stable sub-windows, so k_down moves in
     # steps of exp(decrease_rate_per_s * window)) or "sliding": every tick, on the last n_windows_stable * W samples
     stable_check: str = "window"
+    # step 2's stable test reads D below this fraction of D_thr (1 = the paper). "fallback": the settling at the
+    # fall-back gain ends only once the oscillation is this far below the threshold, so the slow rise starts from
+    # the noise and not from the settling's residual (a residual up to D_thr makes the next detection come early)
+    stable_fraction: float = 1.0
     k_max: float = 1e4
     timeout_s: float = 45.0                 # no estimate by then -> failure
     # horizontal PID on unscaled X, Y (metric gains, scaled by the pseudo-scale, eq. 30)
@@ -467,6 +471,7 @@ class LawConfig:
         for k in ("decrease_rate_per_s", "rtf_settle_s", "noise_floor_gain", "fall_boost", "noise_ratio_max"):
             _check_number(w, k, getattr(self, k), lo=0.0)
         _check_number(w, "k_up_weight", self.k_up_weight, lo=0.0, hi=1.0)
+        _check_number(w, "stable_fraction", self.stable_fraction, lo=0.0, hi=1.0, lo_open=True)
         for k in ("noise_bias_gain", "noise_bias_alpha_gain", "noise_bias_quad", "noise_bias_quad_alpha_gain"):
             _check_number(w, k, getattr(self, k), lo=-10.0, hi=10.0)
         if self.detector not in DETECTORS:

@@ -19,7 +19,9 @@ One control tick (:func:`estimator_step`):
    ``decrease_rate_per_s``; a window of ``n_windows_stable · W`` samples with ``D < D_thr`` means
    stable again: ``k_down = K``, ``K_cr ≈ w k_up + (1 − w) k_down`` (:func:`critical_gain`; the paper's
    midpoint ``w = 1/2``), ``λ̂ = K_cr / α``, RTF mode. ``stable_check = "sliding"`` (:attr:`LawConfig.stable_check`)
-   tests the same window every tick (:func:`quiet_update`), so ``k_down`` is not quantized by the window's length.
+   tests the same window every tick (:func:`quiet_update`), so ``k_down`` is not quantized by the window's length;
+   ``stable_fraction`` < 1 makes "stable" read ``D < stable_fraction · D_thr`` (with the fall back: the settling
+   ends on a quiet loop, not with a residual oscillation up to ``D_thr`` that the slow rise then starts from).
    No estimate after ``timeout_s`` → failed (RTF on the last pseudo-scale).
    ``step2 = "fallback"`` (:attr:`LawConfig.step2`, velocity mode's profile): on detection ``K`` returns to
    ``k_last``, the gain of the last main window without detection; step 2's decrease runs from there until a stable
@@ -88,6 +90,7 @@ class LawStatic(NamedTuple):
     rtf_z_kd: float
     rtf_z_kp_vel: float
     stable_check: int = WINDOW    # step 2's stability test: WINDOW (the paper) or SLIDING (quiet_update)
+    stable_fraction: float = 1.0  # step 2's stable test: D below this fraction of D_thr (1 = the paper)
 
 
 class LawState(NamedTuple):
@@ -158,7 +161,8 @@ def static_from_config(cfg: LawConfig, *, control: str, dt_s: float, mass_kg: fl
         a_xy_max=float(9.81 * np.tan(max_tilt_rad)), xy_kp=float(cfg.xy_kp_per_s2),
         xy_kd=float(cfg.xy_kd_per_s), rtf_z_kp=float(cfg.rtf_z_kp_per_s2), rtf_z_kd=float(cfg.rtf_z_kd_per_s),
         rtf_z_kp_vel=float(cfg.rtf_z_kp_vel_per_s),
-        stable_check=SLIDING if cfg.stable_check == "sliding" else WINDOW)
+        stable_check=SLIDING if cfg.stable_check == "sliding" else WINDOW,
+        stable_fraction=float(cfg.stable_fraction))
 
 
 def critical_gain(static: LawStatic, k_up, k_down):
@@ -361,7 +365,7 @@ def quiet_update(params: LawParams, static: LawStatic, state, count, d_now, xp=n
     if static.stable_check != SLIDING:     # the window test never reads the count: it stays 0
         return state.quiet
     falling = (state.phase == FALLING) & (state.creep == 0)
-    quiet = xp.where(d_now < params.d_thr, state.quiet + 1, 0)
+    quiet = xp.where(d_now < static.stable_fraction * params.d_thr, state.quiet + 1, 0)
     return xp.where(falling & (count >= static.window_samples), quiet, 0)
 
 
@@ -381,7 +385,7 @@ def window_events(params: LawParams, static: LawStatic, state, count, d, t_s, qu
         # then up to e^(r W T_s) late)
         end_fall = settled
     else:
-        settled = end_fall & (d < params.d_thr) & ~creeping
+        settled = end_fall & (d < static.stable_fraction * params.d_thr) & ~creeping
     if static.step2 == FALLBACK:
         stable = creeping & (d > params.d_thr)
     else:

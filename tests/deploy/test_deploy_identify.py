@@ -281,10 +281,11 @@ def test_velocity_law_structure_falls_back_and_starts_below_the_envelope():
     v = law_structure((0.3, 5.0), 100.0, 30.0, control="velocity", velocity_tau_s=0.08, delay_steps_max=6)
     a = alpha_prediction(ts_s=0.01, delay_steps=6, mode="velocity", tau_s=0.08)
     assert v["step2"] == "fallback" and v["fall_boost"] > 0
+    assert 0 < v["stable_fraction"] < 1 and "stable_fraction" not in thrust   # the settling ends on a quiet loop
     assert v["k0"] == pytest.approx(a * 0.3 / (1 + v["max_step_ratio"]), rel=1e-3)
     # k_down comes from the slow rise: a coarser ladder, in the x1.3 ladder's main window, so the rise is shorter
     assert v["max_step_ratio"] > thrust["max_step_ratio"]
     assert v["n_windows"] == thrust["n_windows"] and v["rise_s"] < thrust["rise_s"]
     assert v["stable_check"] == thrust["stable_check"] == "sliding"   # the fall back's slow rise tested every tick
     LawConfig(**{k: v[k] for k in ("step2", "k0", "decrease_rate_per_s", "fall_boost", "max_step_ratio", "n_windows",
-                                   "stable_check")})
+                                   "stable_check", "stable_fraction")})
