@@ -84,6 +84,12 @@ VELOCITY_FALL_BOOST = 3.0
 #: 14.3 / 9.6 / 7.2 %, max t_est 26.1 / 26.5 / 26.5 s; the study sees no difference (512 episodes: median 2.4 / 2.3 /
 #: 2.3 %, p90 5.7 / 5.7 / 5.5 %) (docs/sitl/velocity_mode.md)
 VELOCITY_STABLE_FRACTION = 0.3
+#: velocity profiles' [objective] amp_free_m (diffscale.tune.ObjectiveWeights): the tuning objective counts the peak
+#: oscillation above this only. With the whole peak counted (0.005 per 5 cm) the chain at f = 0.3 shipped CMA-ES for its
+#: 1 cm peaks (validation J 0.00863 against the gradient's 0.00900) at a study median of 4.3 % / p90 9.9 % against the
+#: gradient's 2.3 % / 5.8 % (4.3 cm peaks): the amplitude term (+0.0033) outweighed the error term (−0.0030). A fifth
+#: of the flight's 0.5 m oscillation limit (deploy.artifact LIMIT_SPECS osc_amp_limit_m)
+VELOCITY_AMP_FREE_M = 0.1
 #: the scale range the identification gains must be safe for (m per VO unit)
 SAFE_SCALE = (0.2, 10.0)
 # fly.py flags identify takes over as they are (the vehicle, camera and SITL ones)
@@ -139,7 +145,7 @@ def law_structure(scale_range, rate_hz: float, estimate_within_s: float, *, step
         alpha = alpha_prediction(ts_s=1.0 / float(rate_hz), delay_steps=int(delay_steps_max), mode="velocity",
                                  tau_s=float(velocity_tau_s))
         out.update(step2=VELOCITY_STEP2, decrease_rate_per_s=VELOCITY_RISE_RATE_PER_S, fall_boost=VELOCITY_FALL_BOOST,
-                   stable_fraction=VELOCITY_STABLE_FRACTION,
+                   stable_fraction=VELOCITY_STABLE_FRACTION, amp_free_m=VELOCITY_AMP_FREE_M,
                    k0=float(f"{alpha * lo / (1.0 + step_ratio):.4g}"), alpha_theory=float(alpha))
     return out
 
@@ -752,6 +758,10 @@ def profile_toml(res: dict, *, git_rev: str, created: str, position_noise: str =
                      "slow rise starts from a quiet loop, not from a residual oscillation")
         lines.append(f"k0 = {lw['k0']!r}    # one capped step below the smallest K_cr: theory's alpha "
                      f"{lw['alpha_theory']:.3g} (velocity loop, largest delay) x the smallest scale")
+    if "amp_free_m" in lw:
+        lines += ["", "[objective]                       # the tuning objective's weights for this vehicle",
+                  f"amp_free_m = {lw['amp_free_m']!r}    # oscillation below this peak costs nothing in the objective "
+                  "(a fifth of the flight's oscillation limit): cm of oscillation do not outweigh accuracy"]
     return "\n".join(lines) + "\n"
 
 

@@ -135,8 +135,13 @@ def main(argv=None) -> int:
         base = dataclasses.replace(base, detector=a.detector if a.detector in ("rms", "covariance") else "mean_abs")
         if a.no_compare_alpha:
             over["compare_alpha_models"] = False
+        # objective weights: the preset's, the scenario file's [objective] table (a vehicle profile's), --amp-weight
+        weights = tune.weights_with(tune.PRESETS[a.preset].weights, config.load_profile_objective(scen_file),
+                                    f"{scen_file}: objective")
         if a.amp_weight is not None:            # ObjectiveWeights names a bad value (weights.amp = ...)
-            over["weights"] = dataclasses.replace(tune.PRESETS[a.preset].weights, amp=a.amp_weight)
+            weights = dataclasses.replace(weights, amp=a.amp_weight)
+        if weights != tune.PRESETS[a.preset].weights:
+            over["weights"] = weights
         tc = dataclasses.replace(tune.PRESETS[a.preset], **over)
     except (config.ConfigError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)

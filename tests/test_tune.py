@@ -497,6 +497,41 @@ def test_amp_weight_flag_reaches_the_objective_and_bad_weights_name_the_key(bad,
     assert not (tmp_path / "t").exists()
 
 
+def test_amp_free_counts_only_the_peak_above_it_and_stays_out_of_old_configs():
+    """``amp_free_m``: the amplitude term counts max(A − A_free, 0) / A_ref; 0 (the default) counts every peak and
+    leaves config.json as before."""
+    m = {"estimated": np.ones(4, bool), "crashed": np.zeros(4, bool), "scale_error": np.zeros(4),
+         "t_est_s": np.full(4, 10.0), "peak_amp_m": np.array([0.01, 0.04, 0.15, 0.3])}
+    _, p0 = tune.hard_objective(m, tune.ObjectiveWeights(), 40.0)
+    _, p1 = tune.hard_objective(m, tune.ObjectiveWeights(amp_free_m=0.1), 40.0)
+    assert math.isclose(p0["amp"], (0.01 + 0.04 + 0.15 + 0.3) / 0.05 / 4)
+    assert math.isclose(p1["amp"], (0.05 + 0.2) / 0.05 / 4)
+    assert "amp_free_m" not in tune.TuneConfig().to_dict()["weights"]
+    w = tune.weights_with(tune.ObjectiveWeights(), {"amp_free_m": 0.1})
+    assert w.amp_free_m == 0.1 and w.amp == tune.ObjectiveWeights().amp
+    assert dataclasses.replace(tune.TuneConfig(), weights=w).to_dict()["weights"]["amp_free_m"] == 0.1
+
+
+def test_a_profiles_objective_table_reaches_the_run_and_bad_entries_name_the_key(tmp_path, capsys, sweeps_script):
+    """A scenario file's ``[objective]`` table replaces the preset's weights it names; an unknown name or a bad value
+    is refused before any work, naming the file, the key and the value."""
+    from diffscale import config
+    src = (Path(__file__).parents[1] / "sweeps" / "scenarios" / "envelope.toml").read_text()
+    good = tmp_path / "good.toml"
+    good.write_text(src + "\n[objective]\namp_free_m = 0.1\n")
+    assert config.load_profile_objective(good) == {"amp_free_m": 0.1}
+    config.load_scenarios(good)                       # the scenario reader accepts (and ignores) the table
+    assert config.load_profile_objective(None) == {}
+    tune_thresholds = sweeps_script("tune_thresholds")
+    for body, want in (("amp_free_m = -0.1", "objective.amp_free_m = -0.1"), ("amp_fre_m = 0.1", "objective.amp_fre_m")):
+        bad = tmp_path / "bad.toml"
+        bad.write_text(src + f"\n[objective]\n{body}\n")
+        rc = tune_thresholds.main(["--scenarios", str(bad), "--out", str(tmp_path / "t")])
+        err = capsys.readouterr().err
+        assert rc == 2 and want in err and str(bad) in err, err
+        assert not (tmp_path / "t").exists()
+
+
 def test_calibration_tail_options_stay_out_of_old_configs_and_pin_the_noise_top():
     """The noise tail's options leave config.json (and so earlier runs' hashes) unchanged at their defaults and are
     recorded when set; noise_tail pins vo_noise_factor at the scenario's upper end and changes nothing else; its

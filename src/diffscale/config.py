@@ -376,11 +376,12 @@ def scenarios_from_dict(data: Mapping[str, Any]) -> ScenarioConfig:
     """Build a :class:`ScenarioConfig` from a parsed TOML document (``[scenarios]``, ``[vo_noise]``)."""
     if not isinstance(data, Mapping):
         raise ConfigError(f"scenario file: expected a table, got {data!r}")
-    # [imu] / [altimeter]: the sensor models' tables, read by diffscale.sensor_config (not part of this config)
-    unknown = sorted(set(data) - {"scenarios", "vo_noise", "vehicle", "law", "imu", "altimeter"})
+    # [imu] / [altimeter]: the sensor models' tables, read by diffscale.sensor_config; [objective]: the tuning
+    # objective's weights for this vehicle (load_profile_objective); neither is part of this config
+    unknown = sorted(set(data) - {"scenarios", "vo_noise", "vehicle", "law", "imu", "altimeter", "objective"})
     if unknown:
         raise ConfigError(f"{unknown[0]} = {data[unknown[0]]!r}: unknown table (expected [scenarios], [vo_noise], "
-                          "[vehicle], [law], [imu], [altimeter])")
+                          "[vehicle], [law], [imu], [altimeter], [objective])")
     sc = dict(data.get("scenarios", {}))
     if "vo_noise" in sc:
         raise ConfigError("scenarios.vo_noise: give the calibrated table as its own [vo_noise] section")
@@ -403,6 +404,19 @@ def load_profile_law(path: str | Path | None) -> "LawConfig | None":
     if "law" not in data:
         return None
     return _named(path, law_from_dict, data["law"])
+
+
+def load_profile_objective(path: str | Path | None) -> dict:
+    """The ``[objective]`` table of a scenario/vehicle-profile file: weights of the tuning objective for that vehicle
+    (``diffscale.tune.ObjectiveWeights`` fields, e.g. ``amp_free_m``, which ``deploy.identify`` writes for velocity
+    profiles); ``{}`` if it has none. Names and values are checked by ``ObjectiveWeights`` (``objective.KEY = …``)."""
+    if path is None:
+        return {}
+    data = _load_file(path)
+    obj = data.get("objective", {})
+    if not isinstance(obj, Mapping):
+        raise ConfigError(f"{path}: objective = {obj!r}: expected a table of objective weights")
+    return dict(obj)
 
 
 def load_scenarios(path: str | Path | None) -> ScenarioConfig:

@@ -282,6 +282,7 @@ def test_velocity_law_structure_falls_back_and_starts_below_the_envelope():
     a = alpha_prediction(ts_s=0.01, delay_steps=6, mode="velocity", tau_s=0.08)
     assert v["step2"] == "fallback" and v["fall_boost"] > 0
     assert 0 < v["stable_fraction"] < 1 and "stable_fraction" not in thrust   # the settling ends on a quiet loop
+    assert v["amp_free_m"] > 0 and "amp_free_m" not in thrust     # the objective's free amplitude (its [objective])
     assert v["k0"] == pytest.approx(a * 0.3 / (1 + v["max_step_ratio"]), rel=1e-3)
     # k_down comes from the slow rise: a coarser ladder, in the x1.3 ladder's main window, so the rise is shorter
     assert v["max_step_ratio"] > thrust["max_step_ratio"]

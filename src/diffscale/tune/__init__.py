@@ -26,11 +26,12 @@ re-validated and tested with its calibration.
     J = \frac{1}{n}\sum_i \Big[ e_i \min\big(\log^2(\hat\lambda_i/\lambda_i),\,c_{e}\big)
         + (1-e_i)\,w_f \Big]
         + w_t \frac{1}{n}\sum_i \frac{t_{est,i}}{t_{max}}
-        + w_a \frac{1}{n}\sum_i \frac{A_i}{A_{ref}}
+        + w_a \frac{1}{n}\sum_i \frac{\max(A_i - A_{free},\,0)}{A_{ref}}
 
 ``e_i`` = 1 if the episode produced an estimate without crashing (else a failure: crash, NaN or no
 detection within the time limit ``t_max``; failed episodes count ``t_est = t_max``), ``A_i`` the peak
-vertical oscillation amplitude while adapting (m). Weights: :class:`ObjectiveWeights`. The *hard*
+vertical oscillation amplitude while adapting (m), ``A_free`` 0 unless a vehicle profile's ``[objective]`` table
+sets it (``amp_free_m``). Weights: :class:`ObjectiveWeights`. The *hard*
 objective evaluates this on the hard law; the *soft* objective on the surrogate (:mod:`surrogate`),
 where ``λ̂``, ``t_est`` and ``A`` are smooth in θ and ``e_i`` comes from the hard skeleton (no gradient).
 
@@ -60,7 +61,7 @@ from .config import PRESETS, SEED_MAX, SMOKE, TuneConfig, seeds
 from .evaluation import alpha_model_stage, test_law_stage, test_stage
 from .job import PhaseClock, run
 from .methods import cma_stage, gradient_stage, lr_schedule, paper_stage, random_stage
-from .objectives import ObjectiveWeights, hard_objective, soft_objective_fn
+from .objectives import ObjectiveWeights, hard_objective, soft_objective_fn, weights_with
 from .results import SHIP_RULES, band_summary, law_tuned_params, make_tuned_params, method_summary, select_method
 from .runner import Runner, _grad_fn, fixed_law_params
 from .space import (ALPHA_FACTOR_BOUNDS, ALPHA_TABLE_MARGIN, BOUNDS, THETA_START_IF_ZERO, Space, alpha_table,
@@ -70,6 +71,6 @@ __all__ = ["ALPHA_FACTOR_BOUNDS", "ALPHA_TABLE_MARGIN", "BOUNDS", "CALIBRATED_NO
            "SEED_MAX", "SHIP_RULES", "THETA_START_IF_ZERO", "ObjectiveWeights", "PhaseClock", "Runner", "Space",
            "Stages", "TuneConfig", "alpha_model_stage", "alpha_table", "band_summary", "calibrate_stage",
            "NOISE_BIAS_MAX", "NoiseBias", "RHO_SPREAD_MIN", "calibrated_space", "cma_stage", "fit_delay_calibration", "fixed_law_params", "gradient_stage",
-           "hard_objective", "law_tuned_params", "lr_schedule", "make_space", "make_tuned_params", "method_summary",
+           "hard_objective", "law_tuned_params", "weights_with", "lr_schedule", "make_space", "make_tuned_params", "method_summary",
            "paper_stage", "random_stage", "run", "seeds", "select_method", "soft_objective_fn", "test_law_stage",
            "test_stage"]

@@ -20,6 +20,7 @@ BASELINES = ("paper", "random", "cma", "cma_gradient", "cma_covariance")
 
 #: fields added after runs were first recorded, with the value those runs used (to_dict omits them at that value)
 ADDED_LATER = {"calibration_tail_episodes": 0, "calibration_quad_alpha": False}
+WEIGHTS_ADDED_LATER = {"amp_free_m": 0.0}
 
 
 @dataclass(frozen=True)
@@ -96,6 +97,9 @@ class TuneConfig:
         for k, v in ADDED_LATER.items():
             if d[k] == v:
                 del d[k]
+        for k, v in WEIGHTS_ADDED_LATER.items():
+            if d["weights"].get(k) == v:
+                del d["weights"][k]
         d["tuned"], d["baselines"] = list(self.tuned), list(self.baselines)
         d["compare_delay_steps"] = list(self.compare_delay_steps)
         return d

@@ -2,6 +2,7 @@
 (:func:`hard_objective`) and on the smooth surrogate, differentiable in θ (:func:`soft_objective_fn`)."""
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -22,13 +23,34 @@ class ObjectiveWeights:
     time: float = 0.005        # w_t (per t_est / t_max)
     amp: float = 0.005         # w_a
     amp_ref_m: float = 0.05    # A_ref
+    amp_free_m: float = 0.0    # A_free: the amplitude term counts the peak above this (0: all of it)
 
     def __post_init__(self):
-        for k in ("err_cap", "failure", "time", "amp", "amp_ref_m"):
+        for k in ("err_cap", "failure", "time", "amp", "amp_ref_m", "amp_free_m"):
             v = getattr(self, k)
             positive = k in ("err_cap", "amp_ref_m")
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v) or v < 0 or (positive and v == 0):
                 raise ValueError(f"weights.{k} = {v!r}: expected a finite number {'> 0' if positive else '>= 0'}")
+
+
+def weights_with(base: ObjectiveWeights, table: dict, where: str = "objective") -> ObjectiveWeights:
+    """``base`` with the fields of ``table`` (a profile's ``[objective]``) replaced; ``ValueError`` naming
+    ``where.KEY`` for an unknown name or a bad value."""
+    names = {f.name for f in dataclasses.fields(ObjectiveWeights)}
+    for k in table:
+        if k not in names:
+            raise ValueError(f"{where}.{k} = {table[k]!r}: unknown objective weight (expected one of "
+                             f"{', '.join(sorted(names))})")
+    try:
+        return dataclasses.replace(base, **table)
+    except ValueError as e:                 # "weights.amp = ...": name the table it came from
+        raise ValueError(str(e).replace("weights.", f"{where}.", 1)) from None
+
+
+def amp_excess(peak, w: ObjectiveWeights, xp=np):
+    """The peak amplitude the objective counts: all of it, or what is above ``A_free`` (``amp_free_m``; a vehicle
+    profile's ``[objective]`` table): an oscillation far below the flight's limit costs nothing."""
+    return peak if w.amp_free_m == 0 else xp.maximum(peak - w.amp_free_m, 0.0)
 
 
 def hard_objective(m: dict, w: ObjectiveWeights, t_max_s: float) -> tuple[float, dict]:
@@ -36,7 +58,7 @@ def hard_objective(m: dict, w: ObjectiveWeights, t_max_s: float) -> tuple[float,
     est = valid_estimates(m)
     le2 = np.where(est, np.minimum(np.log(np.where(est, m["scale_error"] + 1.0, 1.0)) ** 2, w.err_cap), 0.0)
     t = np.where(est, np.nan_to_num(m["t_est_s"], nan=t_max_s), t_max_s)
-    amp = np.nan_to_num(m["peak_amp_m"], nan=1.0)
+    amp = amp_excess(np.nan_to_num(m["peak_amp_m"], nan=1.0), w)
     parts = {"err": float(np.mean(le2)), "fail": float(np.mean(~est)), "time": float(np.mean(t / t_max_s)),
              "amp": float(np.mean(amp / w.amp_ref_m))}
     j = parts["err"] + w.failure * parts["fail"] + w.time * parts["time"] + w.amp * parts["amp"]
@@ -82,6 +104,6 @@ def soft_objective_fn(env, space: Space, w: ObjectiveWeights, t_max_s: float, re
         t = jnp.where(est & jnp.isfinite(out["t_est"]), out["t_est"], t_max_s)
         fail = 1.0 - est.astype(le2.dtype)
         j = (jnp.mean(le2) + w.failure * jnp.mean(fail) + w.time * jnp.mean(t / t_max_s)
-             + w.amp * jnp.mean(out["peak"] / w.amp_ref_m))
+             + w.amp * jnp.mean(amp_excess(out["peak"], w, jnp) / w.amp_ref_m))
         return j, {"err": jnp.mean(le2), "fail": jnp.mean(fail)}
     return f
