@@ -22,8 +22,8 @@ ROOT = Path(__file__).resolve().parents[1]
 PROFILE = ROOT / "deploy" / "calibration" / "sitl_velocity_profile.toml"
 ARTIFACT = ROOT / "deploy" / "estimator_sitl_velocity.json"
 EPISODES = 8
-#: the shipped law on this profile: 2.4 % median, p90 6.1 %, no failures on 1024 test episodes (the tuning's own
-#: test, docs/sitl/velocity_mode.md, 2026-12-25); a regression that breaks the velocity law (time-outs, k_down far below K_cr) lands
+#: the shipped law on this profile: 2.3 % median, p90 5.7 %, 0.2 % failures on 1024 test episodes (the tuning's own
+#: test, docs/sitl/velocity_mode.md, session 14); a regression that breaks the velocity law (time-outs, k_down far below K_cr) lands
 #: far beyond: median within MEDIAN_TOL and at most MAX_BEYOND of the episodes beyond WIDE_TOL
 MEDIAN_TOL = 0.08
 WIDE_TOL = 0.15
