@@ -70,6 +70,10 @@ class Env:
     # "mjx" autodiffs through mjx.step itself. Forward results are identical; gradients agree to float32
     # rounding (tests/test_freebody.py)
     physics_grad: str = "analytic"
+    # ticks of delay the sensing delay line holds at least (0: the scenario's longest delay). A longer line gives
+    # the same results (a ring buffer read at the episode's own delay), so one compiled program serves episodes of
+    # several delay ranges (the tuning job's wide-delay comparison runs on its evaluation environment)
+    delay_line: int = 0
 
     @property
     def law(self):
@@ -115,12 +119,12 @@ class Env:
 
     @property
     def max_delay(self) -> int:
-        return max_delay_steps(self.scenario)
+        return max(max_delay_steps(self.scenario), int(self.delay_line))
 
 
 def make_env(scenario: ScenarioConfig, law_cfg: LawConfig | None = None, *, vehicle: VehicleConfig | None = None,
              duration_s: float | None = None, law_impl=None, scan_unroll: int = 1,
-             physics_grad: str = "analytic") -> Env:
+             physics_grad: str = "analytic", delay_line: int = 0) -> Env:
     vehicle = vehicle if vehicle is not None else scenario.vehicle_config()
     if abs(vehicle.ctrl_dt_s - scenario.ctrl_dt_s) > 1e-12:
         raise ValueError(f"vehicle.ctrl_dt_s = {vehicle.ctrl_dt_s}: must equal 1 / scenarios.rate_hz "
@@ -130,7 +134,7 @@ def make_env(scenario: ScenarioConfig, law_cfg: LawConfig | None = None, *, vehi
     dur = scenario.duration_s if duration_s is None else duration_s
     return Env(scenario=scenario, vehicle=vehicle, law_cfg=law_cfg or LawConfig(),
                n_steps=int(round(dur * scenario.rate_hz)), law_impl=law_impl, scan_unroll=int(scan_unroll),
-               physics_grad=physics_grad)
+               physics_grad=physics_grad, delay_line=int(delay_line))
 
 
 def env_init(env: Env, ep: EpisodeParams, lp: L.LawParams) -> EnvState:
@@ -294,13 +298,14 @@ def run_batch(env: Env, ep: EpisodeParams, lp, *, record: bool = False, devices=
         devices = default_devices()
     devices = list(devices)
     nd = len(devices)
-    fn = _batched_fn(env, axes, record, tuple(devices))
+    key = (env, axes, record, tuple(devices))
+    fn = _batched_fn(*key)
     # every device gets a whole number of LANE episodes (padding episodes are copies, dropped after):
     # one compiled shape for all chunks, and no vector-remainder code paths on CPU
     unit = nd * LANE
     chunk = n if chunk_size is None else int(chunk_size)
     chunk = max(1, min(chunk, n))
-    full = -(-chunk // unit) * unit          # every chunk, the last one too, has this shape: one compile
+    full = _chunk_shape(key, -(-chunk // unit) * unit)   # every chunk, the last one too, has this shape
     outs = []
     for lo in range(0, n, chunk):
         hi = min(n, lo + chunk)
@@ -311,6 +316,22 @@ def run_batch(env: Env, ep: EpisodeParams, lp, *, record: bool = False, devices=
         if progress is not None:
             progress(hi - lo)
     return jax.tree.map(lambda *xs: np.concatenate(xs, axis=0), *outs)
+
+
+#: chunk shapes each program (``_batched_fn``'s arguments) was called with in this process (:func:`_chunk_shape`)
+_SHAPES: dict = {}
+
+
+def _chunk_shape(key: tuple, size: int) -> int:
+    """The chunk shape for ``size`` episodes: the smallest shape this program already ran with that holds them
+    with at most as many padding episodes as real ones (padding costs less than a compile: ~8 s on an H100, ~10 s
+    here; the α_0(N) table's fine probes, 252 episodes, run in its 504-episode coarse probes' program), else
+    ``size`` itself. Episodes do not see each other: results do not depend on the padding."""
+    seen = _SHAPES.setdefault(key, set())
+    fits = [s for s in seen if size <= s <= 2 * size]
+    size = min(fits) if fits else size
+    seen.add(size)
+    return size
 
 
 def place_chunk(ep: EpisodeParams, lp: L.LawParams, axes: tuple, devices: list, lo: int, hi: int, size: int):

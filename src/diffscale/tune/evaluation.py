@@ -9,8 +9,9 @@ import numpy as np
 
 from ..config import LawConfig
 from ..montecarlo import fit_alpha
+from ..scenarios import max_delay_steps
 from .checkpoints import Stages
-from .runner import Runner
+from .runner import Runner, compare_scenario
 from .space import Space, alpha_table
 
 
@@ -44,8 +45,11 @@ def alpha_model_stage(r: Runner, stages: Stages, law: LawConfig) -> dict:
             got["alpha_factor"] = got.pop("c")
         return got
     tc = r.tc
-    sc = dataclasses.replace(r.sc, delay_steps=tuple(tc.compare_delay_steps))
-    env = rollout.materialize(rollout.make_env(sc, r.base, duration_s=tc.eval_duration_s))
+    sc = compare_scenario(r.sc, tc)
+    # the evaluation environment when its delay line holds these delays (Runner makes it so): the scenario enters
+    # the rollout only through the delay line's length, the episodes are drawn from ``sc`` below
+    env = r.eval_env if r.eval_env.max_delay >= max_delay_steps(sc) else \
+        rollout.materialize(rollout.make_env(sc, r.base, duration_s=tc.eval_duration_s))
     cal = r.episodes("calibration", tc.compare_episodes, start=5_000_000, scenario=sc)
     m = r.evaluate_law(law, cal, env=env)
     ok = m["estimated"].astype(bool) & ~m["crashed"].astype(bool)

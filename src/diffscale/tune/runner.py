@@ -9,9 +9,16 @@ import numpy as np
 
 from .. import law as L
 from ..config import LawConfig, ScenarioConfig
+from ..scenarios import max_delay_steps
 from .config import TuneConfig, seeds
 from .objectives import hard_objective, soft_objective_fn
 from .space import make_space
+
+
+def compare_scenario(scenario: ScenarioConfig, tc: TuneConfig) -> ScenarioConfig:
+    """The wide-delay distribution of the α-model comparison (:func:`~diffscale.tune.evaluation.alpha_model_stage`):
+    the scenario with ``tc.compare_delay_steps``."""
+    return dataclasses.replace(scenario, delay_steps=tuple(tc.compare_delay_steps))
 
 
 class Runner:
@@ -23,7 +30,11 @@ class Runner:
         self.sc, self.base, self.tc = scenario, base, tc
         self.seeds = seeds(tc.seed)
         self.space = make_space(scenario, base, tc)
-        self.eval_env = rollout.materialize(rollout.make_env(scenario, base, duration_s=tc.eval_duration_s))
+        # the delay line also holds the wide-delay comparison's delays (alpha_model_stage runs on this environment:
+        # one compiled program less, the same results)
+        self.eval_env = rollout.materialize(rollout.make_env(scenario, base, duration_s=tc.eval_duration_s,
+                                                             delay_line=max_delay_steps(compare_scenario(scenario, tc))
+                                                             if tc.compare_alpha_models else 0))
         train_law = dataclasses.replace(base, timeout_s=tc.train_duration_s)
         self.train_law = train_law
         self.train_env_hard = rollout.materialize(rollout.make_env(scenario, train_law,
