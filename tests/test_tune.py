@@ -567,3 +567,26 @@ def test_delay_calibration_records_its_rho_range_and_the_law_holds_rho_there():
     assert estimate(1.5, 0.0) != pytest.approx(estimate(1.5, edge), rel=1e-3)
     with pytest.raises(config.ConfigError, match="noise_ratio_max"):
         config.LawConfig(noise_ratio_max=-1.0)
+
+
+def test_later_phases_reuse_the_hard_law_programs_of_the_first(tmp_path, monkeypatch):
+    """The tuning job compiles each hard-law rollout program once: once the paper stage has run the evaluation
+    program, the validation, the wide-delay α comparison (its delay line is the evaluation environment's), the
+    calibration and the test trace no new rollout (each trace is a compile: ~8 s on an H100 at gpu_x10)."""
+    from diffscale import rollout
+    tc = dataclasses.replace(TC, compare_alpha_models=True, alpha_model="delay")
+    r = tune.Runner(SC, PAPER_LAW, tc)
+    stages = tune.Stages(tmp_path, False, "reuse")
+    traces = []
+    real = rollout.run_episode
+    monkeypatch.setattr(rollout, "run_episode", lambda env, *a, **k: (traces.append(env), real(env, *a, **k))[1])
+    paper = tune.paper_stage(r, stages)
+    first = len(traces)
+    theta = paper["theta"]
+    r.hard_eval(theta, r.episodes("val", tc.val_episodes))
+    got = tune.alpha_model_stage(r, stages, r.space.law_config(theta))
+    assert np.isfinite(got["constant"]["k_cr_est"]).any()
+    assert set(np.asarray(got["delay"]["delay_steps"]).tolist()) <= set(range(0, 7))
+    tune.calibrate_stage(r, stages, "paper_theta", theta)
+    tune.test_stage(r, stages, "paper_theta", theta)
+    assert len(traces) == first, [e.scenario.delay_steps for e in traces[first:]]
