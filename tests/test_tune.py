@@ -590,3 +590,27 @@ def test_later_phases_reuse_the_hard_law_programs_of_the_first(tmp_path, monkeyp
     tune.calibrate_stage(r, stages, "paper_theta", theta)
     tune.test_stage(r, stages, "paper_theta", theta)
     assert len(traces) == first, [e.scenario.delay_steps for e in traces[first:]]
+
+
+def test_compile_ahead_compiles_the_runs_hard_law_programs_off_the_main_thread(tmp_path, monkeypatch):
+    """With compile_ahead the job's hard-law programs (evaluation, random search's training batch) are traced and
+    compiled in the background threads while the main thread works; each call then finds its executable (a call
+    whose arguments did not match the one compiled ahead would trace it again on the main thread)."""
+    import threading
+
+    from diffscale import rollout
+    traces = []
+    real = rollout.run_episode
+
+    def spy(env, ep, lp, record=False):
+        traces.append((threading.current_thread().name, record, env.n_steps))
+        return real(env, ep, lp, record)
+    monkeypatch.setattr(rollout, "run_episode", spy)
+    # durations of their own: programs no other test has compiled in this process
+    tc = dataclasses.replace(TC, baselines=("random",), train_duration_s=2.9, eval_duration_s=3.1)
+    res = tune.run(SC, tc, tmp_path / "ahead", base=PAPER_LAW, progress=False, log=lambda s: None, report=False,
+                   compile_ahead=True)
+    assert np.isfinite(res["summaries"]["random"]["median_abs_scale_error"])
+    hard = [t for t in traces if not t[1]]                   # record=True: the α_0(N) table's probes
+    assert {n for _, _, n in hard} == {290, 310}             # the training and the evaluation program
+    assert all(name.startswith("compile-ahead") for name, _, _ in hard), hard

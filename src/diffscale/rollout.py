@@ -242,7 +242,7 @@ def run_episode(env: Env, ep: EpisodeParams, lp: L.LawParams, record: bool = Fal
 def materialize(env: Env) -> Env:
     """Build the MJX model/data template outside any trace (a cached_property first touched under
     ``jit`` would cache tracers and leak them into the next trace). Call before tracing env_step."""
-    env.mx, env.template, env.physics_step  # noqa: B018
+    env.mx, env.template, env.physics_step, env.vs, env.ls, env.fm  # noqa: B018
     return env
 
 
@@ -300,12 +300,8 @@ def run_batch(env: Env, ep: EpisodeParams, lp, *, record: bool = False, devices=
     nd = len(devices)
     key = (env, axes, record, tuple(devices))
     fn = _batched_fn(*key)
-    # every device gets a whole number of LANE episodes (padding episodes are copies, dropped after):
-    # one compiled shape for all chunks, and no vector-remainder code paths on CPU
-    unit = nd * LANE
-    chunk = n if chunk_size is None else int(chunk_size)
-    chunk = max(1, min(chunk, n))
-    full = _chunk_shape(key, -(-chunk // unit) * unit)   # every chunk, the last one too, has this shape
+    chunk, full = _chunking(key, n, chunk_size)     # every chunk, the last one too, has shape ``full``
+    wait_ahead((key, full))
     outs = []
     for lo in range(0, n, chunk):
         hi = min(n, lo + chunk)
@@ -316,6 +312,73 @@ def run_batch(env: Env, ep: EpisodeParams, lp, *, record: bool = False, devices=
         if progress is not None:
             progress(hi - lo)
     return jax.tree.map(lambda *xs: np.concatenate(xs, axis=0), *outs)
+
+
+def _chunking(key: tuple, n: int, chunk_size: int | None) -> tuple[int, int]:
+    """``(episodes per chunk, compiled chunk shape)`` of a batch of ``n`` for program ``key``: every device gets a
+    whole number of LANE episodes (padding episodes are copies, dropped after), one compiled shape for all chunks,
+    and no vector-remainder code paths on CPU."""
+    unit = len(key[3]) * LANE
+    chunk = n if chunk_size is None else int(chunk_size)
+    chunk = max(1, min(chunk, n))
+    return chunk, _chunk_shape(key, -(-chunk // unit) * unit)
+
+
+#: compiles started ahead of their first call (:func:`compile_ahead`), by (program, chunk shape) or any other key
+_AHEAD: dict = {}
+
+
+def wait_ahead(key) -> None:
+    """Wait for the compile started ahead under ``key``, if any (the call then finds the executable compiled);
+    one that failed is left to the call to compile (and to fail) again."""
+    fut = _AHEAD.pop(key, None)
+    if fut is not None:
+        try:
+            fut.result()
+        except Exception as e:  # noqa: BLE001 - the call compiles (and reports) it itself
+            import warnings
+            warnings.warn(f"compile ahead failed ({type(e).__name__}: {e}); compiling at the call")
+
+
+def start_ahead(key, submit, compile_fn) -> bool:
+    """Run ``compile_fn`` through ``submit`` (an executor's) under ``key`` unless already started."""
+    if key in _AHEAD:
+        return False
+    _AHEAD[key] = submit(compile_fn)
+    return True
+
+
+def compile_ahead(env: Env, n: int, submit, *, chunk_size: int | None = None, devices=None) -> bool:
+    """Start compiling, through ``submit`` (e.g. a ThreadPoolExecutor's, off the main thread), the program that
+    ``run_batch(env, <n episodes>, <per-episode law parameters>, chunk_size=chunk_size)`` will run; that call waits
+    for it instead of compiling it again. The same executable either way: results are unchanged. Not over several
+    processes (their programs run collectives); False when nothing was started."""
+    if devices is None:
+        from .distributed import default_devices
+        devices = default_devices()
+    devices = tuple(devices)
+    if _spans_processes(devices) or n < 1:
+        return False
+    materialize(env)
+    key = (env, (0,) * len(L.LawParams._fields), False, devices)
+    fn = _batched_fn(*key)
+    _, full = _chunking(key, int(n), chunk_size)
+    ep, lp = episode_structs(env.scenario, full), L.LawParams(*[jax.ShapeDtypeStruct((full,), jnp.float32)
+                                                                 for _ in L.LawParams._fields])
+    if len(devices) > 1:
+        shard = jax.sharding.NamedSharding(jax.sharding.Mesh(np.array(devices), ("batch",)),
+                                           jax.sharding.PartitionSpec("batch"))
+        ep, lp = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=shard), (ep, lp))
+    return start_ahead((key, full), submit, lambda: fn.lower(ep, lp).compile())
+
+
+def episode_structs(scenario: ScenarioConfig, n: int) -> EpisodeParams:
+    """Shapes and dtypes of ``scenarios.sample(scenario, seed, n)`` (the compiled draw's, evaluated abstractly)."""
+    from .scenarios import _sampler, draw_numbers, draw_structure
+    num = draw_numbers(scenario)
+    out = jax.eval_shape(_sampler(draw_structure(scenario)), jax.ShapeDtypeStruct((2,), jnp.uint32),
+                         jax.ShapeDtypeStruct((n,), jnp.int32), num)
+    return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), out)
 
 
 #: chunk shapes each program (``_batched_fn``'s arguments) was called with in this process (:func:`_chunk_shape`)

@@ -52,7 +52,8 @@ class PhaseClock:
 
 def run(scenario: ScenarioConfig, tc: TuneConfig, out, *, base: LawConfig | None = None, resume: bool = False,
         overwrite: bool = False, allow_code_change: bool = False, argv=None, progress: bool = True,
-        stop_after: int | None = None, log: Callable[[str], None] = print, report: bool = True) -> dict:
+        stop_after: int | None = None, log: Callable[[str], None] = print, report: bool = True,
+        compile_ahead: bool | None = None) -> dict:
     """The whole tuning job; writes ``out/`` (see ``sweeps/tune_thresholds.py``). Returns the results.
 
     ``out`` is claimed first (:func:`diffscale.outputs.claim`): a folder another process writes, or one
@@ -62,24 +63,56 @@ def run(scenario: ScenarioConfig, tc: TuneConfig, out, *, base: LawConfig | None
 
     Several processes (:mod:`diffscale.distributed`): every process runs the whole job on the same inputs,
     the hard-law batches sharded over all their devices (the gradient is computed on each process's own);
-    process 0 owns ``out``, the others work in a scratch copy of its ``state/`` and write no report."""
+    process 0 owns ``out``, the others work in a scratch copy of its ``state/`` and write no report.
+
+    ``compile_ahead`` (default: on unless the backend is the CPU, where compiles and rollouts share the cores): a
+    fresh run compiles its programs in two background threads while the device works (:meth:`Runner.compile_ahead`);
+    the same executables, the same results."""
     from .. import distributed
     base = base or LawConfig()
     cfg = {"scenarios": scenario.to_dict(), "law_base": to_dict(base), "tune": tc.to_dict()}
     with distributed.claim(out, "tune", cfg, mirror="state", resume=resume, overwrite=overwrite,
                            allow_code_change=allow_code_change, argv=argv) as rf:
-        return _run(scenario, tc, rf, base, cfg, resume=resume, argv=argv, progress=progress,
-                    stop_after=stop_after, log=log, report=report and distributed.is_writer())
+        with _ahead(compile_ahead, resume) as submit:
+            return _run(scenario, tc, rf, base, cfg, resume=resume, argv=argv, progress=progress,
+                        stop_after=stop_after, log=log, report=report and distributed.is_writer(), submit=submit)
+
+
+#: background threads that compile ahead (Runner.compile_ahead): the gradient and the first evaluation program
+#: at once, then the rest
+AHEAD_THREADS = 2
+
+
+@contextlib.contextmanager
+def _ahead(on: bool | None, resume: bool):
+    """``submit`` of a thread pool for compiles ahead, or None (off, or a resumed run: its stages may be done)."""
+    import jax
+    if on is None:
+        on = jax.default_backend() != "cpu"
+    if not on or resume:
+        yield None
+        return
+    from concurrent.futures import ThreadPoolExecutor
+    pool = ThreadPoolExecutor(AHEAD_THREADS, thread_name_prefix="compile-ahead")
+    try:
+        yield pool.submit
+    finally:
+        pool.shutdown(wait=False, cancel_futures=True)
 
 
 def _run(scenario: ScenarioConfig, tc: TuneConfig, rf: "outputs.RunFolder", base: LawConfig, cfg: dict, *,
          resume: bool, argv, progress: bool, stop_after: int | None, log: Callable[[str], None],
-         report: bool) -> dict:
+         report: bool, submit=None) -> dict:
     t_start = time.perf_counter()
     out = rf.path
     prov = dio.write_resolved_config(out, cfg, argv, run=rf)
     stages = Stages(out, resume, rf.run_key)
-    r = Runner(scenario, base, tc)
+    r = Runner(scenario, base, tc, submit=submit)
+    covariance = "cma_covariance" in tc.baselines and r.base.detector != "covariance"
+    rc = None
+    if covariance and submit is not None:      # its programs too, long before its phase
+        rc = r.with_detector("covariance")
+        rc.compile_ahead(submit, paper=False, grad=False)
     stamps = {}
     phase = PhaseClock([r])
 
@@ -109,9 +142,9 @@ def _run(scenario: ScenarioConfig, tc: TuneConfig, rf: "outputs.RunFolder", base
         with phase("cma_gradient"):
             res["cma_gradient"] = cma_gradient_stage(r, stages, theta0, budget, progress=progress, log=log)
     runners = {}                # methods that run another detector than the job's: their own Runner
-    if "cma_covariance" in tc.baselines and r.base.detector != "covariance":
+    if covariance:
         log(f"      CMA-ES with the covariance detector, {budget} episodes")
-        rc = runners["cma_covariance"] = r.with_detector("covariance")
+        rc = runners["cma_covariance"] = rc or r.with_detector("covariance")
         phase.runners.append(rc)
         th0 = rc.space.theta0(r.space.law_config(theta0), r.space.natural(theta0).get("alpha_factor", 1.0))
         with phase("cma_covariance"):

@@ -24,12 +24,13 @@ def compare_scenario(scenario: ScenarioConfig, tc: TuneConfig) -> ScenarioConfig
 class Runner:
     """Holds the scenario, environments and cached episode sets of one tuning run."""
 
-    def __init__(self, scenario: ScenarioConfig, base: LawConfig, tc: TuneConfig):
+    def __init__(self, scenario: ScenarioConfig, base: LawConfig, tc: TuneConfig, *, submit=None):
+        """``submit`` (an executor's): compile the run's programs ahead, beside the work of the main thread
+        (:meth:`compile_ahead`; the evaluation program's beside the α_0(N) table's probes of :func:`make_space`)."""
         from .. import rollout
         from ..surrogate import SurrogateLaw
         self.sc, self.base, self.tc = scenario, base, tc
         self.seeds = seeds(tc.seed)
-        self.space = make_space(scenario, base, tc)
         # the delay line also holds the wide-delay comparison's delays (alpha_model_stage runs on this environment:
         # one compiled program less, the same results)
         self.eval_env = rollout.materialize(rollout.make_env(scenario, base, duration_s=tc.eval_duration_s,
@@ -44,6 +45,37 @@ class Runner:
             law_impl=SurrogateLaw(tc.surrogate_mode, tc.temp_start)))
         self._eps = {}
         self.rollout_episodes = {"train": 0, "eval": 0}   # bookkeeping for episodes/s
+        if submit is not None:
+            self._eval_ahead(submit, paper=True)
+        self.space = make_space(scenario, base, tc)
+        if submit is not None:
+            self.compile_ahead(submit)
+
+    # ------------------------------------------------------------------ compiles ahead
+    def compile_ahead(self, submit, *, paper: bool = True, grad: bool = True, train: bool = True) -> None:
+        """Start compiling, through ``submit`` (a thread pool's), the programs of this run's stages in the order they
+        first need them: the hard-law evaluation (the paper's detector first, with ``paper``), the gradient, the
+        hard-law training batch of random search / CMA-ES (when the run has them). Each call waits for its own compile instead of starting it
+        (:func:`diffscale.rollout.wait_ahead`): on a GPU the compiles run while the device works (the gradient phase
+        alone is minutes at gpu_x10); the executables, and so the results, are the same."""
+        from .. import rollout
+        self._eval_ahead(submit, paper=paper)
+        if grad:
+            fn, (th, ep, temp) = self._grad(), self._grad_structs()
+            rollout.start_ahead(self._grad_key(), submit, lambda: fn.lower(th, ep, temp).compile())
+        if train and set(self.tc.baselines) & {"random", "cma", "cma_gradient", "cma_covariance"}:
+            rollout.compile_ahead(self.train_env_hard, self.tc.cma_popsize * self.tc.baseline_episodes, submit)
+
+    def _eval_ahead(self, submit, *, paper: bool) -> None:
+        from .. import rollout
+        tc = self.tc
+        sizes = [tc.calibration_episodes, tc.val_episodes, tc.test_episodes]
+        sizes += [tc.compare_episodes] if tc.compare_alpha_models else []
+        sizes += [tc.calibration_tail_episodes] if tc.calibration_tail_episodes else []
+        envs = ([self.paper_env] if paper and self.paper_env is not self.eval_env else []) + [self.eval_env]
+        for env in envs:
+            for n in sizes:
+                rollout.compile_ahead(env, n, submit, chunk_size=tc.eval_chunk)
 
     @functools.cached_property
     def paper_env(self):
@@ -111,9 +143,29 @@ class Runner:
 
     # ------------------------------------------------------------------ gradients
     def grad_fn(self):
-        """``jit(value_and_grad(J_soft))``, shared by every Runner with the same env/space (one compile)."""
+        """``jit(value_and_grad(J_soft))``, shared by every Runner with the same env/space (one compile; the one
+        started by :meth:`compile_ahead` when there was one)."""
+        from .. import rollout
+        fn = self._grad()
+        rollout.wait_ahead(self._grad_key())
+        return fn
+
+    def _grad(self):
         return _grad_fn(self.train_env_soft, self.space, self.tc.weights, self.tc.train_duration_s,
                         self.tc.remat_ticks)
+
+    def _grad_key(self):
+        return ("grad", self.train_env_soft, self.space, self.tc.weights, self.tc.train_duration_s,
+                self.tc.remat_ticks, self.tc.episodes)
+
+    def _grad_structs(self):
+        """The gradient's arguments as gradient_stage passes them: θ, ``episodes`` training episodes, temperature."""
+        import jax
+        import jax.numpy as jnp
+
+        from .. import rollout
+        return (jax.ShapeDtypeStruct((len(self.space.names),), jnp.float32),
+                rollout.episode_structs(self.sc, self.tc.episodes), jax.ShapeDtypeStruct((), jnp.float32))
 
 
 def fixed_law_params(law: LawConfig, delay_steps, alpha_by_delay=None) -> L.LawParams:
