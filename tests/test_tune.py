@@ -611,6 +611,8 @@ def test_compile_ahead_compiles_the_runs_hard_law_programs_off_the_main_thread(t
     res = tune.run(SC, tc, tmp_path / "ahead", base=PAPER_LAW, progress=False, log=lambda s: None, report=False,
                    compile_ahead=True)
     assert np.isfinite(res["summaries"]["random"]["median_abs_scale_error"])
+    t = res["timings"]
+    assert t["compile_ahead"] and t["compiles"] >= 2 and t["compile_s"] > 0      # at least these two programs
     hard = [t for t in traces if not t[1]]                   # record=True: the α_0(N) table's probes
     assert {n for _, _, n in hard} == {290, 310}             # the training and the evaluation program
     assert all(name.startswith("compile-ahead") for name, _, _ in hard), hard

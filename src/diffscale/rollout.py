@@ -385,13 +385,19 @@ def episode_structs(scenario: ScenarioConfig, n: int) -> EpisodeParams:
 _SHAPES: dict = {}
 
 
+#: padding episodes per device that run_batch adds to reuse a compiled shape (_chunk_shape): 512 episodes of 30 s
+#: are about one compile on a 2-core CPU, a fraction of one (~8 s) on an H100
+REUSE_PAD_MAX = 512
+
+
 def _chunk_shape(key: tuple, size: int) -> int:
     """The chunk shape for ``size`` episodes: the smallest shape this program already ran with that holds them
-    with at most as many padding episodes as real ones (padding costs less than a compile: ~8 s on an H100, ~10 s
-    here; the α_0(N) table's fine probes, 252 episodes, run in its 504-episode coarse probes' program), else
-    ``size`` itself. Episodes do not see each other: results do not depend on the padding."""
+    with at most as many padding episodes as real ones and at most :data:`REUSE_PAD_MAX` per device (padding costs
+    less than a compile; the α_0(N) table's fine probes, 252 episodes, run in its 504-episode coarse probes'
+    program), else ``size`` itself. Episodes do not see each other: results do not depend on the padding."""
     seen = _SHAPES.setdefault(key, set())
-    fits = [s for s in seen if size <= s <= 2 * size]
+    top = min(2 * size, size + REUSE_PAD_MAX * max(len(key[3]), 1))
+    fits = [s for s in seen if size <= s <= top]
     size = min(fits) if fits else size
     seen.add(size)
     return size

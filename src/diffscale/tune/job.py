@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import contextlib
+import threading
 import time
 from typing import Callable
 
@@ -65,9 +66,9 @@ def run(scenario: ScenarioConfig, tc: TuneConfig, out, *, base: LawConfig | None
     the hard-law batches sharded over all their devices (the gradient is computed on each process's own);
     process 0 owns ``out``, the others work in a scratch copy of its ``state/`` and write no report.
 
-    ``compile_ahead`` (default: on unless the backend is the CPU, where compiles and rollouts share the cores): a
-    fresh run compiles its programs in two background threads while the device works (:meth:`Runner.compile_ahead`);
-    the same executables, the same results."""
+    ``compile_ahead``: a fresh run compiles its programs in two background threads while the device works
+    (:meth:`Runner.compile_ahead`); the same executables, the same results. Default: ``$DIFFSCALE_COMPILE_AHEAD``
+    (1 / 0) where set, else on unless the backend is the CPU (there compiles and rollouts share the cores)."""
     from .. import distributed
     base = base or LawConfig()
     cfg = {"scenarios": scenario.to_dict(), "law_base": to_dict(base), "tune": tc.to_dict()}
@@ -78,6 +79,29 @@ def run(scenario: ScenarioConfig, tc: TuneConfig, out, *, base: LawConfig | None
                         stop_after=stop_after, log=log, report=report and distributed.is_writer(), submit=submit)
 
 
+class CompileCounter:
+    """XLA compiles of this process (count, seconds summed over threads; a persistent-cache hit counts, briefly), from
+    JAX's compile event: ``timings.json``'s ``compiles`` / ``compile_s`` are a run's difference."""
+    EVENT = "/jax/core/compile/backend_compile_duration"
+    count, seconds, _on = 0, 0.0, False
+    _lock = threading.Lock()
+
+    @classmethod
+    def read(cls) -> tuple[int, float]:
+        if not cls._on:
+            import jax
+            jax.monitoring.register_event_duration_secs_listener(cls._event)
+            cls._on = True
+        return cls.count, cls.seconds
+
+    @classmethod
+    def _event(cls, event: str, duration: float, **_):
+        if event == cls.EVENT:
+            with cls._lock:
+                cls.count += 1
+                cls.seconds += float(duration)
+
+
 #: background threads that compile ahead (Runner.compile_ahead): the gradient and the first evaluation program
 #: at once, then the rest
 AHEAD_THREADS = 2
@@ -86,9 +110,12 @@ AHEAD_THREADS = 2
 @contextlib.contextmanager
 def _ahead(on: bool | None, resume: bool):
     """``submit`` of a thread pool for compiles ahead, or None (off, or a resumed run: its stages may be done)."""
+    import os
+
     import jax
     if on is None:
-        on = jax.default_backend() != "cpu"
+        env = os.environ.get("DIFFSCALE_COMPILE_AHEAD", "").strip()
+        on = env not in ("0", "false", "no", "off") if env else jax.default_backend() != "cpu"
     if not on or resume:
         yield None
         return
@@ -104,6 +131,7 @@ def _run(scenario: ScenarioConfig, tc: TuneConfig, rf: "outputs.RunFolder", base
          resume: bool, argv, progress: bool, stop_after: int | None, log: Callable[[str], None],
          report: bool, submit=None) -> dict:
     t_start = time.perf_counter()
+    c0 = CompileCounter.read()
     out = rf.path
     prov = dio.write_resolved_config(out, cfg, argv, run=rf)
     stages = Stages(out, resume, rf.run_key)
@@ -201,6 +229,8 @@ def _run(scenario: ScenarioConfig, tc: TuneConfig, rf: "outputs.RunFolder", base
                "episodes_simulated_this_process": dict(n_ep),
                "episodes_per_s": (n_ep["train"] + n_ep["eval"]) / wall if wall > 0 else float("nan"),
                "phases": phase.rows, "summaries_wall_s": t_sum_wall,
+               "compiles": CompileCounter.read()[0] - c0[0], "compile_s": CompileCounter.read()[1] - c0[1],
+               "compile_ahead": submit is not None,
                "resumed": bool(resume), "devices": _devices(), "peak_device_bytes": _peak_bytes()}
     prev = stages.get("timings")
     if prev is not None:        # a resumed run that had already finished: keep the original timings
