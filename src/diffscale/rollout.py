@@ -340,6 +340,11 @@ def wait_ahead(key) -> None:
             warnings.warn(f"compile ahead failed ({type(e).__name__}: {e}); compiling at the call")
 
 
+def clear_ahead() -> None:
+    """Forget the compiles started ahead (a job's pool is shut down: its pending ones are cancelled)."""
+    _AHEAD.clear()
+
+
 def start_ahead(key, submit, compile_fn) -> bool:
     """Run ``compile_fn`` through ``submit`` (an executor's) under ``key`` unless already started."""
     if key in _AHEAD:

@@ -124,7 +124,9 @@ def _ahead(on: bool | None, resume: bool):
     try:
         yield pool.submit
     finally:
-        pool.shutdown(wait=False, cancel_futures=True)
+        from .. import rollout
+        pool.shutdown(wait=False, cancel_futures=True)     # one still compiling finishes into JAX's cache
+        rollout.clear_ahead()
 
 
 def _run(scenario: ScenarioConfig, tc: TuneConfig, rf: "outputs.RunFolder", base: LawConfig, cfg: dict, *,
