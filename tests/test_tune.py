@@ -602,3 +602,52 @@ def test_delay_calibration_records_its_rho_range_and_the_law_holds_rho_there():
     assert estimate(1.5, 0.0) != pytest.approx(estimate(1.5, edge), rel=1e-3)
     with pytest.raises(config.ConfigError, match="noise_ratio_max"):
         config.LawConfig(noise_ratio_max=-1.0)
+
+
+def test_later_phases_reuse_the_hard_law_programs_of_the_first(tmp_path, monkeypatch):
+    """The tuning job compiles each hard-law rollout program once: once the paper stage has run the evaluation
+    program, the validation, the wide-delay α comparison (its delay line is the evaluation environment's), the
+    calibration and the test trace no new rollout (each trace is a compile: ~8 s on an H100 at gpu_x10)."""
+    from diffscale import rollout
+    tc = dataclasses.replace(TC, compare_alpha_models=True, alpha_model="delay")
+    r = tune.Runner(SC, PAPER_LAW, tc)
+    stages = tune.Stages(tmp_path, False, "reuse")
+    traces = []
+    real = rollout.run_episode
+    monkeypatch.setattr(rollout, "run_episode", lambda env, *a, **k: (traces.append(env), real(env, *a, **k))[1])
+    paper = tune.paper_stage(r, stages)
+    first = len(traces)
+    theta = paper["theta"]
+    r.hard_eval(theta, r.episodes("val", tc.val_episodes))
+    got = tune.alpha_model_stage(r, stages, r.space.law_config(theta))
+    assert np.isfinite(got["constant"]["k_cr_est"]).any()
+    assert set(np.asarray(got["delay"]["delay_steps"]).tolist()) <= set(range(0, 7))
+    tune.calibrate_stage(r, stages, "paper_theta", theta)
+    tune.test_stage(r, stages, "paper_theta", theta)
+    assert len(traces) == first, [e.scenario.delay_steps for e in traces[first:]]
+
+
+def test_compile_ahead_compiles_the_runs_hard_law_programs_off_the_main_thread(tmp_path, monkeypatch):
+    """With compile_ahead the job's hard-law programs (evaluation, random search's training batch) are traced and
+    compiled in the background threads while the main thread works; each call then finds its executable (a call
+    whose arguments did not match the one compiled ahead would trace it again on the main thread)."""
+    import threading
+
+    from diffscale import rollout
+    traces = []
+    real = rollout.run_episode
+
+    def spy(env, ep, lp, record=False):
+        traces.append((threading.current_thread().name, record, env.n_steps))
+        return real(env, ep, lp, record)
+    monkeypatch.setattr(rollout, "run_episode", spy)
+    # durations of their own: programs no other test has compiled in this process
+    tc = dataclasses.replace(TC, baselines=("random",), train_duration_s=2.9, eval_duration_s=3.1)
+    res = tune.run(SC, tc, tmp_path / "ahead", base=PAPER_LAW, progress=False, log=lambda s: None, report=False,
+                   compile_ahead=True)
+    assert np.isfinite(res["summaries"]["random"]["median_abs_scale_error"])
+    t = res["timings"]
+    assert t["compile_ahead"] and t["compiles"] >= 2 and t["compile_s"] > 0      # at least these two programs
+    hard = [t for t in traces if not t[1]]                   # record=True: the α_0(N) table's probes
+    assert {n for _, _, n in hard} == {290, 310}             # the training and the evaluation program
+    assert all(name.startswith("compile-ahead") for name, _, _ in hard), hard
