@@ -179,8 +179,7 @@ class SurrogateLaw:
         dw_fall = s.w_rise - w_rise
         w_fall = s.w_fall + dw_fall
         # falling -> done at the end of a window that is stable; the skeleton's stop takes the rest
-        # (the stable test's threshold: stable_fraction · D_thr)
-        s_stab = 1.0 - (s_det if static.stable_fraction == 1.0 else self.soft_gt(d, static.stable_fraction * thr, tau, xp))
+        s_stab = 1.0 - self.soft_gt(d, static.stable_fraction * thr, tau, xp)   # the stable test: D < f · D_thr
         end_win = end_rise | end_fall
         if fallback:
             # slow rise -> done on a detection inside the window (a latch like rising -> falling); settling ->

@@ -226,12 +226,13 @@ def _run(scenario: ScenarioConfig, tc: TuneConfig, rf: "outputs.RunFolder", base
             alpha_cmp = alpha_model_stage(r, stages, r.space.law_config(grad["theta"]))
     wall = time.perf_counter() - t_start
     n_ep = phase.episodes()
+    c1 = CompileCounter.read()           # one reading: a compile ahead may still be counting
     timings = {"wall_s": wall, "wall_to_tuned_params_s": stamps["tuned_params_s"],
                "gradient_wall_s": grad["wall_s"],
                "episodes_simulated_this_process": dict(n_ep),
                "episodes_per_s": (n_ep["train"] + n_ep["eval"]) / wall if wall > 0 else float("nan"),
                "phases": phase.rows, "summaries_wall_s": t_sum_wall,
-               "compiles": CompileCounter.read()[0] - c0[0], "compile_s": CompileCounter.read()[1] - c0[1],
+               "compiles": c1[0] - c0[0], "compile_s": c1[1] - c0[1],
                "compile_ahead": submit is not None,
                "resumed": bool(resume), "devices": _devices(), "peak_device_bytes": _peak_bytes()}
     prev = stages.get("timings")
